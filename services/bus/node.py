@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import gc
 import logging
 import math
 import os
@@ -165,6 +166,10 @@ class Node:
         ``spin`` calls this; a service with a loop of its own calls it before looping."""
         if not self._announce or self._token is not None:
             return
+        # What start-up allocated (modules, numpy, zenoh, the service's tables) lives as long as
+        # the process: out of the collector's reach, a full collection stops costing
+        # milliseconds in the middle of a message.
+        gc.freeze()
         self._token = self._session().liveliness().declare_token(self.key(f"alive/{self.name}"))
         self._declared.append(self._token)
         if self.health == "starting":

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from schemas.messages import Pose2D, TagEstimate, TagFix, VelocityCommand
@@ -94,8 +95,11 @@ class UwbCore:
 
     # --- input --------------------------------------------------------------------------------
 
-    def on_line(self, raw: bytes, now: float, wall: float) -> LineOutcome:
-        """One hub line (terminator stripped or not) received at ``now`` / ``wall``."""
+    def on_line(self, raw: bytes, now: float, wall: float, on_pose: Callable[[Pose2D], None] | None = None) -> LineOutcome:
+        """One hub line (terminator stripped or not) received at ``now`` / ``wall``.
+        ``on_pose`` gets the pose (the same one the outcome carries) the moment the tracker
+        has it, before the tag's own filter update: the service sends it first, since the
+        controller acts on it."""
         self.counts["lines"] += 1
         result = self.parser.parse(raw)
         if isinstance(result, Ignored):
@@ -116,13 +120,19 @@ class UwbCore:
         self.counts["fixes"] += 1
         fix = TagFix(t=wall, tag=result.tag, x_m=x, y_m=y, z_m=z, header=result.header,
                      hub_time_s=result.hub_time_s, line=result.line)
-        outcome = self.tracker.on_fix(result.tag, x, y, now)
+        poses: list[Pose2D] = []
+
+        def on_body(state: BodyState) -> None:
+            poses.append(pose_message(state, wall))
+            if on_pose is not None:
+                on_pose(poses[0])
+
+        outcome = self.tracker.on_fix(result.tag, x, y, now, on_body)
         self.counts[outcome.verdict] += 1
         self._last_pub[f"tag:{result.tag}"] = now
-        pose = None
-        if outcome.body is not None:
-            pose = pose_message(outcome.body, wall)
-            self._last_pub[f"body:{outcome.body.body}"] = now
+        pose = poses[0] if poses else None
+        if pose is not None:
+            self._last_pub[f"body:{pose.body}"] = now
         return LineOutcome(fix=fix, estimate=tag_estimate(outcome.tag, wall), pose=pose, verdict=outcome.verdict,
                            text=f"{result.tag} {outcome.verdict}")
 

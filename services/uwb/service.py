@@ -3,7 +3,8 @@
 A reader thread takes the hub's lines from `SerialLink` (`UWB_SERIAL_URL`: `/dev/ttyUSB0`,
 `socket://hub:5117`; reopened with backoff when the port vanishes, lines longer than the bound
 dropped) and hands each, under the node lock, to `UwbCore`; what comes back is published on
-`uwb/tag/<tag>/raw`, `uwb/tag/<tag>/est` and `pose/<body>` at the fix rate. Commands on
+`pose/<body>` (first, as soon as the tracker has it: the controller acts on it), then
+`uwb/tag/<tag>/raw` and `uwb/tag/<tag>/est`, at the fix rate. Commands on
 `cmd/<robot>` feed the robots' motion models. A 10 Hz tick publishes coasting estimates and
 poses for tags and bodies without fresh fixes and keeps the status current (link connected or
 not, line counts by rejection reason, bodies, reference-tag errors). This file holds no
@@ -125,7 +126,7 @@ def serve(node: Node, cfg: UwbConfig) -> None:
     core = UwbCore(make_parser(cfg.hub_format), cfg.frame, cfg.bodies, cfg.tracker, cfg.bounds, coast_publish_s=TICK_S)
     raw_pub = {t: node.publisher(f"uwb/tag/{t}/raw", TagFix) for t in cfg.bodies.tags}
     est_pub = {t: node.publisher(f"uwb/tag/{t}/est", TagEstimate) for t in cfg.bodies.tags}
-    pose_pub = {b.name: node.publisher(f"pose/{b.name}", Pose2D) for b in cfg.bodies.bodies}
+    pose_pub = {b.name: node.publisher(f"pose/{b.name}", Pose2D, express=True) for b in cfg.bodies.bodies}
     link = SerialLink(cfg.serial_url, baudrate=cfg.baudrate, max_line_bytes=cfg.max_line_bytes,
                       backoff=Backoff(max_s=cfg.reconnect_max_s), name="uwb-hub")
     node.detail["link"] = link.status()
@@ -135,7 +136,7 @@ def serve(node: Node, cfg: UwbConfig) -> None:
             if node.stopping:
                 return
             node.count("lines")
-            out = core.on_line(line, time.monotonic(), time.time())
+            out = core.on_line(line, time.monotonic(), time.time(), send_pose)
             if out.rejected is not None:
                 node.count("rejected")
                 node.count("lines_rejected")
@@ -147,10 +148,11 @@ def serve(node: Node, cfg: UwbConfig) -> None:
                 return
             if out.verdict == "gated":
                 node.count("gated")
-            if out.pose is not None:  # first: the controller acts on it (the fix's latency path)
-                pose_pub[out.pose.body].put(out.pose)
             raw_pub[out.fix.tag].put(out.fix)
             est_pub[out.estimate.tag].put(out.estimate)
+
+    def send_pose(pose: Pose2D) -> None:  # mid-fix, before the tag's own filter: the controller acts on it
+        pose_pub[pose.body].put(pose)
 
     def on_overlong(n: int) -> None:
         node.count("lines", n)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,6 +193,14 @@ class TagTrack:
 
     def offer(self, x: float, y: float, now: float) -> str:
         """Take one fix at time ``now``: SEEDED, ACCEPTED, GATED or REINIT."""
+        verdict = self.gate(x, y, now)
+        if verdict == ACCEPTED:
+            self.update(x, y, now)
+        return verdict
+
+    def gate(self, x: float, y: float, now: float) -> str:
+        """The first half of `offer`: SEEDED or REINIT (the track is re-seeded at the fix),
+        GATED, or ACCEPTED — the fix passed the gate and `update` must follow."""
         if not self.live(now):
             self.seed(x, y, now)
             return SEEDED
@@ -205,10 +214,13 @@ class TagTrack:
                 self.seed(x, y, now)
                 return REINIT
             return GATED
+        return ACCEPTED
+
+    def update(self, x: float, y: float, now: float) -> None:
+        """The second half of `offer`: the Kalman update with a fix `gate` accepted."""
         self.kf.update(np.array([x, y]))
         self.t_fix = now
         self.gated_run = 0
-        return ACCEPTED
 
     def state(self, now: float) -> TagState:
         """The estimate predicted to ``now`` (coasting if no fix came since)."""
@@ -470,33 +482,58 @@ class Tracker:
         self.counts["commands"] += 1
         return True
 
-    def on_fix(self, tag: str, x_m: float, y_m: float, now: float) -> FixOutcome:
+    def on_fix(self, tag: str, x_m: float, y_m: float, now: float,
+               on_body: Callable[[BodyState], None] | None = None) -> FixOutcome:
         """One fix of a known tag (global metres) at ``now``. KeyError for an unknown tag,
-        ValueError for a non-finite position."""
+        ValueError for a non-finite position. ``on_body`` gets the body's new pose as soon as
+        it is known, before the tag's own Kalman update (the costlier half of a fix), so that
+        a service can send the pose first; the outcome is the same with or without it."""
         track = self.tracks[tag]
         if not (math.isfinite(x_m) and math.isfinite(y_m)):
             raise ValueError(f"fix of {tag} is not finite: ({x_m}, {y_m})")
-        verdict = track.offer(x_m, y_m, now)
+        verdict = track.gate(x_m, y_m, now)
         self.counts[verdict] += 1
+        pending = verdict == ACCEPTED  # the body filter uses the fix itself, not the track
         owner = self.body_map.owner(tag)
         body = owner[0] if owner else None
         if body is None or verdict == GATED:
-            return FixOutcome(verdict, track.state(now))
+            return self._tag_outcome(track, verdict, pending, x_m, y_m, now)
         bf = self.bodies[body.name]
         command = self.commands.get(body.name)
         if not bf.live(now):
+            pending = self._update_track(track, pending, x_m, y_m, now)  # seeding reads every track
             if not self._seed(bf, now):
                 return FixOutcome(verdict, track.state(now))
             body_verdict = SEEDED
         else:
             bf.predict_to(now, command)
             body_verdict = bf.update(owner[1], x_m, y_m, now)
-            if body_verdict == REINIT and not self._seed(bf, now):
-                body_verdict = GATED
+            if body_verdict == REINIT:
+                pending = self._update_track(track, pending, x_m, y_m, now)
+                if not self._seed(bf, now):
+                    body_verdict = GATED
         self.counts[f"body_{body_verdict}"] += 1
         if body_verdict == GATED:
-            return FixOutcome(verdict, track.state(now), None, body_verdict)
-        return FixOutcome(verdict, track.state(now), bf.state(now), body_verdict)
+            return self._tag_outcome(track, verdict, pending, x_m, y_m, now, body_verdict=body_verdict)
+        body_state = bf.state(now)
+        try:
+            if on_body is not None:
+                on_body(body_state)
+        finally:
+            self._update_track(track, pending, x_m, y_m, now)
+        return FixOutcome(verdict, track.state(now), body_state, body_verdict)
+
+    @staticmethod
+    def _update_track(track: TagTrack, pending: bool, x_m: float, y_m: float, now: float) -> bool:
+        """The tag's Kalman update if it is still pending; returns False (nothing pending)."""
+        if pending:
+            track.update(x_m, y_m, now)
+        return False
+
+    def _tag_outcome(self, track: TagTrack, verdict: str, pending: bool, x_m: float, y_m: float, now: float,
+                     body_verdict: str | None = None) -> FixOutcome:
+        self._update_track(track, pending, x_m, y_m, now)
+        return FixOutcome(verdict, track.state(now), None, body_verdict)
 
     def _seed(self, bf: BodyFilter, now: float) -> bool:
         """Seed a body from its tags' tracks, if every one of them is live."""
