@@ -62,7 +62,9 @@ class ControllerParams:
     lookahead_m: float = 0.8  # ψ = atan((e_CT + k_i·∫e_CT)/lookahead): aim this far ahead on the path
     k_i_ct: float = 0.04  # crosstrack integral gain, 1/s
     i_max_m: float = 0.8  # clamp of the integral's contribution, metres of crosstrack
-    i_band_m: float = 0.6  # integrate only while |e_CT| is below this (no wind-up on a step)
+    # integrate only while |e_CT| is below this: the integral is for the steady offsets on the
+    # line, and what it gathers on the approach overshoots the line and takes ~20 s to unwind
+    i_band_m: float = 0.2
     k_omega: float = 60.0  # yaw-rate damping T += k_ω·(ω_ref − ω_O), N·m·s/rad
     k_yaw: float = 1.5  # box turn rate commanded per radian of heading error, 1/s, applied as the
     # robots' speed difference (the box follows its pushers' speeds, not their forces)
