@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import re
+import signal
 import sys
 
 from ops import CommandError
@@ -58,6 +59,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    # A command started as a script's background job inherits SIGINT ignored, and Python keeps
+    # that: `lab replay --loop &` would then never stop on kill -INT. Ctrl-C stops every lab
+    # command, as it stops the services (which install their own handlers).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser(argv).parse_args(argv)
     try:
         return int(args.func(args) or 0)

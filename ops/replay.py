@@ -138,7 +138,8 @@ class Progress:
 
 def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns: int | None, rate: float,
                   origin_ns: int, progress: Progress, loop: int, counts: dict) -> int:
-    """One pass over the file; returns messages sent."""
+    """One pass over the file; returns messages sent. ``counts["sent"]`` counts them as they
+    go, so that a pass cut short by Ctrl-C still reports what it sent."""
     classes = codec.message_types()
     keys: dict[int, str | None] = {}
     order = LogTimeOrder()
@@ -167,8 +168,9 @@ def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns:
             return
         node.put(keys[m.channel.id], msg)
         sent += 1
+        counts["sent"] += 1
         counts["keys"].add(keys[m.channel.id])
-        progress.show((m.log_time_ns - origin_ns) / 1e9, counts["sent"] + sent, loop)
+        progress.show((m.log_time_ns - origin_ns) / 1e9, counts["sent"], loop)
 
     for m in rec.messages(want):
         if end_ns is not None and m.log_time_ns >= end_ns + REORDER_WINDOW_NS:
@@ -209,6 +211,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     progress = Progress(total_s, args.rate, args.quiet)
     started = time.monotonic()
     loop = 0
+    interrupted = False
     with cli_node() as node:
         alive = node.alive(timeout=1.0)
         if "radio" in alive and not args.force:
@@ -219,11 +222,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         try:
             while True:
                 loop += 1
-                counts["sent"] += _publish_pass(node, rec, selection, start_ns, end_ns, args.rate, origin_ns,
-                                                progress, loop, counts)
-                if not args.loop or counts["sent"] == 0:
+                sent = _publish_pass(node, rec, selection, start_ns, end_ns, args.rate, origin_ns, progress, loop, counts)
+                if not args.loop or sent == 0:
                     break
         except KeyboardInterrupt:
+            interrupted = True
             progress.end()
             print("interrupted", file=sys.stderr)
         else:
@@ -236,7 +239,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"note: {args.file}: {rec.problem}; replayed what it holds", file=sys.stderr)
     if counts["invalid"]:
         print(f"note: {counts['invalid']} recorded messages failed their schema and were not sent", file=sys.stderr)
-    if counts["sent"] == 0:
+    if counts["sent"] == 0 and not interrupted:
         what = "nothing matched --keys" if patterns else "nothing to replay"
         if patterns and selection.recorded:
             what += " (recorded: " + ", ".join(sorted(selection.recorded)) + ")"

@@ -5,6 +5,7 @@ commands it refuses to replay, the radio interlock, truncated files and files it
 from __future__ import annotations
 
 import os
+import re
 import signal
 import statistics
 import subprocess
@@ -167,6 +168,27 @@ def test_loop_replays_until_interrupted(lab, recording):
     out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert len(catcher.got) > 59 * 2 and "loops" in out and "Traceback" not in err
+
+
+def test_ctrl_c_in_the_first_pass_reports_what_was_sent(lab, recording):
+    """Interrupted before the file's end: the messages already sent are counted (not "nothing
+    matched"), and it exits 0. Also when started with SIGINT ignored, as a script's background
+    job is: the command restores Ctrl-C for itself."""
+    path, _order = recording
+    catcher = Catcher(lab.client())
+    env = {**os.environ, "ZENOH_CONNECT": lab.endpoint}
+    proc = subprocess.Popen([sys.executable, "-c", "import signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                             "sys.argv[0] = 'lab'; from ops.cli import main; raise SystemExit(main())",
+                             "replay", str(path), "--rate", "0.5", "--keys", "lab/pose/**", "--quiet"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 20
+    while len(catcher.got) < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    sent = int(re.search(r"replayed (\d+) messages", out).group(1))
+    assert 3 <= sent < 59 * 2 and "interrupted" in err and "nothing matched" not in err
 
 
 def test_a_radio_on_the_bus_stops_a_replay_unless_forced(lab, cli, recording):
