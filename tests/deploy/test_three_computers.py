@@ -77,6 +77,16 @@ class RadioWatch:
             tail = [(round(t - t0, 2), f.robot, f.reason, f.v_m_s) for t, f in self.frames[-6:]]
         pytest.fail(f"no {'moving' if moving else 'stop'} frames for both robots within {timeout_s:.0f} s: {tail}")
 
+    def first_stops(self, t0: float) -> dict[str, RadioFrame]:
+        """Each robot's first stop frame after ``t0``: its reason and ``cmd_age_s`` say how long
+        after the last command it received the radio's watchdog stopped it."""
+        first: dict[str, RadioFrame] = {}
+        with self.lock:
+            for t, f in self.frames:
+                if t >= t0 and f.robot not in first and abs(f.v_m_s) < 1e-9 and abs(f.omega_rad_s) < 1e-9:
+                    first[f.robot] = f
+        return first
+
 
 def wait_for(probe, timeout_s: float):
     """``probe()``'s first truthy value, polled every 0.2 s."""
@@ -178,6 +188,7 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
     }
     nodes: list[Node] = []
     times: dict[str, float] = {}
+    watchdog: dict[str, dict[str, RadioFrame]] = {}  # fault -> each robot's first stop frame
     try:
         docker.run(["docker", "network", "create", "--label", f"clusterbus.test={base}", lan], timeout=60)
         started = time.monotonic()
@@ -217,6 +228,7 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         t_cut = time.monotonic()
         docker.run(["docker", "network", "disconnect", lan, routers[3]], timeout=60)
         times["cut_to_stop_s"] = radio.first_after(t_cut, moving=False, timeout_s=10)
+        watchdog["cut"] = radio.first_stops(t_cut)
         time.sleep(3.0)
         t_heal = time.monotonic()
         docker.run(["docker", "network", "connect", "--alias", "computer3", lan, routers[3]], timeout=60)
@@ -228,6 +240,7 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         t_kill = time.monotonic()
         docker.run(["docker", "kill", controller], timeout=60)
         times["controller_kill_to_stop_s"] = radio.first_after(t_kill, moving=False, timeout_s=10)
+        watchdog["controller_kill"] = radio.first_stops(t_kill)
         time.sleep(2.0)
         t_start = time.monotonic()
         docker.run(["docker", "start", controller], timeout=60)
@@ -250,6 +263,9 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         for service in COMPUTERS[2]:
             times[f"router2_listening_to_{service}_answers_s"] = back[service]
         times["router2_start_to_moving_s"] = radio.first_after(t_rstart, moving=True, timeout_s=60)
+        for fault, stops in watchdog.items():  # the command's age when the radio stopped the robot
+            times[f"{fault}_stop_cmd_age_s"] = max((f.cmd_age_s for f in stops.values() if f.cmd_age_s is not None),
+                                                   default=float("nan"))
         print("FAULT-TIMES " + json.dumps({k: round(v, 3) for k, v in times.items()}))
     except BaseException:
         for n, p in projects.items():
@@ -268,5 +284,9 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
     # tick and the time docker takes to cut or kill.
     for key in ("cut_to_stop_s", "controller_kill_to_stop_s"):
         assert times[key] <= TTL_S + 0.35, f"{key} = {times[key]:.3f} s"
+    # ... and that watchdog it was: stale commands, stopped within 50 ms of their TTL
+    for fault, stops in watchdog.items():
+        for robot, f in stops.items():
+            assert f.reason == "stale" and TTL_S <= f.cmd_age_s <= TTL_S + 0.05, (fault, robot, f)
     for service in COMPUTERS[2][1:]:
         assert times[f"router2_listening_to_{service}_answers_s"] <= 2.0, times
