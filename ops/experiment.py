@@ -46,14 +46,20 @@ def parse_sets(items: list[str] | None) -> dict[str, float | str | bool]:
     return out
 
 
-def add_scenario_flags(p: argparse.ArgumentParser) -> None:
+def add_world_flags(p: argparse.ArgumentParser) -> None:
+    """What is on the floor and how the sensors see it: the flags every simulated run takes."""
     p.add_argument("--seed", type=int, help="random seed (sensor noise, device timing)")
-    p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--noise", type=float, help="UWB noise σ per axis, metres (default 0.15)")
     p.add_argument("--outliers", type=float, help="UWB outlier fraction (default 0.02)")
     p.add_argument("--mass", type=float, help="box mass, kg (default 13.6)")
     p.add_argument("--friction", type=float, help="box floor friction coefficient μ (default 0.41)")
     p.add_argument("--start", help="box start pose X,Y,THETA (m, m, rad); the robots start behind it")
+
+
+def add_scenario_flags(p: argparse.ArgumentParser) -> None:
+    """The world's flags, and the run's: its length and the controller."""
+    add_world_flags(p)
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--controller", choices=CONTROLLERS, help="line-control law (default: the scenario's, best)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter override (repeatable)")
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import os
 
+from ops.experiment import add_world_flags
+
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from services.sim.service import main
@@ -33,13 +35,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="run the simulated lab (device ports + ground truth) in real time, or replay a recording")
     p.add_argument("--scenario", help="line (default), circle or FILE.toml: what is on the floor")
-    p.add_argument("--seed", type=int)
+    add_world_flags(p)
     p.add_argument("--rate", type=float, help="simulated seconds per wall second (default 1)")
-    p.add_argument("--noise", type=float, help="UWB noise σ, metres")
-    p.add_argument("--outliers", type=float, help="UWB outlier fraction")
-    p.add_argument("--mass", type=float, help="box mass, kg")
-    p.add_argument("--friction", type=float, help="box floor friction μ")
-    p.add_argument("--start", help="box start pose X,Y,THETA")
     p.add_argument("--host", help="address the device ports listen on (default 127.0.0.1)")
     p.add_argument("--uwb-port", type=int)
     p.add_argument("--force-port", type=int)

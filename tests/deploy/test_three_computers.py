@@ -33,6 +33,7 @@ from schemas import codec
 from schemas.messages import ControlStatus, RadioFrame, ServiceStatus
 from services.bus import BusSettings, Node
 from tests.deploy import docker
+from tests.support.poll import wait_for
 
 DEPLOY = docker.ROOT / "ops" / "deploy"
 TTL_S = 0.5  # the controller's default command TTL (CONTROL_TTL_S)
@@ -86,17 +87,6 @@ class RadioWatch:
                 if t >= t0 and f.robot not in first and abs(f.v_m_s) < 1e-9 and abs(f.omega_rad_s) < 1e-9:
                     first[f.robot] = f
         return first
-
-
-def wait_for(probe, timeout_s: float):
-    """``probe()``'s first truthy value, polled every 0.2 s."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = probe()
-        if value:
-            return value
-        time.sleep(0.2)
-    pytest.fail(f"{probe} gave nothing within {timeout_s:.0f} s")
 
 
 def client(port: int) -> Node:
@@ -198,7 +188,7 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         # one-shot `recordings` that it does not start.)
         with ThreadPoolExecutor(3) as pool:
             ups = [pool.submit(p, "up", "-d", timeout=420) for p in projects.values()]
-            routers = {n: wait_for(lambda n=n: projects[n].containers("router"), 120)[0] for n in COMPUTERS}
+            routers = {n: wait_for(lambda n=n: projects[n].containers("router"), 120, f"computer {n}'s router container", 0.2)[0] for n in COMPUTERS}
             for n, router in routers.items():
                 docker.run(["docker", "network", "connect", "--alias", f"computer{n}", lan, router], timeout=60)
             router2_name = projects[2].inspect("router")[0]["Name"].lstrip("/")
@@ -218,7 +208,8 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         node1, node2, node3 = (client(ports[n]) for n in (1, 2, 3))
         nodes += [node1, node2, node3]
         router_links = wait_for(lambda: (lambda links: links if sorted(links.values()) == [2, 2, 2] else None)(
-            {s.detail["host"]: s.detail.get("linked_routers") for s in statuses(node2, "service/router/status", 2.0)}), 30)
+            {s.detail["host"]: s.detail.get("linked_routers") for s in statuses(node2, "service/router/status", 2.0)}), 30,
+            "every router linked to the other two", 0.2)
         print(f"router links (host: linked routers): {router_links}")
         radio = RadioWatch(node3)
         wait_mode(node2, "pushing", timeout_s=120)

@@ -14,6 +14,7 @@ from schemas import codec
 from schemas.messages import History, Path, Pose2D, RecorderControl, RecorderSessions, ServiceStatus
 from services.bus import QueryError
 from services.recorder.reader import open_recording
+from tests.support.poll import wait_for
 
 
 def _pose(body: str = "box", x: float = 0.0) -> Pose2D:
@@ -30,16 +31,6 @@ def _control(client, action: str, name: str | None = None) -> dict:
 
 def _status(client) -> ServiceStatus:
     return client.get("service/recorder/status", ServiceStatus)[0][1]
-
-
-def _wait(predicate, timeout: float = 5.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture
@@ -59,7 +50,7 @@ def wait_ready(client, timeout: float = 10.0) -> None:
         except QueryError:
             return False
         return bool(answers) and "recording" in answers[0][1].detail
-    _wait(ready, timeout, "the recorder to finish starting")
+    wait_for(ready, timeout, "the recorder to finish starting")
 
 
 def test_a_session_over_the_bus_records_every_message(recorder):
@@ -70,7 +61,7 @@ def test_a_session_over_the_bus_records_every_message(recorder):
     for i in range(60):
         pub.put(_pose(x=0.01 * i))
         time.sleep(0.002)
-    _wait(lambda: _status(client).detail["session_messages"] >= 60, what="60 messages recorded")
+    wait_for(lambda: _status(client).detail["session_messages"] >= 60, what="60 messages recorded")
     stopped = _control(client, "stop")
     assert stopped["state"] == "finished" and stopped["messages"] == 60 and stopped["lost"] == 0
     listed = client.get("recorder/sessions", RecorderSessions)[0][1]
@@ -97,9 +88,9 @@ def test_control_errors_are_answered_not_swallowed(recorder):
 def test_a_put_on_the_control_key_starts_and_stops_too(recorder):
     _child, client, tmp_path = recorder
     client.put("recorder/control", RecorderControl(t=time.time(), action="start", name="by-put"))
-    _wait(lambda: _status(client).detail["recording"] == "by-put", what="the session to start")
+    wait_for(lambda: _status(client).detail["recording"] == "by-put", what="the session to start")
     client.put("recorder/control", RecorderControl(t=time.time(), action="stop"))
-    _wait(lambda: _status(client).detail["recording"] is None, what="the session to stop")
+    wait_for(lambda: _status(client).detail["recording"] is None, what="the session to stop")
     assert open_recording(tmp_path / "by-put.mcap").finished
 
 
@@ -109,7 +100,7 @@ def test_sigterm_finalizes_the_file_within_two_seconds(recorder):
     pub = client.publisher("pose/robot1", Pose2D)
     for _ in range(30):
         pub.put(_pose("robot1"))
-    _wait(lambda: _status(client).detail["session_messages"] >= 30, what="30 messages recorded")
+    wait_for(lambda: _status(client).detail["session_messages"] >= 30, what="30 messages recorded")
     t0 = time.monotonic()
     child.proc.send_signal(signal.SIGTERM)
     assert child.proc.wait(5) == 0
@@ -126,7 +117,7 @@ def test_kill_9_leaves_everything_before_the_last_flush_readable(recorder):
     pub = client.publisher("pose/box", Pose2D)
     for i in range(100):
         pub.put(_pose(x=i))
-    _wait(lambda: _status(client).detail["session_messages"] >= 100, what="100 messages recorded")
+    wait_for(lambda: _status(client).detail["session_messages"] >= 100, what="100 messages recorded")
     time.sleep(1.0)  # > the flush period (0.25 s here, at most 1 s by default)
     child.proc.send_signal(signal.SIGKILL)
     child.proc.wait(5)
@@ -144,7 +135,7 @@ def test_sequence_gaps_show_in_status_and_session_metadata(recorder):
     raw = client.session
     for seq in (0, 1, 2, 6, 7, 9):  # 3, 4, 5 and 8 never sent: four lost
         raw.put("lab/pose/box", codec.encode(_pose(), seq))
-    _wait(lambda: _status(client).detail["session_messages"] >= 6, what="6 messages recorded")
+    wait_for(lambda: _status(client).detail["session_messages"] >= 6, what="6 messages recorded")
     status = _status(client)
     assert status.detail["lost"] == 4 and status.detail["gaps"] == {"pose/box": 4}
     assert status.counters["lost"] == 4
@@ -167,7 +158,7 @@ def test_history_answers_since_and_start_end(recorder):
     for i in range(20, 30):
         pub.put(_pose(x=i))
         time.sleep(0.01)
-    _wait(lambda: _status(client).detail["history"]["samples"] >= 50, what="history to fill")
+    wait_for(lambda: _status(client).detail["history"]["samples"] >= 50, what="history to fill")
     [(key, last30)] = client.get("history/pose/box?since=-30", History)
     assert key == "history/pose/box" and last30.key == "pose/box"
     assert [s["message"]["x_m"] for s in last30.samples] == list(range(30))
@@ -190,7 +181,7 @@ def test_a_session_asks_the_controller_for_the_path_it_holds(recorder):
     held = Path(t=1.0, kind="circle", center=[0.0, 0.0], radius_m=2.5, clockwise=True)
     client.queryable("control/path", lambda _req: held)  # the controller's get, played by the test
     _control(client, "start", "with-path")
-    _wait(lambda: _status(client).detail["session_messages"] >= 1, what="the answer to be recorded")
+    wait_for(lambda: _status(client).detail["session_messages"] >= 1, what="the answer to be recorded")
     stopped = _control(client, "stop")
     assert stopped["messages"] >= 1
     paths = [json.loads(m.data) for m in open_recording(tmp_path / "with-path.mcap").messages()
