@@ -143,7 +143,7 @@ def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns:
     classes = codec.message_types()
     keys: dict[int, str | None] = {}
     order = LogTimeOrder()
-    sent = 0
+    sent_before = counts["sent"]
     clock: list[float] = []  # [wall0, log0] once the first message goes
 
     def want(ch: Channel) -> bool:
@@ -152,7 +152,6 @@ def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns:
         return key is not None
 
     def send(m: RecordedMessage) -> None:
-        nonlocal sent
         if (start_ns is not None and m.log_time_ns < start_ns) or (end_ns is not None and m.log_time_ns >= end_ns):
             return
         if not clock:
@@ -167,7 +166,6 @@ def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns:
             counts["invalid"] += 1
             return
         node.put(keys[m.channel.id], msg)
-        sent += 1
         counts["sent"] += 1
         counts["keys"].add(keys[m.channel.id])
         progress.show((m.log_time_ns - origin_ns) / 1e9, counts["sent"], loop)
@@ -179,7 +177,7 @@ def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns:
             send(ready)
     for ready in order.drain():
         send(ready)
-    return sent
+    return counts["sent"] - sent_before
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
