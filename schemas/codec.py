@@ -17,6 +17,8 @@ import typing
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+import orjson
+
 from schemas import load_schema
 
 MAX_PAYLOAD_BYTES = 1 << 20  # a path of 1000 points is ~30 kB; anything near 1 MiB is garbage
@@ -35,6 +37,9 @@ def _reject_constant(name: str) -> float:
     raise MessageError(f"{name} is not a number the bus accepts")
 
 
+# The standard library's codec is the reference: it says what is accepted and why not. orjson
+# (native, ~5x fewer instructions per message) is the fast path, taken only where it provably
+# agrees: it parses no NaN or infinity, and an output without "null" held no NaN or infinity.
 _loads = json.JSONDecoder(parse_constant=_reject_constant).decode
 _dumps = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False).encode
 
@@ -98,67 +103,84 @@ class _Gen:
                 raise ValueError(f"only local $defs references are supported, not {ref}")
             return self.node(self.root["$defs"][ref[len("#/$defs/"):]], v, path, depth)
         types = schema.get("type")
-        if types is not None:
-            names = [types] if isinstance(types, str) else list(types)
+        names = [types] if isinstance(types, str) else list(types or ())
+        if names:
             test = " or ".join(_TYPE_TESTS[n].format(v=v) for n in names)
             self.emit(depth, f"if not ({test}):")
             self.fail(depth + 1, path, f"expected {' or '.join(names)}, got {{_describe({v})}}")
+        # With one type already tested, the keyword blocks below need no test of their own.
+        known = names[0] if len(names) == 1 else None
+
+        def guard(type_name: str) -> int:
+            if known == type_name:
+                return depth
+            self.emit(depth, f"if {_TYPE_TESTS[type_name].format(v=v)}:")
+            return depth + 1
         if "enum" in schema:
             allowed = schema["enum"]
             self.emit(depth, f"if {v} not in {self.const(allowed)}:")
             self.fail(depth + 1, path, f"{{{v}!r}} is not one of {_esc(repr(allowed))}")
-        number = _TYPE_TESTS["number"].format(v=v)
-        for word, op in (("minimum", ">="), ("maximum", "<="), ("exclusiveMinimum", ">"), ("exclusiveMaximum", "<")):
-            if word in schema:
+        bounds = [(w, op) for w, op in (("minimum", ">="), ("maximum", "<="), ("exclusiveMinimum", ">"),
+                                          ("exclusiveMaximum", "<")) if w in schema]
+        if bounds:
+            d = depth if known in ("number", "integer") else guard("number")
+            for word, op in bounds:
                 bound = schema[word]
-                self.emit(depth, f"if ({number}) and not {v} {op} {bound!r}:")
-                self.fail(depth + 1, path, f"{{{v}}} is not {op} {bound}")
+                self.emit(d, f"if not {v} {op} {bound!r}:")
+                self.fail(d + 1, path, f"{{{v}}} is not {op} {bound}")
         if "minLength" in schema or "maxLength" in schema or "pattern" in schema:
             lo, hi = schema.get("minLength", 0), schema.get("maxLength")
-            self.emit(depth, f"if type({v}) is str:")
+            d = guard("string")
             cond = f"len({v}) < {lo}" + (f" or len({v}) > {hi}" if hi is not None else "")
-            self.emit(depth + 1, f"if {cond}:")
-            self.fail(depth + 2, path, f"length {{len({v})}} outside [{lo}, {hi if hi is not None else 'inf'}]")
+            self.emit(d, f"if {cond}:")
+            self.fail(d + 1, path, f"length {{len({v})}} outside [{lo}, {hi if hi is not None else 'inf'}]")
             if "pattern" in schema:
                 rx = self.const(re.compile(schema["pattern"]))
-                self.emit(depth + 1, f"if not {rx}.search({v}):")
-                self.fail(depth + 2, path, f"{{{v}[:40]!r}} does not match {_esc(schema['pattern'])}")
+                self.emit(d, f"if not {rx}.search({v}):")
+                self.fail(d + 1, path, f"{{{v}[:40]!r}} does not match {_esc(schema['pattern'])}")
         if "items" in schema or "minItems" in schema or "maxItems" in schema:
             lo, hi = schema.get("minItems", 0), schema.get("maxItems")
-            self.emit(depth, f"if type({v}) is list:")
+            d = guard("array")
             cond = f"len({v}) < {lo}" + (f" or len({v}) > {hi}" if hi is not None else "")
-            self.emit(depth + 1, f"if {cond}:")
-            self.fail(depth + 2, path, f"{{len({v})}} items, expected between {lo} and {hi if hi is not None else 'inf'}")
+            self.emit(d, f"if {cond}:")
+            self.fail(d + 1, path, f"{{len({v})}} items, expected between {lo} and {hi if hi is not None else 'inf'}")
             if "items" in schema:
                 i, x = self.fresh("i"), self.fresh("x")
-                self.emit(depth + 1, f"for {i}, {x} in enumerate({v}):")
-                self.node(schema["items"], x, f"{path}[{{{i}}}]", depth + 2)
-                self.emit(depth + 2, "pass")
+                self.emit(d, f"for {i}, {x} in enumerate({v}):")
+                self.node(schema["items"], x, f"{path}[{{{i}}}]", d + 1)
+                self.emit(d + 1, "pass")
         if "properties" in schema or "required" in schema or "additionalProperties" in schema:
             props = schema.get("properties", {})
+            required = schema.get("required", ())
             extra = schema.get("additionalProperties", True)
-            self.emit(depth, f"if type({v}) is dict:")
-            self.emit(depth + 1, "pass")
-            for name in schema.get("required", ()):
-                self.emit(depth + 1, f"if {name!r} not in {v}:")
-                self.fail(depth + 2, f"{path}.{_esc(name)}", "required field missing")
+            d = guard("object")
+            self.emit(d, "pass")
+            for name in required:
+                if name not in props:
+                    self.emit(d, f"if {name!r} not in {v}:")
+                    self.fail(d + 1, f"{path}.{_esc(name)}", "required field missing")
             for name, sub in props.items():
                 x = self.fresh("x")
-                self.emit(depth + 1, f"{x} = {v}.get({name!r}, _MISSING)")
-                self.emit(depth + 1, f"if {x} is not _MISSING:")
-                self.node(sub, x, f"{path}.{_esc(name)}", depth + 2)
-                self.emit(depth + 2, "pass")
+                self.emit(d, f"{x} = {v}.get({name!r}, _MISSING)")
+                if name in required:
+                    self.emit(d, f"if {x} is _MISSING:")
+                    self.fail(d + 1, f"{path}.{_esc(name)}", "required field missing")
+                    self.node(sub, x, f"{path}.{_esc(name)}", d)
+                else:
+                    self.emit(d, f"if {x} is not _MISSING:")
+                    self.node(sub, x, f"{path}.{_esc(name)}", d + 1)
+                    self.emit(d + 1, "pass")
             if extra is not True:
                 k, x = self.fresh("k"), self.fresh("x")
-                known = self.const(frozenset(props))
-                self.emit(depth + 1, f"for {k}, {x} in {v}.items():")
-                self.emit(depth + 2, f"if {k} in {known}:")
-                self.emit(depth + 3, "continue")
+                names_known = self.const(frozenset(props))
+                self.emit(d, f"for {k}, {x} in {v}.items():")
+                self.emit(d + 1, f"if {k} in {names_known}:")
+                self.emit(d + 2, "continue")
                 if extra is False:
-                    self.fail(depth + 2, f"{path}.{{{k}}}", "unexpected field")
+                    self.fail(d + 1, f"{path}.{{{k}}}", "unexpected field")
                 else:
-                    self.node(extra, x, f"{path}.{{{k}}}", depth + 2)
-                    self.emit(depth + 2, "pass")
+                    self.node(extra, x, f"{path}.{{{k}}}", d + 1)
+                    self.emit(d + 1, "pass")
 
 
 def _esc(text: str) -> str:
@@ -210,6 +232,30 @@ class MessageType:
     fields: tuple[_Field, ...]
     check: Check
     has_seq: bool
+    build: Callable[[dict], Any]  # a checked dict -> the message
+
+
+def _compile_build(cls: type, fields: tuple[_Field, ...], required: frozenset[str]) -> Callable[[dict], Any]:
+    """``build(d)`` for a dict that passed the check: one generated function per type, because
+    the generic loop over fields costs a bus message as much as the check does."""
+    lines = ["def build(d):", "    kw = {" + ", ".join(
+        f"{f.name!r}: d[{f.name!r}]" for f in fields if f.name in required and f.nested is None) + "}"]
+    namespace: dict[str, Any] = {"cls": cls, "_nested": _nested}
+    for f in fields:
+        if f.nested is not None:
+            namespace[f"N_{f.name}"] = f.nested
+            lines += [f"    v = d.get({f.name!r})",
+                      f"    if v is not None: kw[{f.name!r}] = _nested(N_{f.name}, v)",
+                      f"    elif {f.name!r} in d: kw[{f.name!r}] = None"]
+        elif f.name not in required:
+            lines.append(f"    if {f.name!r} in d: kw[{f.name!r}] = d[{f.name!r}]")
+    lines.append("    return cls(**kw)")
+    exec(compile("\n".join(lines), f"<build {cls.__name__}>", "exec"), namespace)
+    return namespace["build"]
+
+
+def _nested(cls: type, v: dict) -> Any:
+    return cls(**{k: v[k] for k in (x.name for x in dataclasses.fields(cls))})
 
 
 def message(schema_name: str) -> Callable[[type[T]], type[T]]:
@@ -218,8 +264,10 @@ def message(schema_name: str) -> Callable[[type[T]], type[T]]:
     def register(cls: type[T]) -> type[T]:
         schema = load_schema(schema_name)
         cls.SCHEMA = schema_name  # type: ignore[attr-defined]
+        fields = _fields_of(cls, schema)
         cls.__message_type__ = MessageType(  # type: ignore[attr-defined]
-            schema_name, cls, _fields_of(cls, schema), compile_schema(schema), "seq" in schema["properties"]
+            schema_name, cls, fields, compile_schema(schema), "seq" in schema["properties"],
+            _compile_build(cls, fields, frozenset(schema.get("required", ()))),
         )
         _REGISTRY[schema_name] = cls
         return cls
@@ -281,6 +329,12 @@ def encode(msg: Any, seq: int | None = None) -> bytes:
     if seq is not None:
         d["seq"] = seq
     try:
+        fast = orjson.dumps(d)
+        if b"null" not in fast:  # orjson writes NaN and inf as null: only then ask the reference
+            return fast
+    except (orjson.JSONEncodeError, TypeError):  # e.g. an int beyond 64 bits: the reference decides
+        pass
+    try:
         return _dumps(d).encode("utf-8")
     except ValueError as exc:  # NaN or inf in a field: a bug in the producer, not bus noise
         raise MessageError(f"{type(msg).__name__}: {exc}") from None
@@ -290,15 +344,8 @@ def from_dict(msg_cls: type[T], d: Any) -> T:
     """Check ``d`` against the schema of ``msg_cls`` and build the message."""
     mt = type_of(msg_cls)
     mt.check(d)
-    kwargs = {}
-    for f in mt.fields:
-        if f.name in d:
-            v = d[f.name]
-            if f.nested is not None and v is not None:
-                v = f.nested(**{k: v[k] for k in (x.name for x in dataclasses.fields(f.nested))})
-            kwargs[f.name] = v
     try:
-        return msg_cls(**kwargs)
+        return mt.build(d)
     except TypeError as exc:  # a required dataclass field the schema lets go missing
         raise MessageError(f"{msg_cls.__name__}: {exc}") from None
 
@@ -307,6 +354,12 @@ def decode(msg_cls: type[T], payload: bytes | bytearray | memoryview | str) -> T
     """Parse and check one payload; raises MessageError with the reason."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        d = orjson.loads(payload)
+    except orjson.JSONDecodeError:  # not ours to explain: the reference parser says what is wrong
+        pass
+    else:
+        return from_dict(msg_cls, d)
     if not isinstance(payload, str):
         try:
             payload = bytes(payload).decode("utf-8")

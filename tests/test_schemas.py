@@ -160,3 +160,40 @@ def test_encode_refuses_nan_and_infinity():
     bad = dataclasses.replace(EXAMPLES[2], x_m=float("nan"))
     with pytest.raises(codec.MessageError):
         codec.encode(bad)
+
+
+@pytest.mark.parametrize("example", EXAMPLES, ids=lambda e: f"{type(e).__name__}")
+def test_fast_json_path_agrees_with_the_reference(example):
+    """encode/decode take orjson where it agrees with the standard library; the two must give
+    the same bytes' meaning and the same verdicts, NaN and inf included."""
+    cls = type(example)
+    ours = codec.encode(example, 7)
+    assert json.loads(ours) == json.loads(codec._dumps({**codec.to_dict(example), "seq": 7}))
+    assert codec.decode(cls, ours) == codec.from_dict(cls, codec._loads(ours.decode()))
+    floats = [f.name for f in dataclasses.fields(example) if isinstance(getattr(example, f.name), float)]
+    for name in floats:
+        for bad in (float("nan"), float("inf"), -float("inf")):
+            with pytest.raises(codec.MessageError):
+                codec.encode(dataclasses.replace(example, **{name: bad}))
+    rng = random.Random("fast " + cls.SCHEMA)
+    base = json.loads(ours)
+    for _ in range(200):
+        payload = json.dumps(_mutations(base, rng)).encode()
+        try:
+            reference = codec.from_dict(cls, codec._loads(payload.decode()))
+        except codec.MessageError:
+            reference = "rejected"
+        try:
+            fast = codec.decode(cls, payload)
+        except codec.MessageError:
+            fast = "rejected"
+        assert fast == reference, payload
+
+
+def test_encode_of_a_null_or_the_word_null_goes_the_reference_way():
+    from schemas.messages import TagFix
+
+    fix = TagFix(t=1.0, tag="null", x_m=1.0, y_m=2.0, z_m=0.0, header="R", hub_time_s=None, line="null,1,2")
+    assert codec.decode(TagFix, codec.encode(fix)) == fix
+    with pytest.raises(codec.MessageError):
+        codec.encode(dataclasses.replace(fix, hub_time_s=float("nan")))
