@@ -145,3 +145,28 @@ def test_query_errors_come_back_as_errors(lab):
         assert "no such session" in str(exc)
     else:
         raise AssertionError("an error reply was not raised")
+
+
+def test_status_is_gathered_when_asked_and_still_answers_while_the_service_is_busy(lab):
+    from services.bus import BusSettings, Node
+
+    bus = BusSettings(mode="client", connect=(lab.endpoint,), prefix="lab")
+    with Node("gathering", bus, handle_signals=False, connect_timeout_s=5) as node:
+        asked = []
+
+        def refresh():
+            asked.append(time.monotonic())
+            node.detail["refreshes"] = len(asked)
+
+        node.on_status(refresh)
+        node.ready()
+        client = lab.client()
+        assert _status(client, "gathering").detail["refreshes"] == 1
+        assert _status(client, "gathering").detail["refreshes"] == 2
+        with node.lock:  # a handler that hangs
+            t0 = time.monotonic()
+            busy = _status(client, "gathering")
+            waited = time.monotonic() - t0
+        assert busy.detail["refreshes"] == 2 and "busy" in busy.detail["status_refresh"]
+        assert 0.4 < waited < 1.9
+        assert "status_refresh" not in _status(client, "gathering").detail

@@ -39,6 +39,7 @@ log = logging.getLogger("clusterbus.bus")
 JSON = zenoh.Encoding.APPLICATION_JSON
 _SECRET = re.compile(r"password|secret|token|credential|passphrase", re.IGNORECASE)
 STANDARD_COUNTERS = ("received", "rejected", "published", "dropped", "errors")
+STATUS_LOCK_WAIT_S = 0.5
 
 
 class BusUnavailable(RuntimeError):
@@ -133,6 +134,7 @@ class Node:
         self._connect_timeout_ms = -1 if connect_timeout_s is None else int(connect_timeout_s * 1000)
         self._old_handlers: dict[int, Any] = {}
         self._started = time.monotonic()
+        self._refresh_status: Callable[[], None] | None = None
 
     # --- life cycle ------------------------------------------------------------------------
 
@@ -242,7 +244,27 @@ class Node:
         with self._count_lock:
             return dict(self._counters)
 
+    def on_status(self, refresh: Callable[[], None]) -> None:
+        """``refresh()`` brings ``health`` and ``detail`` up to date; it runs under the node lock
+        when the status is asked for, instead of on every tick of a service's loop, where it
+        would hold the lock a message waits for."""
+        self._refresh_status = refresh
+
     def status(self) -> ServiceStatus:
+        if self._refresh_status is not None:
+            # A handler that hangs must not silence the status: after the wait, answer with
+            # what the last refresh left and say so.
+            if self.lock.acquire(timeout=STATUS_LOCK_WAIT_S):
+                try:
+                    self._refresh_status()
+                    self.detail.pop("status_refresh", None)
+                except Exception as exc:
+                    self.count("errors")
+                    self.detail["status_refresh"] = f"failed: {exc!r}"
+                finally:
+                    self.lock.release()
+            else:
+                self.detail["status_refresh"] = f"service busy for {STATUS_LOCK_WAIT_S} s: detail may be old"
         return ServiceStatus(
             t=time.time(),
             service=self.name,

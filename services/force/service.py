@@ -3,8 +3,8 @@
 A reader thread takes the modem's lines from `SerialLink` (reopened with backoff when the port
 vanishes) and hands each, under the node lock, to `Plates`; what comes back is published on
 `force/<robot>/raw` and `force/<robot>`. A put on `force/<robot>/tare` sets a tare, which is
-saved to the state file at once. A 10 Hz tick reports stale plates and keeps the status (link
-connected or not, per-plate values, reject counts) current. This file holds no parsing or
+saved to the state file at once. A 10 Hz tick reports stale plates; the status (link connected or
+not, per-plate values, reject counts) is gathered when asked for. This file holds no parsing or
 filtering logic and never lets a bad line or a bad tare request stop the service.
 """
 
@@ -132,8 +132,6 @@ def serve(node: Node, cfg: ForceConfig) -> None:
         node.throttled.warning("line:overlong", f"dropped {n} modem line(s) longer than {cfg.max_line_bytes} bytes")
 
     def on_state(connected: bool, text: str) -> None:
-        with node.lock:
-            update_status()
         if connected:
             node.log.info("modem link: %s", text)
 
@@ -169,8 +167,8 @@ def serve(node: Node, cfg: ForceConfig) -> None:
     def tick() -> None:
         for force in plates.on_tick(time.monotonic(), time.time()):
             force_pub[force.robot].put(force)
-        update_status()
 
+    node.on_status(update_status)
     node.subscribe("force/*/tare", ForceTare, on_tare)
     with link.reading(on_line, on_state, on_overlong):
         node.spin(TICK_S, tick)

@@ -213,7 +213,6 @@ class Radio:
                         greeted = link.write(greeting) and greeted
                     self.core.link_restored(robot, now)
             self.greeted[link.url] = greeted
-        self.update_status()
         self.wake.set()
 
     def update_status(self) -> None:
@@ -230,8 +229,8 @@ class Radio:
     def run(self) -> None:
         """Send what falls due, at the time it falls due, until the node stops."""
         node = self.node
+        node.on_status(self.update_status)
         node.ready()
-        last_status = 0.0
         while not node.stop_event.is_set():
             with node.lock:
                 if node.stop_event.is_set():
@@ -243,9 +242,6 @@ class Radio:
                 except Exception as exc:  # counted like a handler failure; the loop goes on
                     node.count("errors")
                     node.throttled.warning("due", f"sending due frames failed: {exc!r}")
-                if now - last_status >= 0.1:
-                    self.update_status()
-                    last_status = now
                 delay = self.core.next_deadline() - time.monotonic()
             if delay > 0:
                 self.wake.wait(min(delay, MAX_WAIT_S))

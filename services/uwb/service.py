@@ -6,8 +6,8 @@ dropped) and hands each, under the node lock, to `UwbCore`; what comes back is p
 `pose/<body>` (first, as soon as the tracker has it: the controller acts on it), then
 `uwb/tag/<tag>/raw` and `uwb/tag/<tag>/est`, at the fix rate. Commands on
 `cmd/<robot>` feed the robots' motion models. A 10 Hz tick publishes coasting estimates and
-poses for tags and bodies without fresh fixes and keeps the status current (link connected or
-not, line counts by rejection reason, bodies, reference-tag errors). This file holds no
+poses for tags and bodies without fresh fixes; the status (link connected or not, line counts
+by rejection reason, bodies, reference-tag errors) is gathered when asked for. This file holds no
 parsing or filtering logic and never lets a bad line or message stop the service.
 """
 
@@ -162,9 +162,7 @@ def serve(node: Node, cfg: UwbConfig) -> None:
         node.throttled.warning("line:too_long", f"dropped {n} hub line(s) longer than {cfg.max_line_bytes} bytes")
 
     def on_state(connected: bool, text: str) -> None:
-        with node.lock:
-            node.count("hub_connects" if connected else "hub_disconnects")
-            update_status(time.monotonic())
+        node.count("hub_connects" if connected else "hub_disconnects")
         node.log.info("hub link: %s", text)
 
     def on_command(msg: VelocityCommand, key: str) -> None:
@@ -175,7 +173,8 @@ def serve(node: Node, cfg: UwbConfig) -> None:
             node.count("rejected")
             node.throttled.warning(f"cmd:{robot}", f"ignored a command on {key} (robot {msg.robot!r}, v={msg.v_m_s}, ω={msg.omega_rad_s})")
 
-    def update_status(now: float) -> None:
+    def update_status() -> None:
+        now = time.monotonic()
         node.detail["link"] = link.status()
         node.detail["connected"] = link.connected
         node.detail.update(core.detail(now))
@@ -188,8 +187,8 @@ def serve(node: Node, cfg: UwbConfig) -> None:
                 pose_pub[msg.body].put(msg)
             else:
                 est_pub[msg.tag].put(msg)
-        update_status(now)
 
+    node.on_status(update_status)
     for robot in cfg.bodies.robots:
         node.subscribe(f"cmd/{robot}", VelocityCommand, on_command)
     with link.reading(on_line, on_state, on_overlong):

@@ -204,10 +204,7 @@ class TagTrack:
         if not self.live(now):
             self.seed(x, y, now)
             return SEEDED
-        self.predict_to(now)
-        P = self.kf.P
-        r2 = self.cfg.sigma_m**2
-        d2 = _mahalanobis2(x - self.kf.x[0], y - self.kf.x[1], P[0, 0] + r2, P[0, 1], P[1, 1] + r2)
+        d2 = self._gate_distance2(x, y, now)
         if d2 > self.cfg.gate_d2:
             self.gated_run += 1
             if self.gated_run >= self.cfg.reinit_after:
@@ -216,8 +213,25 @@ class TagTrack:
             return GATED
         return ACCEPTED
 
+    def _gate_distance2(self, x: float, y: float, now: float) -> float:
+        """Mahalanobis distance² of a fix from the track predicted to ``now``: the position
+        block of `predict_to` in closed form, on floats, leaving the filter as it is. It is on
+        the way to the body pose, and filterpy's full predict costs several times more (the
+        filter is predicted in `update`, after the pose has gone out; predictions compose)."""
+        xs = self.kf.x.tolist()
+        P = self.kf.P.ravel().tolist()  # row-major 4x4 over (x, y, vx, vy)
+        dt = max(0.0, now - self.t_state) if self.t_state is not None else 0.0
+        qp = self.cfg.tag_q * dt**3 / 3.0
+        dt2 = dt * dt
+        r2 = self.cfg.sigma_m**2
+        s00 = P[0] + dt * (P[2] + P[8]) + dt2 * P[10] + qp + r2
+        s01 = P[1] + dt * (P[3] + P[9]) + dt2 * P[11]
+        s11 = P[5] + dt * (P[7] + P[13]) + dt2 * P[15] + qp + r2
+        return _mahalanobis2(x - (xs[0] + dt * xs[2]), y - (xs[1] + dt * xs[3]), s00, s01, s11)
+
     def update(self, x: float, y: float, now: float) -> None:
         """The second half of `offer`: the Kalman update with a fix `gate` accepted."""
+        self.predict_to(now)
         self.kf.update(np.array([x, y]))
         self.t_fix = now
         self.gated_run = 0

@@ -70,6 +70,22 @@ def test_a_3m_jump_is_gated_and_leaves_the_estimate_alone():
     assert track.offer(0.05, -0.02, t + DT) == ACCEPTED  # the next good fix is taken
 
 
+def test_the_gate_s_closed_form_prediction_equals_filterpy_s_predict():
+    rng = np.random.default_rng(3)
+    track, t = _converged_track()
+    for k in range(50):
+        t += rng.uniform(0.01, 0.6)  # fix gaps, a dropout or two among them
+        x, y = rng.normal(0.0, 0.3, size=2)
+        closed = track._gate_distance2(x, y, t)
+        track.predict_to(t)
+        P, m = track.kf.P, track.kf.x
+        S = P[:2, :2] + np.eye(2) * track.cfg.sigma_m**2
+        d = np.array([x - m[0], y - m[1]])
+        assert closed == pytest.approx(float(d @ np.linalg.solve(S, d)), rel=1e-9)
+        if k % 3 == 0:
+            track.update(x, y, t)
+
+
 def test_a_tag_that_really_moved_is_reseeded_after_a_run_of_gated_fixes():
     cfg = TrackerConfig(reinit_after=4)
     track, t = _converged_track(cfg)
