@@ -170,3 +170,46 @@ def test_status_is_gathered_when_asked_and_still_answers_while_the_service_is_bu
         assert busy.detail["refreshes"] == 2 and "busy" in busy.detail["status_refresh"]
         assert 0.4 < waited < 1.9
         assert "status_refresh" not in _status(client, "gathering").detail
+
+
+def test_deferred_work_runs_after_a_moment_or_before_the_next_input_whichever_is_first(lab, monkeypatch):
+    from services.bus import BusSettings, Node
+    from services.bus import node as node_module
+    from services.bus.node import DEFER_S
+
+    bus = BusSettings(mode="client", connect=(lab.endpoint,), prefix="lab")
+    client = lab.client()
+    order: list[str] = []
+    with Node("deferring", bus, handle_signals=False, connect_timeout_s=5) as node:
+        arrived = threading.Event()
+
+        def on_pose(_msg, _key):
+            order.append("handler")
+            arrived.set()
+
+        node.subscribe("defer/in", Pose2D, on_pose)
+        node.ready()
+        time.sleep(0.3)
+        # alone, it runs after DEFER_S
+        with node.lock:
+            t0 = time.monotonic()
+            node.defer(lambda: order.append(f"alone {time.monotonic() - t0:.4f}"))
+            assert order == []
+        deadline = time.monotonic() + 2.0
+        while not order and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert order and order[0].startswith("alone")
+        assert DEFER_S * 0.9 <= float(order[0].split()[1]) < 0.5
+        # an input that comes first finds it done (the timer set far off: only the input runs it)
+        monkeypatch.setattr(node_module, "DEFER_S", 30.0)
+        order.clear()
+        with node.lock:
+            node.defer(lambda: order.append("deferred"))
+        client.put("defer/in", POSE)
+        assert arrived.wait(2.0)
+        assert order == ["deferred", "handler"]
+        # and close does the rest
+        order.clear()
+        with node.lock:
+            node.defer(lambda: order.append("at close"))
+    assert order == ["at close"]

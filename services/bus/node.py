@@ -3,7 +3,9 @@ token, status queryable, counters, and shutdown on SIGTERM/SIGINT.
 
 Service code runs serialized: every subscriber handler, query handler and tick takes
 `node.lock`, so the logic behind a service needs no locks of its own (threads a service starts
-itself, e.g. a serial reader, take `node.lock` too). Payloads are checked against their schema
+itself, e.g. a serial reader, take `node.lock` too). Work a service defers off its latency path
+(`defer`: what follows a pose or a command the next service waits for) runs under the lock as
+well, before the next input or DEFER_S later. Payloads are checked against their schema
 before a handler sees them; a bad payload is counted as rejected, logged once in a while, and
 dropped. This module never holds domain logic and never raises out of a zenoh callback.
 """
@@ -31,6 +33,7 @@ import zenoh
 import services
 from schemas import codec
 from schemas.messages import ServiceStatus
+from services.bus.alarm import Alarm
 from services.bus.ratekeeper import Ratekeeper
 from services.bus.settings import BusSettings, exit_on_bad_settings
 
@@ -40,6 +43,10 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 _SECRET = re.compile(r"password|secret|token|credential|passphrase", re.IGNORECASE)
 STANDARD_COUNTERS = ("received", "rejected", "published", "dropped", "errors")
 STATUS_LOCK_WAIT_S = 0.5
+# Work deferred after a critical message (a pose, a command) waits this long at most: on a
+# shared host it would take the core that the message's delivery downstream needs (a hop and a
+# service's reaction take ~1-2 ms here). Anything the service takes in first runs it before.
+DEFER_S = 0.003
 
 
 class BusUnavailable(RuntimeError):
@@ -135,6 +142,8 @@ class Node:
         self._old_handlers: dict[int, Any] = {}
         self._started = time.monotonic()
         self._refresh_status: Callable[[], None] | None = None
+        self._deferred: list[Callable[[], None]] = []  # touched under self.lock only
+        self._alarm: Alarm | None = None
 
     # --- life cycle ------------------------------------------------------------------------
 
@@ -211,7 +220,11 @@ class Node:
     def close(self) -> None:
         self.stop_event.set()
         with self.lock:  # wait for a running handler to finish; new ones see stop_event
+            self.run_deferred()  # what a last message left to do still goes out
             declared, self._declared = self._declared, []
+            if self._alarm is not None:
+                self._alarm.close()
+                self._alarm = None
         for obj in reversed(declared):
             try:
                 obj.undeclare()
@@ -233,6 +246,40 @@ class Node:
     @property
     def stopping(self) -> bool:
         return self.stop_event.is_set()
+
+    # --- deferred work -----------------------------------------------------------------------
+
+    def defer(self, work: Callable[[], None]) -> None:
+        """Run ``work`` under the node lock DEFER_S from now, or sooner: before the next
+        message, tick, query or line the service handles (`run_deferred`), and on close. For
+        what follows a message the next service waits for — telemetry, a filter's second
+        half — so that the message is delivered first. Call with the node lock held."""
+        if self._alarm is None:
+            self._alarm = Alarm(self._on_alarm, name=f"{self.name}-deferred")
+        if not self._deferred:
+            self._alarm.arm(DEFER_S)
+        self._deferred.append(work)
+
+    def run_deferred(self) -> None:
+        """Run what was deferred, in order (the caller holds the node lock). Every handler,
+        tick and status refresh of the node calls this first; a service's own input threads
+        (a serial reader) call it before handling their input."""
+        if not self._deferred:
+            return
+        while self._deferred:
+            work = self._deferred.pop(0)
+            try:
+                work()
+            except Exception as exc:
+                self.count("errors")
+                self.throttled.warning("deferred", f"deferred work failed: {exc!r}")
+                self.log.debug("deferred failure", exc_info=True)
+        if self._alarm is not None:
+            self._alarm.disarm()  # run early: the alarm would only wake us for nothing
+
+    def _on_alarm(self) -> None:
+        with self.lock:
+            self.run_deferred()
 
     # --- counters and status -----------------------------------------------------------------
 
@@ -256,6 +303,7 @@ class Node:
             # what the last refresh left and say so.
             if self.lock.acquire(timeout=STATUS_LOCK_WAIT_S):
                 try:
+                    self.run_deferred()
                     self._refresh_status()
                     self.detail.pop("status_refresh", None)
                 except Exception as exc:
@@ -288,10 +336,36 @@ class Node:
         self._declared.append(zpub)
         return Publisher(self, rel_key, msg_cls, zpub)
 
-    def subscribe(self, rel_key: str, msg_cls: type[M], handler: Callable[[M, str], None]) -> None:
+    def subscribe(self, rel_key: str, msg_cls: type[M], handler: Callable[[M, str], None], *,
+                  deferred: bool = False) -> None:
         """Call ``handler(msg, relative_key)`` for each valid message on ``rel_key`` (which may
-        hold wildcards), serialized with the rest of the service."""
+        hold wildcards), serialized with the rest of the service. ``deferred=True`` checks and
+        handles each message as deferred work (`defer`: DEFER_S later, or before the next
+        input), in arrival order: for an input that comes exactly when the service should keep
+        off the cores — the uwb hears each command the controller sends while the radio is
+        turning it into a frame."""
         prefix_len = len(self.settings.prefix) + 1
+
+        def check(key: str, payload: bytes) -> M | None:
+            try:
+                return codec.decode(msg_cls, payload)
+            except codec.MessageError as exc:
+                self.count("rejected")
+                self.throttled.warning(f"reject:{key}", f"rejected a message on {key}: {exc}")
+                return None
+
+        def call(msg: M, key: str) -> None:  # under the lock
+            try:
+                handler(msg, key[prefix_len:])
+            except Exception as exc:
+                self.count("errors")
+                self.throttled.warning(f"error:{key}", f"handler for {key} failed: {exc!r}")
+                self.log.debug("handler failure", exc_info=True)
+
+        def handle_deferred(key: str, payload: bytes) -> None:
+            msg = check(key, payload)
+            if msg is not None:
+                call(msg, key)
 
         def on_sample(sample: zenoh.Sample) -> None:
             self.count("received")
@@ -299,22 +373,23 @@ class Node:
             if sample.kind != zenoh.SampleKind.PUT:
                 self.count("rejected")
                 return
-            try:
-                msg = codec.decode(msg_cls, sample.payload.to_bytes())
-            except codec.MessageError as exc:
-                self.count("rejected")
-                self.throttled.warning(f"reject:{key}", f"rejected a message on {key}: {exc}")
+            payload = sample.payload.to_bytes()
+            if deferred:
+                with self.lock:
+                    if self.stop_event.is_set():
+                        self.count("dropped")
+                        return
+                    self.defer(lambda: handle_deferred(key, payload))
+                return
+            msg = check(key, payload)  # before taking the lock: garbage never waits for it
+            if msg is None:
                 return
             with self.lock:
                 if self.stop_event.is_set():
                     self.count("dropped")
                     return
-                try:
-                    handler(msg, key[prefix_len:])
-                except Exception as exc:
-                    self.count("errors")
-                    self.throttled.warning(f"error:{key}", f"handler for {key} failed: {exc!r}")
-                    self.log.debug("handler failure", exc_info=True)
+                self.run_deferred()
+                call(msg, key)
 
         self._declared.append(self._session().declare_subscriber(self.key(rel_key), on_sample))
 
@@ -338,6 +413,7 @@ class Node:
             try:
                 if locked:
                     with self.lock:
+                        self.run_deferred()
                         result = handler(request)
                 else:
                     result = handler(request)
@@ -412,6 +488,7 @@ class Node:
             with self.lock:
                 if self.stop_event.is_set():
                     break
+                self.run_deferred()
                 try:
                     on_tick()
                 except Exception as exc:

@@ -205,13 +205,7 @@ class ControllerService:
         t = time.time()
         for robot, cmd in zip(ROBOTS, (out.robot1, out.robot2)):
             self.cmd_pubs[robot].put(VelocityCommand(t=t, robot=robot, v_m_s=cmd.v_m_s, omega_rad_s=cmd.omega_rad_s, ttl_s=self.cfg.ttl_s))
-        self.status_pub.put(self.status(out, t))
-        if out.measured is not None and out.measured_rates is not None:
-            m, r = out.measured, out.measured_rates
-            self.cluster_pub.put(ClusterState(
-                t=t, x_m=m.x, y_m=m.y, theta_rad=m.theta, d_m=m.d, phi1_rad=m.phi1, phi2_rad=m.phi2,
-                vx_m_s=r.x, vy_m_s=r.y, omega_rad_s=r.theta, d_dot_m_s=r.d, phi1_dot_rad_s=r.phi1, phi2_dot_rad_s=r.phi2,
-            ))
+        self.node.defer(lambda: self.publish_state(out, t))  # once the commands are on their way
         self.node.count("steps")
         if self.last_out is None or out.mode != self.last_out.mode:
             self.node.log.info("mode %s: %s", out.mode, out.reason)
@@ -223,6 +217,15 @@ class ControllerService:
             self.tick_us.clear()
         self.node.detail.update(mode=out.mode, reason=out.reason, law=out.law, segment=out.segment)
         self.node.health = "ok" if out.mode != "stopped" or out.reason.startswith("e-stop") else "degraded"
+
+    def publish_state(self, out: ControllerOutputs, t: float) -> None:
+        self.status_pub.put(self.status(out, t))
+        if out.measured is not None and out.measured_rates is not None:
+            m, r = out.measured, out.measured_rates
+            self.cluster_pub.put(ClusterState(
+                t=t, x_m=m.x, y_m=m.y, theta_rad=m.theta, d_m=m.d, phi1_rad=m.phi1, phi2_rad=m.phi2,
+                vx_m_s=r.x, vy_m_s=r.y, omega_rad_s=r.theta, d_dot_m_s=r.d, phi1_dot_rad_s=r.phi1, phi2_dot_rad_s=r.phi2,
+            ))
 
     def status(self, out: ControllerOutputs, t: float) -> ControlStatus:
         return ControlStatus(

@@ -3,7 +3,8 @@
 `UwbCore.on_line` takes one raw hub line (bytes) with the receiver's clocks and returns what
 to publish: the raw fix (clusterbus.TagFix.v1, global frame, with the line for replay), the
 tag's Kalman estimate (TagEstimate.v1) and, when the fix moved a body, its pose (Pose2D.v1) —
-or the reason the line was rejected. The chain: the hub format's parser → the frame transform
+or the reason the line was rejected. `begin_line` gives the pose first and the rest on
+`finish()`, for the service to send the pose before doing the rest. The chain: the hub format's parser → the frame transform
 → the workspace bounds → the body map (unknown tags are rejected) → the tracker.
 `on_command` feeds a robot's `cmd/<robot>`; `on_tick` returns coasting estimates and poses for
 tags and bodies that got no fix lately (stale ones once a second). `detail` is the status.
@@ -60,6 +61,28 @@ class LineOutcome:
     text: str = ""  # a short description for a log line
 
 
+class PendingLine:
+    """A hub line whose pose (if any) is known and whose outcome ``finish()`` completes."""
+
+    __slots__ = ("pose", "_finish", "_outcome")
+
+    def __init__(self, pose: Pose2D | None, finish: Callable[[], LineOutcome]) -> None:
+        self.pose = pose
+        self._finish: Callable[[], LineOutcome] | None = finish
+        self._outcome: LineOutcome | None = None
+
+    @classmethod
+    def done(cls, outcome: LineOutcome) -> "PendingLine":
+        return cls(None, lambda: outcome)
+
+    def finish(self) -> LineOutcome:
+        """The line's outcome; the remaining work runs on the first call only."""
+        if self._finish is not None:
+            self._outcome, self._finish = self._finish(), None
+        assert self._outcome is not None
+        return self._outcome
+
+
 def tag_estimate(state: TagState, wall: float) -> TagEstimate:
     return TagEstimate(t=wall, tag=state.tag, x_m=state.x_m, y_m=state.y_m, vx_m_s=state.vx_m_s,
                        vy_m_s=state.vy_m_s, cov=list(state.cov), age_s=state.age_s, stale=state.stale)
@@ -95,46 +118,49 @@ class UwbCore:
 
     # --- input --------------------------------------------------------------------------------
 
-    def on_line(self, raw: bytes, now: float, wall: float, on_pose: Callable[[Pose2D], None] | None = None) -> LineOutcome:
-        """One hub line (terminator stripped or not) received at ``now`` / ``wall``.
-        ``on_pose`` gets the pose (the same one the outcome carries) the moment the tracker
-        has it, before the tag's own filter update: the service sends it first, since the
-        controller acts on it."""
+    def on_line(self, raw: bytes, now: float, wall: float) -> LineOutcome:
+        """One hub line (terminator stripped or not) received at ``now`` / ``wall``."""
+        return self.begin_line(raw, now, wall).finish()
+
+    def begin_line(self, raw: bytes, now: float, wall: float) -> "PendingLine":
+        """`on_line` in two halves: the body pose the line makes (``.pose``) at once, the rest
+        (the tag's own Kalman update, the fix and estimate messages) in ``.finish()``, which
+        must come before the core takes anything else. The service sends the pose between the
+        two: the controller acts on it."""
         self.counts["lines"] += 1
         result = self.parser.parse(raw)
         if isinstance(result, Ignored):
             self.counts[f"ignored_{result.header}"] += 1
-            return LineOutcome(ignored=result.header)
+            return PendingLine.done(LineOutcome(ignored=result.header))
         if not isinstance(result, HubFix):
-            return self._reject(result.reason, result.detail)
+            return PendingLine.done(self._reject(result.reason, result.detail))
         if result.header not in self.fix_headers:
-            return self._reject(UNUSABLE_HEADER, result.header)
+            return PendingLine.done(self._reject(UNUSABLE_HEADER, result.header))
         x, y, z = self.frame.apply(result.x, result.y, result.z)
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)) or not self.bounds.contains(x, y):
-            return self._reject(OUTSIDE_BOUNDS, f"{result.tag} at ({x:.2f}, {y:.2f}) m")
+            return PendingLine.done(self._reject(OUTSIDE_BOUNDS, f"{result.tag} at ({x:.2f}, {y:.2f}) m"))
         if not self.body_map.is_known(result.tag):
             self.unknown_tags[result.tag] = self.unknown_tags.pop(result.tag, 0) + 1
             while len(self.unknown_tags) > MAX_UNKNOWN_TAGS_SHOWN:
                 self.unknown_tags.popitem(last=False)
-            return self._reject(UNKNOWN_TAG, result.tag)
+            return PendingLine.done(self._reject(UNKNOWN_TAG, result.tag))
         self.counts["fixes"] += 1
-        fix = TagFix(t=wall, tag=result.tag, x_m=x, y_m=y, z_m=z, header=result.header,
-                     hub_time_s=result.hub_time_s, line=result.line)
-        poses: list[Pose2D] = []
-
-        def on_body(state: BodyState) -> None:
-            poses.append(pose_message(state, wall))
-            if on_pose is not None:
-                on_pose(poses[0])
-
-        outcome = self.tracker.on_fix(result.tag, x, y, now, on_body)
-        self.counts[outcome.verdict] += 1
+        fix = self.tracker.begin_fix(result.tag, x, y, now)
+        self.counts[fix.verdict] += 1
         self._last_pub[f"tag:{result.tag}"] = now
-        pose = poses[0] if poses else None
+        pose = pose_message(fix.body, wall) if fix.body is not None else None
         if pose is not None:
             self._last_pub[f"body:{pose.body}"] = now
-        return LineOutcome(fix=fix, estimate=tag_estimate(outcome.tag, wall), pose=pose, verdict=outcome.verdict,
-                           text=f"{result.tag} {outcome.verdict}")
+
+        def finish() -> LineOutcome:
+            outcome = fix.finish()
+            return LineOutcome(
+                fix=TagFix(t=wall, tag=result.tag, x_m=x, y_m=y, z_m=z, header=result.header,
+                           hub_time_s=result.hub_time_s, line=result.line),
+                estimate=tag_estimate(outcome.tag, wall), pose=pose, verdict=outcome.verdict,
+                text=f"{result.tag} {outcome.verdict}")
+
+        return PendingLine(pose, finish)
 
     def _reject(self, reason: str, detail: str = "") -> LineOutcome:
         self.counts["rejected"] += 1

@@ -3,7 +3,8 @@
 A reader thread takes the hub's lines from `SerialLink` (`UWB_SERIAL_URL`: `/dev/ttyUSB0`,
 `socket://hub:5117`; reopened with backoff when the port vanishes, lines longer than the bound
 dropped) and hands each, under the node lock, to `UwbCore`; what comes back is published on
-`pose/<body>` (first, as soon as the tracker has it: the controller acts on it), then
+`pose/<body>` (first, as soon as the tracker has it: the controller acts on it), then — a
+few milliseconds later, or before the next input, with the tag's own filter update —
 `uwb/tag/<tag>/raw` and `uwb/tag/<tag>/est`, at the fix rate. Commands on
 `cmd/<robot>` feed the robots' motion models. A 10 Hz tick publishes coasting estimates and
 poses for tags and bodies without fresh fixes; the status (link connected or not, line counts
@@ -24,7 +25,7 @@ from services.bus import Node, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_int, env_json, env_str
 from services.serial_link import Backoff, SerialLink, check_url
 from services.uwb.bodies import DEFAULT_BODY_MAP, BodyMap, parse_body_map
-from services.uwb.core import Bounds, UwbCore
+from services.uwb.core import Bounds, LineOutcome, UwbCore
 from services.uwb.frames import FrameTransform, parse_axes, parse_offset
 from services.uwb.hub import PARSERS, make_parser
 from services.uwb.tracker import TrackerConfig
@@ -135,24 +136,29 @@ def serve(node: Node, cfg: UwbConfig) -> None:
         with node.lock:
             if node.stopping:
                 return
+            node.run_deferred()
             node.count("lines")
-            out = core.on_line(line, time.monotonic(), time.time(), send_pose)
-            if out.rejected is not None:
-                node.count("rejected")
-                node.count("lines_rejected")
-                node.count(f"reject_{out.rejected}")
-                node.throttled.warning(f"line:{out.rejected}", f"rejected a hub line ({out.rejected}) {out.text}".rstrip())
-                return
-            if out.ignored is not None:
-                node.count(f"ignored_{out.ignored}")
-                return
-            if out.verdict == "gated":
-                node.count("gated")
-            raw_pub[out.fix.tag].put(out.fix)
-            est_pub[out.estimate.tag].put(out.estimate)
+            step = core.begin_line(line, time.monotonic(), time.time())
+            if step.pose is None:
+                publish(step.finish())
+            else:  # the controller acts on the pose: it goes first, the rest once it is on its way
+                pose_pub[step.pose.body].put(step.pose)
+                node.defer(lambda: publish(step.finish()))
 
-    def send_pose(pose: Pose2D) -> None:  # mid-fix, before the tag's own filter: the controller acts on it
-        pose_pub[pose.body].put(pose)
+    def publish(out: LineOutcome) -> None:
+        if out.rejected is not None:
+            node.count("rejected")
+            node.count("lines_rejected")
+            node.count(f"reject_{out.rejected}")
+            node.throttled.warning(f"line:{out.rejected}", f"rejected a hub line ({out.rejected}) {out.text}".rstrip())
+            return
+        if out.ignored is not None:
+            node.count(f"ignored_{out.ignored}")
+            return
+        if out.verdict == "gated":
+            node.count("gated")
+        raw_pub[out.fix.tag].put(out.fix)
+        est_pub[out.estimate.tag].put(out.estimate)
 
     def on_overlong(n: int) -> None:
         node.count("lines", n)
@@ -190,7 +196,9 @@ def serve(node: Node, cfg: UwbConfig) -> None:
 
     node.on_status(update_status)
     for robot in cfg.bodies.robots:
-        node.subscribe(f"cmd/{robot}", VelocityCommand, on_command)
+        # Deferred: a command arrives at the moment the radio turns it into a frame, on a host
+        # the two may share; taking it in up to DEFER_S later shifts its start by as much.
+        node.subscribe(f"cmd/{robot}", VelocityCommand, on_command, deferred=True)
     with link.reading(on_line, on_state, on_overlong):
         node.spin(TICK_S, tick)
 

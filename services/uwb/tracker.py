@@ -117,6 +117,29 @@ class FixOutcome:
 
 
 @dataclass(slots=True)
+class PendingFix:
+    """A fix whose body pose is known (``body``) and whose tag update may still be due."""
+
+    track: "TagTrack"
+    verdict: str
+    x_m: float
+    y_m: float
+    now: float
+    pending: bool  # the tag's Kalman update has yet to run
+    body: BodyState | None = None
+    body_verdict: str | None = None
+
+    def update_track(self) -> None:
+        if self.pending:
+            self.pending = False
+            self.track.update(self.x_m, self.y_m, self.now)
+
+    def finish(self) -> FixOutcome:
+        self.update_track()
+        return FixOutcome(self.verdict, self.track.state(self.now), self.body, self.body_verdict)
+
+
+@dataclass(slots=True)
 class Command:
     v_m_s: float
     omega_rad_s: float
@@ -496,58 +519,44 @@ class Tracker:
         self.counts["commands"] += 1
         return True
 
-    def on_fix(self, tag: str, x_m: float, y_m: float, now: float,
-               on_body: Callable[[BodyState], None] | None = None) -> FixOutcome:
+    def on_fix(self, tag: str, x_m: float, y_m: float, now: float) -> FixOutcome:
         """One fix of a known tag (global metres) at ``now``. KeyError for an unknown tag,
-        ValueError for a non-finite position. ``on_body`` gets the body's new pose as soon as
-        it is known, before the tag's own Kalman update (the costlier half of a fix), so that
-        a service can send the pose first; the outcome is the same with or without it."""
+        ValueError for a non-finite position."""
+        return self.begin_fix(tag, x_m, y_m, now).finish()
+
+    def begin_fix(self, tag: str, x_m: float, y_m: float, now: float) -> "PendingFix":
+        """`on_fix` in two halves: the body's new pose (``.body``, None if the fix moved no
+        body) now, and the tag's own Kalman update, the costlier half, in ``.finish()`` — so a
+        service can send the pose first. The outcome is the same as `on_fix`'s; ``finish``
+        must come before the tracker takes anything else."""
         track = self.tracks[tag]
         if not (math.isfinite(x_m) and math.isfinite(y_m)):
             raise ValueError(f"fix of {tag} is not finite: ({x_m}, {y_m})")
         verdict = track.gate(x_m, y_m, now)
         self.counts[verdict] += 1
-        pending = verdict == ACCEPTED  # the body filter uses the fix itself, not the track
+        fix = PendingFix(track, verdict, x_m, y_m, now, pending=verdict == ACCEPTED)  # the body filter uses the fix itself
         owner = self.body_map.owner(tag)
         body = owner[0] if owner else None
         if body is None or verdict == GATED:
-            return self._tag_outcome(track, verdict, pending, x_m, y_m, now)
+            return fix
         bf = self.bodies[body.name]
-        command = self.commands.get(body.name)
         if not bf.live(now):
-            pending = self._update_track(track, pending, x_m, y_m, now)  # seeding reads every track
+            fix.update_track()  # seeding reads every track
             if not self._seed(bf, now):
-                return FixOutcome(verdict, track.state(now))
+                return fix
             body_verdict = SEEDED
         else:
-            bf.predict_to(now, command)
+            bf.predict_to(now, self.commands.get(body.name))
             body_verdict = bf.update(owner[1], x_m, y_m, now)
             if body_verdict == REINIT:
-                pending = self._update_track(track, pending, x_m, y_m, now)
+                fix.update_track()
                 if not self._seed(bf, now):
                     body_verdict = GATED
         self.counts[f"body_{body_verdict}"] += 1
-        if body_verdict == GATED:
-            return self._tag_outcome(track, verdict, pending, x_m, y_m, now, body_verdict=body_verdict)
-        body_state = bf.state(now)
-        try:
-            if on_body is not None:
-                on_body(body_state)
-        finally:
-            self._update_track(track, pending, x_m, y_m, now)
-        return FixOutcome(verdict, track.state(now), body_state, body_verdict)
-
-    @staticmethod
-    def _update_track(track: TagTrack, pending: bool, x_m: float, y_m: float, now: float) -> bool:
-        """The tag's Kalman update if it is still pending; returns False (nothing pending)."""
-        if pending:
-            track.update(x_m, y_m, now)
-        return False
-
-    def _tag_outcome(self, track: TagTrack, verdict: str, pending: bool, x_m: float, y_m: float, now: float,
-                     body_verdict: str | None = None) -> FixOutcome:
-        self._update_track(track, pending, x_m, y_m, now)
-        return FixOutcome(verdict, track.state(now), None, body_verdict)
+        fix.body_verdict = body_verdict
+        if body_verdict != GATED:
+            fix.body = bf.state(now)
+        return fix
 
     def _seed(self, bf: BodyFilter, now: float) -> bool:
         """Seed a body from its tags' tracks, if every one of them is live."""

@@ -39,25 +39,26 @@ def test_a_fix_comes_out_in_the_global_frame_with_its_line(core):
     assert (out.pose.x_m, out.pose.y_m, out.pose.theta_rad) == pytest.approx((1.0, -5.0, 0.0), abs=0.02)
 
 
-def test_the_pose_is_handed_over_before_the_tags_own_filter_update_with_the_same_outcome(core):
-    """The service sends the pose from on_pose (the controller's latency path) and the rest
-    after on_line returns; handing it over early must not change what comes out."""
+def test_begin_line_gives_the_pose_before_the_tags_own_filter_update_with_the_same_outcome(core):
+    """The service sends the pose from begin_line (the controller's latency path) and does the
+    rest in finish(); splitting the line in two must not change what comes out."""
     plain = UwbCore(DartParser(), FRAME, DEFAULT_BODY_MAP, bounds=Bounds(), coast_publish_s=0.1)
     fixes = [(BOX_L, 1.0, -3.0), (BOX_R, 1.0, -7.0)] * 3 + [(BOX_L, 1.05, -3.02), (BOX_R, 1.04, -6.98)]
-    handed: list[tuple[Pose2D, float]] = []
+    poses = 0
     for i, (tag, x, y) in enumerate(fixes):
         now = 10.0 + 0.04 * i
         track = core.tracker.tracks[tag]
-        on_pose = lambda pose, track=track: handed.append((pose, track.t_fix))  # noqa: E731
-        early = core.on_line(hub_line(tag, x, y), now, now, on_pose)
-        late = plain.on_line(hub_line(tag, x, y), now, now)
-        assert early == late
+        step = core.begin_line(hub_line(tag, x, y), now, now)
+        t_fix_then = track.t_fix
+        early = step.finish()
+        assert step.finish() is early  # the rest runs once
+        assert early == plain.on_line(hub_line(tag, x, y), now, now)
         if early.pose is not None:
-            pose, t_fix_then = handed[-1]
-            assert pose is early.pose
-            if early.verdict == "accepted":  # the tag's update came after the hand-over
+            poses += 1
+            assert step.pose is early.pose
+            if early.verdict == "accepted":  # the tag's update came after the pose
                 assert t_fix_then < now == track.t_fix
-    assert len(handed) == 7  # every fix after the first made a box pose
+    assert poses == 7  # every fix after the first made a box pose
 
 
 def test_bad_lines_unknown_tags_and_fixes_outside_the_workspace_are_rejected_by_reason(core):
