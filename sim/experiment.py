@@ -141,7 +141,14 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
     while t_path is None or world.time_s < t_path + scenario.duration_s - 1e-9:
         if t_path is None and world.time_s > warmup_end:
             raise RuntimeError(f"no poses and forces after {MAX_WARMUP_S:g} s of simulated time: the sensors are not coming up")
-        lines = world.advance(dt)
+        # Step to the next thing this loop would act on (a line falling due, a control, plate,
+        # radio or sample time, the end): the same steps as looking after every one, without
+        # the look. The deadlines are those of the checks below.
+        now = world.time_s
+        nxt = min(next_plate_tick, next_control, radio_due_s, warmup_end if t_path is None else
+                  min(next_sample, t_path + scenario.duration_s,
+                      t_path + done_at + DONE_TAIL_S if done_at is not None else math.inf))
+        lines = world.advance(max(nxt - now, dt), until_due=True)
         now = world.time_s
         box_updated = False
         for line in lines:

@@ -206,11 +206,14 @@ class SimWorld:
 
     # --- stepping (output) ------------------------------------------------------------------------
 
-    def advance(self, duration_s: float) -> list[DeviceLine]:
-        """Step the physics for ``duration_s``; the device lines due by then, in time order."""
+    def advance(self, duration_s: float, *, until_due: bool = False) -> list[DeviceLine]:
+        """Step the physics for ``duration_s``; the device lines due by then, in time order.
+        ``until_due`` stops after the first step at which a line falls due (a closed loop
+        steps to its next event this way, as if it had looked after every step)."""
         end = self.time_s + duration_s - 1e-9
         physics = self.physics
         radio_in = self._radio_in
+        pending = self._pending
         while physics.time_s < end:
             t = physics.time_s
             if (radio_in and radio_in[0][0] <= t) or t >= self._next_board_s:
@@ -236,6 +239,8 @@ class SimWorld:
                 self._next_blink_s = self.uwb.next_blink_s()
             if now >= self._next_firmware_s:
                 self._run_firmware(now)
+            if until_due and pending and pending[0].t_s <= now + 1e-9:
+                break
         return self._due()
 
     def _run_firmware(self, now: float) -> None:
