@@ -30,6 +30,10 @@ import math
 from dataclasses import dataclass, field, replace
 
 import pymunk
+# pymunk's Body properties cost ~0.5 µs a read (a Python property and a Vec2d each, the setters
+# a __setattr__ hook); what runs every physics step calls chipmunk through pymunk's own binding
+# (pymunk is pinned in constraints.txt; tests/sim checks these against the properties).
+from pymunk._chipmunk_cffi import lib as _cp
 
 G = 9.81  # m/s²
 ROBOTS = ("robot1", "robot2")
@@ -310,13 +314,14 @@ class LabPhysics:
         # drifts to does not matter; only its velocity, along the chassis's heading.
         # Skipped while nothing changed: a heading change under 1e-4 rad moves the drive
         # direction by at most 0.07 mm/s at 0.7 m/s.
-        angle = r.body.angle
+        angle = _cp.cpBodyGetAngle(r.body._body)
         key = r.drive_key
         if key is not None and key[0] == r.v_set and key[1] == r.omega_set and abs(key[2] - angle) < 1e-4:
             return
         r.drive_key = (r.v_set, r.omega_set, angle)
-        r.setpoint.velocity = (r.v_set * math.cos(angle), r.v_set * math.sin(angle))
-        r.setpoint.angular_velocity = r.omega_set
+        sp = r.setpoint._body
+        _cp.cpBodySetVelocity(sp, (r.v_set * math.cos(angle), r.v_set * math.sin(angle)))
+        _cp.cpBodySetAngularVelocity(sp, r.omega_set)
 
     def _plate_contacts(self) -> dict[str, ContactTruth]:
         """Each plate's contact with the box over the last step, from the box's arbiters: the
@@ -354,9 +359,9 @@ class LabPhysics:
     # --- reading --------------------------------------------------------------------------------
 
     def pose(self, name: str) -> BodyPose:
-        body = self.box if name == "box" else self.robots[name].body
-        v = body.velocity
-        return BodyPose(body.position.x, body.position.y, wrap_angle(body.angle), v.x, v.y, body.angular_velocity)
+        body = (self.box if name == "box" else self.robots[name].body)._body
+        p, v = _cp.cpBodyGetPosition(body), _cp.cpBodyGetVelocity(body)
+        return BodyPose(p.x, p.y, wrap_angle(_cp.cpBodyGetAngle(body)), v.x, v.y, _cp.cpBodyGetAngularVelocity(body))
 
     def poses(self) -> dict[str, BodyPose]:
         return {name: self.pose(name) for name in BODIES}
@@ -371,14 +376,14 @@ class LabPhysics:
         along the robot's forward axis (compression positive, as the Vernier plate reports)."""
         r = self.robots[robot]
         pp = r.params.plate
-        body, plate = r.body, r.plate
-        bp, ppos = body.position, plate.position
-        angle = body.angle
+        body, plate = r.body._body, r.plate._body
+        bp, ppos = _cp.cpBodyGetPosition(body), _cp.cpBodyGetPosition(plate)
+        angle = _cp.cpBodyGetAngle(body)
         c, s = math.cos(angle), math.sin(angle)
         dx, dy = ppos.x - bp.x, ppos.y - bp.y
         compression = pp.mount_x_m - (c * dx + s * dy)
         # plate velocity relative to the chassis point under it (v + ω × r), along robot x
-        bv, pv, w = body.velocity, plate.velocity, body.angular_velocity
+        bv, pv, w = _cp.cpBodyGetVelocity(body), _cp.cpBodyGetVelocity(plate), _cp.cpBodyGetAngularVelocity(body)
         rel_x, rel_y = pv.x - (bv.x - w * dy), pv.y - (bv.y + w * dx)
         compression_rate = -(rel_x * c + rel_y * s)
         return pp.stiffness_n_m * compression + pp.damping_n_s_m * compression_rate

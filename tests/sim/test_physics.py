@@ -231,3 +231,32 @@ def test_a_robot_slides_along_the_box_face():
     assert lab.contact("robot2").in_contact
     assert lab.contact("robot2").lever_m > lever0 + 0.05  # it moved toward the box's left end
     assert abs(lab.pose("box").x_m) < 1e-3
+
+
+def test_the_direct_chipmunk_readings_equal_pymunk_s_properties():
+    """physics.py reads and drives bodies through chipmunk directly on its per-step path; the
+    numbers must be pymunk's own."""
+    box = BodyPose(0.0, 0.0, 0.3)
+    lab = LabPhysics(PhysicsParams(), box, *formation_poses(box, 1.0).values())
+    for k in range(300):
+        lab.command("robot1", 0.3, 0.2 if k < 150 else -0.1)
+        lab.command("robot2", 0.25, 0.2)
+        lab.step()
+    for name in ("box", "robot1", "robot2"):
+        body = lab.box if name == "box" else lab.robots[name].body
+        v = body.velocity
+        expected = (body.position.x, body.position.y, math.remainder(body.angle, math.tau), v.x, v.y, body.angular_velocity)
+        p = lab.pose(name)
+        assert (p.x_m, p.y_m, p.theta_rad, p.vx_m_s, p.vy_m_s, p.omega_rad_s) == pytest.approx(expected, abs=1e-12)
+    for name, r in lab.robots.items():
+        angle = r.body.angle
+        assert tuple(r.setpoint.velocity) == pytest.approx((r.v_set * math.cos(angle), r.v_set * math.sin(angle)), abs=1e-3)
+        assert r.setpoint.angular_velocity == r.omega_set
+        bp, pp = r.body.position, r.plate.position
+        c, s = math.cos(angle), math.sin(angle)
+        rel = pp - bp
+        compression = r.params.plate.mount_x_m - (c * rel.x + s * rel.y)
+        pv, bv, w = r.plate.velocity, r.body.velocity, r.body.angular_velocity
+        rate = -((pv.x - (bv.x - w * rel.y)) * c + (pv.y - (bv.y + w * rel.x)) * s)
+        assert lab.plate_force_n(name) == pytest.approx(
+            r.params.plate.stiffness_n_m * compression + r.params.plate.damping_n_s_m * rate, abs=1e-9)
