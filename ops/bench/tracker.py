@@ -138,7 +138,7 @@ def evaluate(run: Run, cfg: TrackerConfig | None = None, body_map: BodyMap = DEF
             tracker.on_command(robot, v, w, CMD_TTL_S, tc)
             ci += 1
         t0 = time.perf_counter_ns()
-        outcome = tracker.on_fix(tag, gx, gy, tf)
+        tracker.on_fix(tag, gx, gy, tf)
         costs_ns.append(time.perf_counter_ns() - t0)
         latest[tag] = (gx, gy)
         latest_outlier[tag] = outlier

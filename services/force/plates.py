@@ -9,7 +9,7 @@ Every line that is not a reading is counted by reason; nothing here raises on ba
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from schemas.messages import Force, ForceReading
 from services.force.filter import FilterConfig, PlateFilter

@@ -7,7 +7,6 @@ vanished modem → reopened, with the status saying so."""
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import subprocess

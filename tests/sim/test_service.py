@@ -6,7 +6,6 @@ lines are replayed into the device ports."""
 from __future__ import annotations
 
 import io
-import json
 import os
 import socket
 import subprocess
