@@ -267,15 +267,19 @@ class Node:
         if not self._deferred:
             return
         while self._deferred:
-            work = self._deferred.pop(0)
-            try:
-                work()
-            except Exception as exc:
-                self.count("errors")
-                self.throttled.warning("deferred", f"deferred work failed: {exc!r}")
-                self.log.debug("deferred failure", exc_info=True)
+            self._guarded("deferred", "deferred work", self._deferred.pop(0))
         if self._alarm is not None:
             self._alarm.disarm()  # run early: the alarm would only wake us for nothing
+
+    def _guarded(self, kind: str, what: str, work: Callable[[], None]) -> None:
+        """Run ``work``; a failure is counted and logged (throttled per ``kind``), never raised:
+        one bad handler or tick must not stop the service."""
+        try:
+            work()
+        except Exception as exc:
+            self.count("errors")
+            self.throttled.warning(kind, f"{what} failed: {exc!r}")
+            self.log.debug("%s failure", what, exc_info=True)
 
     def _on_alarm(self) -> None:
         with self.lock:
@@ -355,12 +359,7 @@ class Node:
                 return None
 
         def call(msg: M, key: str) -> None:  # under the lock
-            try:
-                handler(msg, key[prefix_len:])
-            except Exception as exc:
-                self.count("errors")
-                self.throttled.warning(f"error:{key}", f"handler for {key} failed: {exc!r}")
-                self.log.debug("handler failure", exc_info=True)
+            self._guarded(f"error:{key}", f"handler for {key}", lambda: handler(msg, key[prefix_len:]))
 
         def handle_deferred(key: str, payload: bytes) -> None:
             msg = check(key, payload)
@@ -489,12 +488,7 @@ class Node:
                 if self.stop_event.is_set():
                     break
                 self.run_deferred()
-                try:
-                    on_tick()
-                except Exception as exc:
-                    self.count("errors")
-                    self.throttled.warning("tick", f"tick failed: {exc!r}")
-                    self.log.debug("tick failure", exc_info=True)
+                self._guarded("tick", "tick", on_tick)
             if keeper.wait(self.stop_event):
                 self.count("overruns")
 
