@@ -144,11 +144,14 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
         # Step to the next thing this loop would act on (a line falling due, a control, plate,
         # radio or sample time, the end): the same steps as looking after every one, without
         # the look. The deadlines are those of the checks below.
-        now = world.time_s
-        nxt = min(next_plate_tick, next_control, radio_due_s, warmup_end if t_path is None else
-                  min(next_sample, t_path + scenario.duration_s,
-                      t_path + done_at + DONE_TAIL_S if done_at is not None else math.inf))
-        lines = world.advance(max(nxt - now, dt), until_due=True)
+        deadlines = [next_plate_tick, next_control, radio_due_s]
+        if t_path is None:
+            deadlines.append(warmup_end)
+        else:
+            deadlines += [next_sample, t_path + scenario.duration_s]
+            if done_at is not None:
+                deadlines.append(t_path + done_at + DONE_TAIL_S)
+        lines = world.advance(max(min(deadlines) - world.time_s, dt), until_due=True)
         now = world.time_s
         box_updated = False
         for line in lines:

@@ -373,22 +373,18 @@ class Node:
                 self.count("rejected")
                 return
             payload = sample.payload.to_bytes()
-            if deferred:
-                with self.lock:
-                    if self.stop_event.is_set():
-                        self.count("dropped")
-                        return
-                    self.defer(lambda: handle_deferred(key, payload))
-                return
-            msg = check(key, payload)  # before taking the lock: garbage never waits for it
-            if msg is None:
-                return
+            if not deferred:
+                msg = check(key, payload)  # before taking the lock: garbage never waits for it
+                if msg is None:
+                    return
             with self.lock:
                 if self.stop_event.is_set():
                     self.count("dropped")
-                    return
-                self.run_deferred()
-                call(msg, key)
+                elif deferred:
+                    self.defer(lambda: handle_deferred(key, payload))
+                else:
+                    self.run_deferred()
+                    call(msg, key)
 
         self._declared.append(self._session().declare_subscriber(self.key(rel_key), on_sample))
 

@@ -4,8 +4,9 @@
 to publish: the raw fix (clusterbus.TagFix.v1, global frame, with the line for replay), the
 tag's Kalman estimate (TagEstimate.v1) and, when the fix moved a body, its pose (Pose2D.v1) —
 or the reason the line was rejected. `begin_line` gives the pose first and the rest on
-`finish()`, for the service to send the pose before doing the rest. The chain: the hub format's parser → the frame transform
-→ the workspace bounds → the body map (unknown tags are rejected) → the tracker.
+`finish()`, for the service to send the pose before doing the rest. The chain: the hub
+format's parser → the frame transform → the workspace bounds → the body map (unknown tags are
+rejected) → the tracker.
 `on_command` feeds a robot's `cmd/<robot>`; `on_tick` returns coasting estimates and poses for
 tags and bodies that got no fix lately (stale ones once a second). `detail` is the status.
 
