@@ -161,11 +161,14 @@ class Radio:
                 self.node.count("frames_unsent")
                 continue
             self.node.count("frames_sent")
-            self.pubs[d.robot].put(RadioFrame(
+            report = RadioFrame(
                 t=time.time(), robot=d.robot, protocol=self.cfg.protocol, frame_hex=frame.data.hex(),
                 v_m_s=frame.v_m_s, omega_rad_s=frame.omega_rad_s,
                 cmd_age_s=None if d.cmd_age_s is None else round(d.cmd_age_s, 6), reason=d.reason,
-            ))
+            )
+            # the report waits until the frames of this moment are out (the other robot's may
+            # be about to arrive): the robots do not wait for telemetry
+            self.node.defer(lambda pub=self.pubs[d.robot], report=report: pub.put(report))
 
     def on_command(self, msg: VelocityCommand, key: str) -> None:
         robot = key.split("/", 1)[1]
@@ -238,7 +241,10 @@ class Radio:
                 self.wake.clear()
                 now = time.monotonic()
                 try:
-                    self.send(self.core.due(now))
+                    due = self.core.due(now)
+                    if due:
+                        node.run_deferred()  # the earlier frames' reports first, in order
+                        self.send(due)
                 except Exception as exc:  # counted like a handler failure; the loop goes on
                     node.count("errors")
                     node.throttled.warning("due", f"sending due frames failed: {exc!r}")
