@@ -16,7 +16,10 @@ Per body, an EKF whose measurements are the tag fixes themselves, h = p + R(θ)�
 - a rigid body (`RigidFilter`, the box): constant velocity on (x, y, θ, vx, vy, ω); its 4 m
   baseline alone gives the heading to about 3° per pair of fixes.
 A body is seeded from its tags' estimates once every tag of it has a live track, gates fixes
-on its own innovation too, and is stale after `coast_s` without an accepted fix.
+on its own innovation too, and is stale after `coast_s` without an accepted fix. Its products
+are written out on plain floats for the structure of F (the identity but for a few entries)
+and H (nonzero only on x, y, θ), keeping the upper triangle of the symmetric P: numpy's
+per-call overhead would cost several times the arithmetic on the way from a fix to its pose.
 
 Pure: time is passed in (seconds on one monotonic clock), nothing here reads a clock, a port
 or the bus, and nothing raises on a bad number — non-finite input is refused and counted.
@@ -279,21 +282,26 @@ class TagTrack:
 
 
 class BodyFilter:
-    """EKF of one body: state starts (x, y, θ, ...); tag fixes are its measurements."""
-
-    n = 3
+    """EKF of one body on (x, y, θ and three rates); tag fixes are its measurements. ``x`` is a
+    list of six floats, ``P_upper`` the upper triangle of the covariance, row-major
+    (p00, p01, …, p05, p11, …, p55)."""
 
     def __init__(self, body: Body, cfg: TrackerConfig) -> None:
         self.body = body
         self.cfg = cfg
-        self.x = np.zeros(self.n)
-        self.P = np.eye(self.n)
+        self.x = [0.0] * 6
+        self.P_upper = _upper_of_diagonal([1.0] * 6)
         self.t_state: float | None = None
         self.t_fix: float | None = None
         self.gated_run = 0
-        self._R = np.eye(2) * cfg.sigma_m**2
-        self._H = np.zeros((2, self.n))
-        self._H[0, 0] = self._H[1, 1] = 1.0
+        self._fix_var = cfg.sigma_m**2
+
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance as a symmetric 6x6 array, built on demand (for checks, not the filter)."""
+        P = np.zeros((6, 6))
+        P[np.triu_indices(6)] = self.P_upper
+        return P + np.triu(P, 1).T
 
     def live(self, now: float) -> bool:
         return self.t_fix is not None and now - self.t_fix <= self.cfg.coast_s
@@ -301,9 +309,8 @@ class BodyFilter:
     def seed(self, points: dict[str, tuple[float, float]], var_m2: float, now: float) -> None:
         """Start from every tag's position (a least-squares rigid fit; exact for two tags)."""
         x, y, theta, spread2 = rigid_fit(self.body.mounts, points)
-        self.x = np.zeros(self.n)
-        self.x[:3] = (x, y, theta)
-        self.P = np.diag(self._seed_variances(var_m2 / len(self.body.mounts), var_m2 / spread2))
+        self.x = [x, y, theta, 0.0, 0.0, 0.0]
+        self.P_upper = _upper_of_diagonal(self._seed_variances(var_m2 / len(self.body.mounts), var_m2 / spread2))
         self.t_state = self.t_fix = now
         self.gated_run = 0
 
@@ -315,25 +322,56 @@ class BodyFilter:
 
     def update(self, mount: Mount, zx: float, zy: float, now: float) -> str:
         """One tag fix (global metres): ACCEPTED, GATED or REINIT (the caller re-seeds)."""
-        x, P = self.x, self.P
-        c, s = math.cos(x[2]), math.sin(x[2])
+        x0, x1, x2, x3, x4, x5 = self.x
+        c, s = math.cos(x2), math.sin(x2)
         ox, oy = mount.x_m, mount.y_m
-        dx = zx - (x[0] + c * ox - s * oy)
-        dy = zy - (x[1] + s * ox + c * oy)
-        jx, jy = -s * ox - c * oy, c * ox - s * oy  # ∂h/∂θ
-        H = self._H
-        H[0, 2], H[1, 2] = jx, jy
-        PHt = P @ H.T
-        S = H @ PHt + self._R
-        d2 = _mahalanobis2(dx, dy, S[0, 0], S[0, 1], S[1, 1])
-        if d2 > self.cfg.gate_d2:
+        dx = zx - (x0 + c * ox - s * oy)
+        dy = zy - (x1 + s * ox + c * oy)
+        jx, jy = -s * ox - c * oy, c * ox - s * oy  # ∂h/∂θ; H = [[1, 0, jx, 0, 0, 0], [0, 1, jy, 0, 0, 0]]
+        (p00, p01, p02, p03, p04, p05,
+              p11, p12, p13, p14, p15,
+                   p22, p23, p24, p25,
+                        p33, p34, p35,
+                             p44, p45,
+                                  p55) = self.P_upper
+        # P Hᵀ, row i: (u_i, w_i)
+        u0, w0 = p00 + jx * p02, p01 + jy * p02
+        u1, w1 = p01 + jx * p12, p11 + jy * p12
+        u2, w2 = p02 + jx * p22, p12 + jy * p22
+        u3, w3 = p03 + jx * p23, p13 + jy * p23
+        u4, w4 = p04 + jx * p24, p14 + jy * p24
+        u5, w5 = p05 + jx * p25, p15 + jy * p25
+        s00, s01, s11 = u0 + jx * u2 + self._fix_var, w0 + jx * w2, w1 + jy * w2 + self._fix_var  # S = H P Hᵀ + R
+        if _mahalanobis2(dx, dy, s00, s01, s11) > self.cfg.gate_d2:
             self.gated_run += 1
             return REINIT if self.gated_run >= self.cfg.reinit_after else GATED
-        K = PHt @ _inv2(S)
-        self.x = x + K @ np.array([dx, dy])
-        self.x[2] = wrap_angle(self.x[2])
-        P = P - K @ PHt.T  # P − K S Kᵀ, S Kᵀ = (P Hᵀ)ᵀ
-        self.P = 0.5 * (P + P.T)  # keep it exactly symmetric
+        det = s00 * s11 - s01 * s01
+        if not det > 0.0:  # only a NaN S gets past the gate: refuse it loudly, not into the state
+            raise np.linalg.LinAlgError("innovation covariance is not positive definite")
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det  # S⁻¹
+        # K = P Hᵀ S⁻¹, row i: (ka_i, kb_i)
+        ka0, kb0 = u0 * i00 + w0 * i01, u0 * i01 + w0 * i11
+        ka1, kb1 = u1 * i00 + w1 * i01, u1 * i01 + w1 * i11
+        ka2, kb2 = u2 * i00 + w2 * i01, u2 * i01 + w2 * i11
+        ka3, kb3 = u3 * i00 + w3 * i01, u3 * i01 + w3 * i11
+        ka4, kb4 = u4 * i00 + w4 * i01, u4 * i01 + w4 * i11
+        ka5, kb5 = u5 * i00 + w5 * i01, u5 * i01 + w5 * i11
+        self.x = [
+            x0 + (ka0 * dx + kb0 * dy), x1 + (ka1 * dx + kb1 * dy), wrap_angle(x2 + (ka2 * dx + kb2 * dy)),
+            x3 + (ka3 * dx + kb3 * dy), x4 + (ka4 * dx + kb4 * dy), x5 + (ka5 * dx + kb5 * dy),
+        ]
+        # P − K (P Hᵀ)ᵀ (= P − K S Kᵀ): its upper triangle, so P stays exactly symmetric
+        self.P_upper = (
+            p00 - (ka0 * u0 + kb0 * w0), p01 - (ka0 * u1 + kb0 * w1), p02 - (ka0 * u2 + kb0 * w2),
+            p03 - (ka0 * u3 + kb0 * w3), p04 - (ka0 * u4 + kb0 * w4), p05 - (ka0 * u5 + kb0 * w5),
+            p11 - (ka1 * u1 + kb1 * w1), p12 - (ka1 * u2 + kb1 * w2), p13 - (ka1 * u3 + kb1 * w3),
+            p14 - (ka1 * u4 + kb1 * w4), p15 - (ka1 * u5 + kb1 * w5),
+            p22 - (ka2 * u2 + kb2 * w2), p23 - (ka2 * u3 + kb2 * w3),
+            p24 - (ka2 * u4 + kb2 * w4), p25 - (ka2 * u5 + kb2 * w5),
+            p33 - (ka3 * u3 + kb3 * w3), p34 - (ka3 * u4 + kb3 * w4), p35 - (ka3 * u5 + kb3 * w5),
+            p44 - (ka4 * u4 + kb4 * w4), p45 - (ka4 * u5 + kb4 * w5),
+            p55 - (ka5 * u5 + kb5 * w5),
+        )
         self.t_fix = now
         self.gated_run = 0
         return ACCEPTED
@@ -343,17 +381,18 @@ class BodyFilter:
 
     def state(self, now: float) -> BodyState:
         x = self.x
+        P = self.P_upper
         vx, vy, omega = self.velocity()
         age = now - self.t_fix if self.t_fix is not None else math.inf
         return BodyState(
             body=self.body.name,
-            x_m=float(x[0]),
-            y_m=float(x[1]),
-            theta_rad=wrap_angle(float(x[2])),
+            x_m=x[0],
+            y_m=x[1],
+            theta_rad=wrap_angle(x[2]),
             vx_m_s=vx,
             vy_m_s=vy,
             omega_rad_s=omega,
-            cov=tuple(self.P[:3, :3].ravel().tolist()),
+            cov=(P[0], P[1], P[2], P[1], P[6], P[7], P[2], P[7], P[11]),  # p00 p01 p02 / p11 p12 / p22
             age_s=max(0.0, age),
             stale=age > self.cfg.coast_s,
         )
@@ -363,12 +402,6 @@ class RobotFilter(BodyFilter):
     """Unicycle EKF on (x, y, θ, v, ω, b), driven by the commanded (v, ω): v and ω relax to
     the command (time constant `robot_tau_s`), ω to the commanded ω plus a slowly varying
     turn-rate bias b (skid in turns, uneven wheels; `robot_bias_tau_s`)."""
-
-    n = 6
-
-    def __init__(self, body: Body, cfg: TrackerConfig) -> None:
-        super().__init__(body, cfg)
-        self._F = np.eye(6)  # the Jacobian's constant entries stay; _step fills the rest
 
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         c = self.cfg
@@ -404,40 +437,60 @@ class RobotFilter(BodyFilter):
         v_bar, w_bar = 0.5 * (v + v1), 0.5 * (w + w1)
         th_mid = th + 0.5 * w_bar * dt
         c, s = math.cos(th_mid), math.sin(th_mid)
-        self.x = np.array([x + v_bar * c * dt, y + v_bar * s * dt, wrap_angle(th + w_bar * dt), v1, w1, beta * bias])
-        F = self._F
-        dxdth, dydth = -v_bar * s * dt, v_bar * c * dt  # ∂(x', y')/∂θ_mid
-        F[0, 2], F[1, 2] = dxdth, dydth
-        F[0, 3], F[1, 3] = b * c * dt, b * s * dt
-        F[0, 4], F[1, 4] = dxdth * 0.5 * b * dt, dydth * 0.5 * b * dt
-        F[0, 5], F[1, 5] = dxdth * 0.5 * g * dt, dydth * 0.5 * g * dt
-        F[2, 4], F[2, 5] = b * dt, g * dt
-        F[3, 3] = F[4, 4] = a
-        F[4, 5] = (1.0 - a) * k_b
-        F[5, 5] = beta
-        P = F @ self.P @ F.T
-        P[0, 0] += cfg.robot_slip_q * dt
-        P[1, 1] += cfg.robot_slip_q * dt
-        P[2, 2] += cfg.robot_turn_slip_q * dt
+        self.x = [x + v_bar * c * dt, y + v_bar * s * dt, wrap_angle(th + w_bar * dt), v1, w1, beta * bias]
+        # The Jacobian F is upper triangular: the identity but for these entries, and
+        # F33 = F44 = a, F55 = beta.
+        f02, f12 = -v_bar * s * dt, v_bar * c * dt  # ∂(x', y')/∂θ_mid
+        f03, f13 = b * c * dt, b * s * dt
+        f04, f14 = f02 * 0.5 * b * dt, f12 * 0.5 * b * dt
+        f05, f15 = f02 * 0.5 * g * dt, f12 * 0.5 * g * dt
+        f24, f25 = b * dt, g * dt
+        f45 = (1.0 - a) * k_b
+        (p00, p01, p02, p03, p04, p05,
+              p11, p12, p13, p14, p15,
+                   p22, p23, p24, p25,
+                        p33, p34, p35,
+                             p44, p45,
+                                  p55) = self.P_upper
+        # F P, row by row of F: the entries (i, k ≥ i) that the upper triangle of F P Fᵀ uses
+        fp00 = p00 + f02 * p02 + f03 * p03 + f04 * p04 + f05 * p05
+        fp01 = p01 + f02 * p12 + f03 * p13 + f04 * p14 + f05 * p15
+        fp02 = p02 + f02 * p22 + f03 * p23 + f04 * p24 + f05 * p25
+        fp03 = p03 + f02 * p23 + f03 * p33 + f04 * p34 + f05 * p35
+        fp04 = p04 + f02 * p24 + f03 * p34 + f04 * p44 + f05 * p45
+        fp05 = p05 + f02 * p25 + f03 * p35 + f04 * p45 + f05 * p55
+        fp11 = p11 + f12 * p12 + f13 * p13 + f14 * p14 + f15 * p15
+        fp12 = p12 + f12 * p22 + f13 * p23 + f14 * p24 + f15 * p25
+        fp13 = p13 + f12 * p23 + f13 * p33 + f14 * p34 + f15 * p35
+        fp14 = p14 + f12 * p24 + f13 * p34 + f14 * p44 + f15 * p45
+        fp15 = p15 + f12 * p25 + f13 * p35 + f14 * p45 + f15 * p55
+        fp22, fp23 = p22 + f24 * p24 + f25 * p25, p23 + f24 * p34 + f25 * p35
+        fp24, fp25 = p24 + f24 * p44 + f25 * p45, p25 + f24 * p45 + f25 * p55
+        fp33, fp34, fp35 = a * p33, a * p34, a * p35
+        fp44, fp45 = a * p44 + f45 * p45, a * p45 + f45 * p55
+        fp55 = beta * p55
         one_a2 = 1.0 - a * a  # Ornstein-Uhlenbeck: stationary spread sv, sw around the command
-        P[3, 3] += sv * sv * one_a2
-        P[4, 4] += sw * sw * one_a2
-        P[5, 5] += cfg.robot_bias_sigma_rad_s**2 * (1.0 - beta * beta)
-        self.P = P
+        slip = cfg.robot_slip_q * dt
+        # (F P) Fᵀ, upper triangle, plus the process noise on the diagonal
+        self.P_upper = (
+            fp00 + f02 * fp02 + f03 * fp03 + f04 * fp04 + f05 * fp05 + slip,
+            fp01 + f12 * fp02 + f13 * fp03 + f14 * fp04 + f15 * fp05,
+            fp02 + f24 * fp04 + f25 * fp05, a * fp03, a * fp04 + f45 * fp05, beta * fp05,
+            fp11 + f12 * fp12 + f13 * fp13 + f14 * fp14 + f15 * fp15 + slip,
+            fp12 + f24 * fp14 + f25 * fp15, a * fp13, a * fp14 + f45 * fp15, beta * fp15,
+            fp22 + f24 * fp24 + f25 * fp25 + cfg.robot_turn_slip_q * dt, a * fp23, a * fp24 + f45 * fp25, beta * fp25,
+            a * fp33 + sv * sv * one_a2, a * fp34 + f45 * fp35, beta * fp35,
+            a * fp44 + f45 * fp45 + sw * sw * one_a2, beta * fp45,
+            beta * fp55 + cfg.robot_bias_sigma_rad_s**2 * (1.0 - beta * beta),
+        )
 
     def velocity(self) -> tuple[float, float, float]:
         _, _, th, v, w, _ = self.x
-        return float(v * math.cos(th)), float(v * math.sin(th)), float(w)
+        return v * math.cos(th), v * math.sin(th), w
 
 
 class RigidFilter(BodyFilter):
     """Constant-velocity EKF on (x, y, θ, vx, vy, ω) for a body nobody commands (the box)."""
-
-    n = 6
-
-    def __init__(self, body: Body, cfg: TrackerConfig) -> None:
-        super().__init__(body, cfg)
-        self._F = np.eye(6)
 
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         return [pos_var, pos_var, theta_var, 0.1, 0.1, 0.05]  # (0.3 m/s)², (0.22 rad/s)²
@@ -448,22 +501,39 @@ class RigidFilter(BodyFilter):
         dt = now - self.t_state
         if dt <= 0.0:
             return
-        F = self._F
-        F[0, 3] = F[1, 4] = F[2, 5] = dt
-        self.x = F @ self.x
-        self.x[2] = wrap_angle(self.x[2])
-        a, b, c = dt**3 / 3.0, dt**2 / 2.0, dt
-        P = F @ self.P @ F.T
-        for i, qi in ((0, self.cfg.box_q), (1, self.cfg.box_q), (2, self.cfg.box_alpha_q)):
-            P[i, i] += qi * a  # continuous white acceleration per axis, as for a tag
-            P[i, i + 3] += qi * b
-            P[i + 3, i] += qi * b
-            P[i + 3, i + 3] += qi * c
-        self.P = P
+        x0, x1, x2, x3, x4, x5 = self.x
+        self.x = [x0 + dt * x3, x1 + dt * x4, wrap_angle(x2 + dt * x5), x3, x4, x5]
+        (p00, p01, p02, p03, p04, p05,
+              p11, p12, p13, p14, p15,
+                   p22, p23, p24, p25,
+                        p33, p34, p35,
+                             p44, p45,
+                                  p55) = self.P_upper
+        # F = [[I, dt I], [0, I]] over (pose, rates); with P = [[A, B], [Bᵀ, C]] in those blocks,
+        # F P Fᵀ = [[A + dt (Bᵀ + B'), B'], [B'ᵀ, C]] where B' = B + dt C
+        b03, b04, b05 = p03 + dt * p33, p04 + dt * p34, p05 + dt * p35
+        b13, b14, b15 = p13 + dt * p34, p14 + dt * p44, p15 + dt * p45
+        b23, b24, b25 = p23 + dt * p35, p24 + dt * p45, p25 + dt * p55
+        # continuous white acceleration per axis q·[[dt³/3, dt²/2], [dt²/2, dt]], as for a tag
+        q, qa = self.cfg.box_q, self.cfg.box_alpha_q
+        n3, n2 = dt**3 / 3.0, dt**2 / 2.0
+        self.P_upper = (
+            p00 + dt * (p03 + b03) + q * n3, p01 + dt * (p13 + b04), p02 + dt * (p23 + b05), b03 + q * n2, b04, b05,
+            p11 + dt * (p14 + b14) + q * n3, p12 + dt * (p24 + b15), b13, b14 + q * n2, b15,
+            p22 + dt * (p25 + b25) + qa * n3, b23, b24, b25 + qa * n2,
+            p33 + q * dt, p34, p35,
+            p44 + q * dt, p45,
+            p55 + qa * dt,
+        )
         self.t_state = now
 
     def velocity(self) -> tuple[float, float, float]:
-        return float(self.x[3]), float(self.x[4]), float(self.x[5])
+        return self.x[3], self.x[4], self.x[5]
+
+
+def _upper_of_diagonal(d: list[float]) -> tuple[float, ...]:
+    """`BodyFilter.P_upper` of diag(d)."""
+    return tuple(d[i] if i == j else 0.0 for i in range(6) for j in range(i, 6))
 
 
 def rigid_fit(mounts: tuple[Mount, ...], points: dict[str, tuple[float, float]]) -> tuple[float, float, float, float]:
@@ -512,9 +582,10 @@ class Tracker:
         if not isinstance(bf, RobotFilter) or not all(math.isfinite(v) for v in (v_m_s, omega_rad_s, ttl_s)) or ttl_s <= 0:
             self.counts["commands_refused"] += 1
             return False
+        now = float(now)  # the body filters compute on floats: a numpy scalar would make every product a numpy call
         if bf.t_state is not None:
             bf.predict_to(now, self.commands.get(robot))  # the old command ran until now
-        self.commands[robot] = Command(v_m_s, omega_rad_s, now + ttl_s)
+        self.commands[robot] = Command(float(v_m_s), float(omega_rad_s), now + float(ttl_s))
         self.counts["commands"] += 1
         return True
 
@@ -531,6 +602,7 @@ class Tracker:
         track = self.tracks[tag]
         if not (math.isfinite(x_m) and math.isfinite(y_m)):
             raise ValueError(f"fix of {tag} is not finite: ({x_m}, {y_m})")
+        x_m, y_m, now = float(x_m), float(y_m), float(now)  # plain floats for the body filter, as in on_command
         verdict = track.gate(x_m, y_m, now)
         self.counts[verdict] += 1
         fix = PendingFix(track, verdict, x_m, y_m, now, pending=verdict == ACCEPTED)  # the body filter uses the fix itself
@@ -587,5 +659,6 @@ class Tracker:
         bf = self.bodies[name]
         if bf.t_state is None:
             return None
+        now = float(now)  # as in on_command
         bf.predict_to(now, self.commands.get(name))
         return bf.state(now)

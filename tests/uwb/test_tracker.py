@@ -1,7 +1,8 @@
 """The filters against closed-form and simple cases: a static tag converges to the mean of its
 fixes, a 3 m jump is gated (and a real jump re-seeds), a silent tag coasts then goes stale,
 a robot's heading follows a commanded turn that its two tags alone cannot show, the box's
-heading comes from its 4 m baseline, and commands run out after their TTL."""
+heading comes from its 4 m baseline, commands run out after their TTL, and the body filters'
+written-out float arithmetic is the numpy EKF of the same equations."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 
 from services.uwb.bodies import DEFAULT_BODY_MAP as BODIES
 from services.uwb.tracker import (
-    ACCEPTED, GATED, REINIT, SEEDED, TagTrack, Tracker, TrackerConfig, rigid_fit, wrap_angle,
+    ACCEPTED, GATED, REINIT, SEEDED, Command, TagTrack, Tracker, TrackerConfig, rigid_fit, wrap_angle,
 )
 
 DT = 1 / 12  # 12 Hz per tag
@@ -218,3 +219,114 @@ def test_bad_input_is_refused():
     assert tracker.counts["commands_refused"] == 3
     with pytest.raises(ValueError, match="gate_sigma"):
         TrackerConfig(gate_sigma=-1)
+
+
+# --- the body filters against the numpy EKF they are written out from -------------------------
+
+
+def _ref_robot_step(x, P, dt, command, cfg):
+    """`RobotFilter._step` with F and Q as full matrices."""
+    px, py, th, v, w, bias = x
+    if command is not None:
+        v_c, w_c, k_b = command.v_m_s, command.omega_rad_s + bias, 1.0
+        sv, sw = cfg.robot_v_sigma_m_s, cfg.robot_omega_sigma_rad_s
+    else:
+        v_c = w_c = k_b = 0.0
+        sv, sw = cfg.robot_idle_v_sigma_m_s, cfg.robot_idle_omega_sigma_rad_s
+    a, beta = math.exp(-dt / cfg.robot_tau_s), math.exp(-dt / cfg.robot_bias_tau_s)
+    b, g = 0.5 * (1.0 + a), 0.5 * (1.0 - a) * k_b
+    v1, w1 = a * v + (1.0 - a) * v_c, a * w + (1.0 - a) * w_c
+    v_bar, w_bar = 0.5 * (v + v1), 0.5 * (w + w1)
+    c, s = math.cos(th + 0.5 * w_bar * dt), math.sin(th + 0.5 * w_bar * dt)
+    x = np.array([px + v_bar * c * dt, py + v_bar * s * dt, wrap_angle(th + w_bar * dt), v1, w1, beta * bias])
+    F = np.eye(6)
+    F[:2, 2] = -v_bar * s * dt, v_bar * c * dt
+    F[:2, 3] = b * c * dt, b * s * dt
+    F[:2, 4] = F[:2, 2] * 0.5 * b * dt
+    F[:2, 5] = F[:2, 2] * 0.5 * g * dt
+    F[2, 4], F[2, 5] = b * dt, g * dt
+    F[3, 3] = F[4, 4] = a
+    F[4, 5], F[5, 5] = (1.0 - a) * k_b, beta
+    Q = np.diag([cfg.robot_slip_q * dt, cfg.robot_slip_q * dt, cfg.robot_turn_slip_q * dt, sv**2 * (1.0 - a * a),
+                 sw**2 * (1.0 - a * a), cfg.robot_bias_sigma_rad_s**2 * (1.0 - beta * beta)])
+    return x, F @ P @ F.T + Q
+
+
+def _ref_rigid_predict(x, P, dt, cfg):
+    """`RigidFilter.predict_to` with F and Q as full matrices."""
+    F = np.eye(6)
+    F[0, 3] = F[1, 4] = F[2, 5] = dt
+    Q = np.zeros((6, 6))
+    for i, q in enumerate((cfg.box_q, cfg.box_q, cfg.box_alpha_q)):
+        Q[i, i], Q[i, i + 3], Q[i + 3, i], Q[i + 3, i + 3] = q * dt**3 / 3, q * dt**2 / 2, q * dt**2 / 2, q * dt
+    x = F @ x
+    x[2] = wrap_angle(x[2])
+    return x, F @ P @ F.T + Q
+
+
+def _ref_update(x, P, mount, zx, zy, cfg):
+    """`BodyFilter.update` with H as a full matrix: the new (x, P), or None if the fix is gated."""
+    c, s = math.cos(x[2]), math.sin(x[2])
+    ox, oy = mount.x_m, mount.y_m
+    innovation = np.array([zx - (x[0] + c * ox - s * oy), zy - (x[1] + s * ox + c * oy)])
+    H = np.zeros((2, 6))
+    H[0, 0] = H[1, 1] = 1.0
+    H[:, 2] = -s * ox - c * oy, c * ox - s * oy
+    PHt = P @ H.T
+    S = H @ PHt + np.eye(2) * cfg.sigma_m**2
+    if innovation @ np.linalg.solve(S, innovation) > cfg.gate_d2:
+        return None
+    K = PHt @ np.linalg.inv(S)
+    x = x + K @ innovation
+    x[2] = wrap_angle(x[2])
+    P = P - K @ PHt.T
+    return x, 0.5 * (P + P.T)
+
+
+def _assert_same_filter(bf, x, P):
+    assert wrap_angle(bf.x[2] - x[2]) == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(np.delete(bf.x, 2), np.delete(x, 2), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(bf.P, P, rtol=0.0, atol=1e-9 * np.abs(P).max())
+
+
+@pytest.mark.parametrize("body", ["robot1", "box"])
+def test_the_body_filters_are_the_numpy_ekf_written_out(body):
+    """Random time steps (robot: with and without a command), fixes and outliers: the same
+    verdicts, states and covariances as the matrix form of the same equations."""
+    cfg = TrackerConfig(reinit_after=3)
+    bf = Tracker(BODIES, cfg).bodies[body]
+    mounts = BODIES.body(body).mounts
+    rng = np.random.default_rng(11)
+    bf.seed(BODIES.body(body).tag_positions(1.0, -2.0, 3.0), 0.02, 0.0)  # heading near ±π: it wraps
+    x, P = np.array(bf.x), bf.P
+    gated_run, verdicts = 0, []
+    for i in range(300):
+        dt = rng.uniform(0.001, 0.1)
+        if body == "robot1":
+            command = None if rng.random() < 0.3 else Command(rng.uniform(-0.3, 0.3), rng.uniform(-0.8, 0.8), math.inf)
+            bf._step(dt, command)
+            x, P = _ref_robot_step(x, P, dt, command, cfg)
+        else:
+            now = bf.t_state + dt
+            dt = now - bf.t_state
+            bf.predict_to(now)
+            x, P = _ref_rigid_predict(x, P, dt, cfg)
+        _assert_same_filter(bf, x, P)
+        mount = mounts[rng.integers(len(mounts))]
+        zx, zy = np.array(BODIES.body(body).tag_positions(x[0], x[1], x[2])[mount.tag]) + rng.normal(0.0, 0.15, 2)
+        if rng.random() < 0.1 or 150 <= i < 153:  # an outlier, 1-5 m off; a run of them re-seeds
+            heading, distance = rng.uniform(-math.pi, math.pi), rng.uniform(1.0, 5.0)
+            zx, zy = zx + distance * math.cos(heading), zy + distance * math.sin(heading)
+        expected = _ref_update(x, P, mount, zx, zy, cfg)
+        if expected is None:
+            gated_run += 1
+            verdict = REINIT if gated_run >= cfg.reinit_after else GATED
+        else:
+            (x, P), gated_run, verdict = expected, 0, ACCEPTED
+        verdicts.append(bf.update(mount, float(zx), float(zy), 0.0))
+        assert verdicts[-1] == verdict
+        _assert_same_filter(bf, x, P)
+        assert (bf.P == bf.P.T).all()
+    assert verdicts.count(ACCEPTED) > 200 and verdicts.count(GATED) > 10 and REINIT in verdicts
+    state = bf.state(0.0)
+    np.testing.assert_allclose(state.cov, P[:3, :3].ravel(), rtol=0.0, atol=1e-9 * np.abs(P).max())
