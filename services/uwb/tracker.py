@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -80,9 +81,9 @@ class TrackerConfig:
         return self.gate_sigma**2
 
 
-@dataclass(frozen=True, slots=True)
-class TagState:
-    """A tag's estimate, ready for clusterbus.TagEstimate.v1."""
+class TagState(NamedTuple):
+    """A tag's estimate, ready for clusterbus.TagEstimate.v1. Immutable; a NamedTuple, built in a
+    third of a frozen dataclass's time (one per fix, on the way to the pose)."""
 
     tag: str
     x_m: float
@@ -94,9 +95,9 @@ class TagState:
     stale: bool
 
 
-@dataclass(frozen=True, slots=True)
-class BodyState:
-    """A body's pose, ready for clusterbus.Pose2D.v1."""
+class BodyState(NamedTuple):
+    """A body's pose, ready for clusterbus.Pose2D.v1. Immutable; a NamedTuple, built in a
+    third of a frozen dataclass's time (one per fix, on the way to the pose)."""
 
     body: str
     x_m: float
@@ -110,8 +111,7 @@ class BodyState:
     stale: bool
 
 
-@dataclass(frozen=True, slots=True)
-class FixOutcome:
+class FixOutcome(NamedTuple):
     verdict: str  # of the tag track: ACCEPTED, GATED, SEEDED or REINIT
     tag: TagState
     body: BodyState | None = None  # the body's pose after this fix, if the fix moved it
@@ -150,11 +150,11 @@ class Command:
 
 def _inv2(S: np.ndarray) -> np.ndarray:
     """Inverse of a 2x2 innovation covariance in closed form (np.linalg.inv costs ~7x more)."""
-    a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+    a, b, c, d = S.ravel().tolist()  # floats: arithmetic on numpy scalars costs several times more
     det = a * d - b * c
     if not det > 0.0:
         raise np.linalg.LinAlgError("innovation covariance is not positive definite")
-    return np.array([[d, -b], [-c, a]]) / det
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
 
 
 def _mahalanobis2(dx: float, dy: float, s00: float, s01: float, s11: float) -> float:
@@ -257,21 +257,22 @@ class TagTrack:
     def update(self, x: float, y: float, now: float) -> None:
         """The second half of `offer`: the Kalman update with a fix `gate` accepted."""
         self.predict_to(now)
-        self.kf.update(np.array([x, y]))
+        # H given: filterpy then takes z as it is (a 1-D z for a 1-D x) instead of reshaping it
+        self.kf.update(np.array([x, y]), H=self.kf.H)
         self.t_fix = now
         self.gated_run = 0
 
     def state(self, now: float) -> TagState:
         """The estimate predicted to ``now`` (coasting if no fix came since)."""
         self.predict_to(now)
-        x = self.kf.x
+        x = self.kf.x.tolist()
         age = now - self.t_fix if self.t_fix is not None else math.inf
         return TagState(
             tag=self.tag,
-            x_m=float(x[0]),
-            y_m=float(x[1]),
-            vx_m_s=float(x[2]),
-            vy_m_s=float(x[3]),
+            x_m=x[0],
+            y_m=x[1],
+            vx_m_s=x[2],
+            vy_m_s=x[3],
             cov=tuple(self.kf.P.ravel().tolist()),
             age_s=max(0.0, age),
             stale=age > self.cfg.coast_s,
