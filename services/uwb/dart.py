@@ -74,6 +74,9 @@ _EMBEDDED_RECORD = re.compile(r"[RTOPNDI],[0-9A-Fa-f]{8},")
 _RECEIVERS = re.compile(r"S[0-9A-Fa-f]{2}(?:-S[0-9A-Fa-f]{2})*\Z")
 _DETECT = re.compile(r"H[0-9A-Fa-f]{2}(?:[PR]\d{1,2})*(?:-H[0-9A-Fa-f]{2}(?:[PR]\d{1,2})*)*\Z")
 _HEX_TAG_OUT = re.compile(r"[0-9A-F]{8}\Z")
+# The line nearly every fix is, with no optional field: one match instead of a check per field.
+_NUM = r"([+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?)"
+_PLAIN_FIX = re.compile(rf"([RT]),([0-9A-Fa-f]{{8}}),{_NUM},{_NUM},{_NUM},(\d{{1,3}}),{_NUM},(\d{{1,3}})")
 
 
 def _number(text: str) -> float | str:
@@ -112,72 +115,94 @@ class DartParser:
             return Rejected(EMPTY)
         if not text.isprintable():
             return Rejected(CONTROL_CHARS)
-        fields = text.split(",")
-        header = fields[0]
-        if header in HEADERS_IGNORED:
-            return Ignored(header)
-        if header not in HEADERS_USED:
-            if len(header) == 1 and header.isalpha() and header.isupper():
-                return Rejected(UNKNOWN_HEADER, header)
-            return Rejected(BAD_HEADER, header[:16])
-        if _EMBEDDED_RECORD.search(text, 1):
-            return Rejected(MERGED)
-        if len(fields) < MIN_FIELDS:
-            return Rejected(TOO_FEW_FIELDS, f"{len(fields)} fields")
-        if len(fields) > MAX_FIELDS:
-            return Rejected(TOO_MANY_FIELDS, f"{len(fields)} fields")
-        tag = fields[1]
-        if not _TAG.match(tag):
-            return Rejected(BAD_TAG, tag[:16])
-        xyz = []
-        for text_value in fields[2:5]:
-            value = _number(text_value)
-            if isinstance(value, str):
-                return Rejected(value, text_value[:16])
-            if abs(value) > MAX_ABS_COORD:
-                return Rejected(OUT_OF_RANGE, text_value[:16])
-            xyz.append(value)
-        if not _INT.match(fields[5]) or int(fields[5]) > 15:
-            return Rejected(BAD_BATTERY, fields[5][:16])
-        hub_time = _number(fields[6])
-        if isinstance(hub_time, str) or not 0.0 <= hub_time <= MAX_HUB_TIME_S:
-            return Rejected(BAD_TIME, fields[6][:24])
-        if not _INT.match(fields[7]):
-            return Rejected(BAD_GROUP, fields[7][:16])
-        dqi = gdop = None
-        receivers: tuple[str, ...] = ()
-        seen: set[str] = set()
-        for position, extra in enumerate(fields[8:]):
-            kind = _optional_kind(extra, position)
-            if kind is None or kind in seen:
+        return _plain_fix(text) or _parse_fields(text)
+
+
+def _parse_fields(text: str) -> ParseResult:
+    """The full parse of a line of printable ASCII, field by field."""
+    fields = text.split(",")
+    header = fields[0]
+    if header in HEADERS_IGNORED:
+        return Ignored(header)
+    if header not in HEADERS_USED:
+        if len(header) == 1 and header.isalpha() and header.isupper():
+            return Rejected(UNKNOWN_HEADER, header)
+        return Rejected(BAD_HEADER, header[:16])
+    if _EMBEDDED_RECORD.search(text, 1):
+        return Rejected(MERGED)
+    if len(fields) < MIN_FIELDS:
+        return Rejected(TOO_FEW_FIELDS, f"{len(fields)} fields")
+    if len(fields) > MAX_FIELDS:
+        return Rejected(TOO_MANY_FIELDS, f"{len(fields)} fields")
+    tag = fields[1]
+    if not _TAG.match(tag):
+        return Rejected(BAD_TAG, tag[:16])
+    xyz = []
+    for text_value in fields[2:5]:
+        value = _number(text_value)
+        if isinstance(value, str):
+            return Rejected(value, text_value[:16])
+        if abs(value) > MAX_ABS_COORD:
+            return Rejected(OUT_OF_RANGE, text_value[:16])
+        xyz.append(value)
+    if not _INT.match(fields[5]) or int(fields[5]) > 15:
+        return Rejected(BAD_BATTERY, fields[5][:16])
+    hub_time = _number(fields[6])
+    if isinstance(hub_time, str) or not 0.0 <= hub_time <= MAX_HUB_TIME_S:
+        return Rejected(BAD_TIME, fields[6][:24])
+    if not _INT.match(fields[7]):
+        return Rejected(BAD_GROUP, fields[7][:16])
+    dqi = gdop = None
+    receivers: tuple[str, ...] = ()
+    seen: set[str] = set()
+    for position, extra in enumerate(fields[8:]):
+        kind = _optional_kind(extra, position)
+        if kind is None or kind in seen:
+            return Rejected(BAD_FIELD, extra[:24])
+        seen.add(kind)
+        if kind == "dqi" and extra != "*":
+            value = _number(extra)
+            if isinstance(value, str) or value < 0:
                 return Rejected(BAD_FIELD, extra[:24])
-            seen.add(kind)
-            if kind == "dqi" and extra != "*":
-                value = _number(extra)
-                if isinstance(value, str) or value < 0:
-                    return Rejected(BAD_FIELD, extra[:24])
-                dqi = value
-            elif kind == "gdop" and extra != "G*":
-                value = _number(extra[1:])
-                if isinstance(value, str) or value < 0:
-                    return Rejected(BAD_FIELD, extra[:24])
-                gdop = value
-            elif kind == "receivers":
-                receivers = tuple(r[1:].upper() for r in extra.split("-"))
-        return HubFix(
-            header=header,
-            tag=tag.upper(),
-            x=xyz[0],
-            y=xyz[1],
-            z=xyz[2],
-            hub_time_s=hub_time,
-            battery=int(fields[5]),
-            group=int(fields[7]),
-            dqi=dqi,
-            gdop=gdop,
-            receivers=receivers,
-            line=text,
-        )
+            dqi = value
+        elif kind == "gdop" and extra != "G*":
+            value = _number(extra[1:])
+            if isinstance(value, str) or value < 0:
+                return Rejected(BAD_FIELD, extra[:24])
+            gdop = value
+        elif kind == "receivers":
+            receivers = tuple(r[1:].upper() for r in extra.split("-"))
+    return HubFix(
+        header=header,
+        tag=tag.upper(),
+        x=xyz[0],
+        y=xyz[1],
+        z=xyz[2],
+        hub_time_s=hub_time,
+        battery=int(fields[5]),
+        group=int(fields[7]),
+        dqi=dqi,
+        gdop=gdop,
+        receivers=receivers,
+        line=text,
+    )
+
+
+def _plain_fix(text: str) -> HubFix | None:
+    """The fix a plain 8-field R/T line holds, when every check of the full parse would pass;
+    None sends the line through the full parse (which then names what is wrong). The same
+    HubFix as the full parse gives: the tests compare the two on every corpus line."""
+    m = _PLAIN_FIX.fullmatch(text)
+    if m is None or _EMBEDDED_RECORD.search(text, 1):
+        return None
+    header, tag, xs, ys, zs, battery, hub_time, group = m.groups()
+    x, y, z, t = float(xs), float(ys), float(zs), float(hub_time)
+    # an overflowing exponent reads as inf, which fails these bounds too
+    if not (abs(x) <= MAX_ABS_COORD and abs(y) <= MAX_ABS_COORD and abs(z) <= MAX_ABS_COORD
+            and 0.0 <= t <= MAX_HUB_TIME_S and int(battery) <= 15):
+        return None
+    return HubFix(header=header, tag=tag.upper(), x=x, y=y, z=z, hub_time_s=t, battery=int(battery),
+                  group=int(group), line=text)
 
 
 def _optional_kind(field: str, position: int) -> str | None:

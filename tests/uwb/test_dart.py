@@ -185,3 +185,39 @@ def test_encoder_refuses_what_a_hub_could_not_send(kwargs):
     args = dict(header="T", tag="0021A101", x=0.0, y=0.0, z=0.0, hub_time_s=1.0) | kwargs
     with pytest.raises(ValueError):
         format_line(args.pop("header"), args.pop("tag"), args.pop("x"), args.pop("y"), args.pop("z"), **args)
+
+
+def _plain_corpus() -> list[str]:
+    """8-field lines the fast path may take, and near misses it must leave to the full parse:
+    edge values, overflowing exponents, a tag ending in D followed by 8 hex digits (which the
+    full parse rejects as two merged records), and random mutations of plain lines."""
+    lines = [
+        GOOD.decode(), "R,0021a101,1.0,2.0,3.0,15,1700000000.0,7", "T,0021A101,10000,-10000.0,0,0,0,999",
+        "T,0021A101,10000.01,0,0,12,1.0,1", "T,0021A101,1e999,0,0,12,1.0,1", "T,0021A101,0,0,0,16,1.0,1",
+        "T,0021A101,0,0,0,12,4102444800.5,1", "T,0021A101,0,0,0,12,-0.0,1", "T,0021B00D,00001234,0,0,12,1.0,1",
+        "T,0021A101,.5,5.,+1e2,012,1.0e3,001", "T,0021A101,-0.00,0,0,12,1.0,1", "T,0021A101,1,2,3,1234,1.0,1",
+        "T,0021A101,1,2,3,12,1.0,1234", "T,0021A10,1,2,3,12,1.0,1", "T,0021A101,1,2,3,12,1.0,1,*",
+    ]
+    rng = random.Random(11)
+    alphabet = "0123456789.,-+eERTD*GS "
+    for _ in range(3000):
+        line = list(format_line(rng.choice("RT"), f"{rng.randrange(16**8):08X}", rng.uniform(-50, 50),
+                                rng.uniform(-50, 50), rng.uniform(0, 3), hub_time_s=rng.uniform(0, 2e9),
+                                battery=rng.randrange(16), group=rng.randrange(1000)))
+        for _ in range(rng.randrange(0, 3)):
+            line[rng.randrange(len(line))] = rng.choice(alphabet)
+        lines.append("".join(line))
+    return lines
+
+
+def test_the_plain_line_fast_path_gives_what_the_full_parse_gives():
+    taken = 0
+    for text in _plain_corpus():
+        full = dart._parse_fields(text)
+        fast = dart._plain_fix(text)
+        if fast is not None:
+            taken += 1
+            assert fast == full, text
+        elif isinstance(full, HubFix):  # the fast path may only pass on lines with optional fields
+            assert text.count(",") > 7, text
+    assert taken > 1500  # it does take the common line
