@@ -115,9 +115,11 @@ class ControllerOutputs:
 
 
 def _finite_pose(p: PoseInput) -> bool:
-    return all(math.isfinite(v) for v in (p.x_m, p.y_m, p.theta_rad, p.received_s)) and all(
-        v is None or math.isfinite(v) for v in (p.vx_m_s, p.vy_m_s, p.omega_rad_s)
-    )
+    # One sum: NaN and ±inf carry through it (one that overflows is refused too: no pose is
+    # 1e308 m away), and `v or 0.0` is 0.0 only for a missing rate (or a zero one). A third of
+    # the cost of a check per number, six times a tick.
+    return math.isfinite(p.x_m + p.y_m + p.theta_rad + p.received_s
+                         + (p.vx_m_s or 0.0) + (p.vy_m_s or 0.0) + (p.omega_rad_s or 0.0))
 
 
 class Controller:

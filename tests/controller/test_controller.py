@@ -165,6 +165,18 @@ def test_missing_data_degenerate_cluster_and_nan_stop_with_reasons_never_nan():
     assert out.mode == "stopped" and "not finite" in out.reason and stopped(out)
 
 
+@pytest.mark.parametrize("body", ["box", "robot1", "robot2"])
+@pytest.mark.parametrize("field", ["x_m", "y_m", "theta_rad", "received_s", "vx_m_s", "vy_m_s", "omega_rad_s"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+def test_any_non_finite_number_of_any_pose_stops(body, field, bad):
+    ctl = Controller(ControllerParams(), LINE)
+    run(ctl, 0.0, 1.0)
+    inp = in_formation(1.0)
+    setattr(inp, body, dataclasses.replace(getattr(inp, body), **{field: bad}))
+    out = ctl.step(1.0, inp)
+    assert out.mode == "stopped" and f"pose of {body} is not finite" in out.reason and stopped(out)
+
+
 def test_done_at_the_end_of_the_path_latched_until_a_new_path():
     ctl = Controller(ControllerParams(), LINE)
     run(ctl, 0.0, 1.0)
