@@ -87,7 +87,7 @@ class RobotCommand:
 STOP = RobotCommand(0.0, 0.0)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: one is built every tick, and frozen costs 4x (5 µs) to build
 class ControllerOutputs:
     t_s: float
     mode: str
