@@ -267,19 +267,22 @@ class Node:
         if not self._deferred:
             return
         while self._deferred:
-            self._guarded("deferred", "deferred work", self._deferred.pop(0))
+            self._guarded("deferred work", self._deferred.pop(0))
         if self._alarm is not None:
             self._alarm.disarm()  # run early: the alarm would only wake us for nothing
 
-    def _guarded(self, kind: str, what: str, work: Callable[[], None]) -> None:
-        """Run ``work``; a failure is counted and logged (throttled per ``kind``), never raised:
-        one bad handler or tick must not stop the service."""
+    def _guarded(self, what: str, work: Callable[..., None], *args: Any) -> None:
+        """Run ``work(*args)``; a failure is counted and logged (throttled per ``what``), never
+        raised: one bad handler or tick must not stop the service."""
         try:
-            work()
+            work(*args)
         except Exception as exc:
-            self.count("errors")
-            self.throttled.warning(kind, f"{what} failed: {exc!r}")
-            self.log.debug("%s failure", what, exc_info=True)
+            self._failed(what, exc)
+
+    def _failed(self, what: str, exc: Exception) -> None:
+        self.count("errors")
+        self.throttled.warning(what, f"{what} failed: {exc!r}")
+        self.log.debug("%s failure", what, exc_info=True)
 
     def _on_alarm(self) -> None:
         with self.lock:
@@ -358,18 +361,25 @@ class Node:
                 self.throttled.warning(f"reject:{key}", f"rejected a message on {key}: {exc}")
                 return None
 
-        def call(msg: M, key: str) -> None:  # under the lock
-            self._guarded(f"error:{key}", f"handler for {key}", lambda: handler(msg, key[prefix_len:]))
+        def call(msg: M, key: str) -> None:  # under the lock; `_guarded` inline, as it runs per message
+            try:
+                handler(msg, key[prefix_len:])
+            except Exception as exc:
+                self._failed(f"handler for {key}", exc)
 
         def handle_deferred(key: str, payload: bytes) -> None:
             msg = check(key, payload)
             if msg is not None:
                 call(msg, key)
 
+        full_key = self.key(rel_key)
+        fixed_key = None if any(c in full_key for c in "*$") else full_key  # no wildcard: every sample's key
+        put_kind = zenoh.SampleKind.PUT
+
         def on_sample(sample: zenoh.Sample) -> None:
             self.count("received")
-            key = str(sample.key_expr)
-            if sample.kind != zenoh.SampleKind.PUT:
+            key = fixed_key or str(sample.key_expr)
+            if sample.kind != put_kind:
                 self.count("rejected")
                 return
             payload = sample.payload.to_bytes()
@@ -386,7 +396,7 @@ class Node:
                     self.run_deferred()
                     call(msg, key)
 
-        self._declared.append(self._session().declare_subscriber(self.key(rel_key), on_sample))
+        self._declared.append(self._session().declare_subscriber(full_key, on_sample))
 
     def queryable(
         self,
@@ -484,7 +494,7 @@ class Node:
                 if self.stop_event.is_set():
                     break
                 self.run_deferred()
-                self._guarded("tick", "tick", on_tick)
+                self._guarded("tick", on_tick)
             if keeper.wait(self.stop_event):
                 self.count("overruns")
 
