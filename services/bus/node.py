@@ -271,11 +271,11 @@ class Node:
         if self._alarm is not None:
             self._alarm.disarm()  # run early: the alarm would only wake us for nothing
 
-    def _guarded(self, what: str, work: Callable[..., None], *args: Any) -> None:
-        """Run ``work(*args)``; a failure is counted and logged (throttled per ``what``), never
-        raised: one bad handler or tick must not stop the service."""
+    def _guarded(self, what: str, work: Callable[[], None]) -> None:
+        """Run ``work``; a failure is counted and logged (throttled per ``what``), never raised:
+        one bad handler or tick must not stop the service."""
         try:
-            work(*args)
+            work()
         except Exception as exc:
             self._failed(what, exc)
 
