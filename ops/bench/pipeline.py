@@ -10,9 +10,11 @@ so both see the same machine. Times are this process's monotonic clock: from jus
 write to the arrival of the reply on our own socket (no cross-clock arithmetic). A hub line's
 reply is robot 1's first radio frame after it not claimed by an earlier line; keep-alives and
 the controller's timer are slowed to 1 Hz so that every frame answers a line (``unmatched_frames``
-counts those that do not). The bench also listens to `pose/box` and `cmd/robot1` to split
-the time into uwb, controller and radio shares (its own arrival times, so a share includes one
-bus hop each).
+counts those that do not). Then, in a phase of a quarter as many lines (at least 50) with no
+bare messages, the bench also listens to `pose/box` and `cmd/robot1` to split the time into
+uwb, controller and radio shares (its own arrival times, so a share includes one bus hop each);
+listening is kept out of the end-to-end phase because it wakes the bench while the frame is on
+its way.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ BOX_XY = (0.0, -5.0)  # the box lies still on the thesis line, heading +x
 BARE_KEYS = ("bench/bare3/h1", "bench/bare3/h2")
 BARE_PAD = 60  # bytes: about a Dart line
 MATCH_WINDOW_S = 0.25  # a reply later than this counts as missed
+SHARE_LINES_MIN = 50  # lines of the phase that splits the time into the services' shares
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -212,7 +215,6 @@ def run(args: argparse.Namespace) -> dict:
             stack.wait_alive(list(PIPELINE_SERVICES), timeout_s=30)
             hub.wait_connected(15)
             modem.wait_connected(15)
-            listener = _listen(stack, seen)
         time.sleep(0.5)  # interests propagate through the router
         writes: list[float] = []
         bare_writes: dict[int, float] = {}
@@ -229,6 +231,17 @@ def run(args: argparse.Namespace) -> dict:
             t = bare_in.send(b"%d " % i + pad + b"\n")
             if i >= warmup:
                 bare_writes[i] = t
+        # The shares, in a phase of their own: listening to pose/box and cmd/robot1 wakes this
+        # process while the frame is on its way (~5 % of the pipeline's p50), so the end-to-end
+        # figures above were taken without it.
+        share_writes: list[float] = []
+        if hub is not None:
+            listener = _listen(stack, seen)
+            time.sleep(0.3)
+            start = time.monotonic()
+            for i in range(warmup + n, warmup + n + max(SHARE_LINES_MIN, n // 4)):
+                _sleep_until(start + (i - warmup - n) * period)
+                share_writes.append(hub.send(_hub_line(i, time.time())))
         time.sleep(0.5)
     finally:
         if listener is not None:
@@ -271,7 +284,9 @@ def run(args: argparse.Namespace) -> dict:
         result.update(e2e_p50_ms=None, e2e_p99_ms=None, ratio=None, targets_met=False,
                       missing=f"not registered in ops/registry.py: {', '.join(missing)}")
         return result
-    e2e, unmatched, shares = _match_pipeline(writes, modem.arrivals, seen)
+    e2e, unmatched, _ = _match_pipeline(writes, modem.arrivals, {"pose": [], "cmd": []})
+    _, share_unmatched, shares = _match_pipeline(share_writes, modem.arrivals, seen)
+    unmatched += share_unmatched
     e = _percentiles(e2e)
     result.update(
         e2e_p50_ms=e["p50"],
