@@ -179,8 +179,10 @@ class TagTrack:
         self.kf.H = self._H.copy()
         self.kf.R = np.eye(2) * cfg.sigma_m**2
         self.kf.inv = _inv2  # every inverse filterpy takes here is of a 2x2 S
-        self._F = np.eye(4)
-        self._Q = np.zeros((4, 4))
+        # predict_to fills these in place; as the filter's own F and Q, filterpy's predict takes
+        # them without the checks it gives matrices passed per call
+        self.kf.F = self._F = np.eye(4)
+        self.kf.Q = self._Q = np.zeros((4, 4))
         self.t_state: float | None = None  # time the filter state refers to
         self.t_fix: float | None = None  # time of the last accepted fix
         self.gated_run = 0
@@ -213,7 +215,7 @@ class TagTrack:
         Q[0, 0] = Q[1, 1] = q * dt**3 / 3.0
         Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * dt**2 / 2.0
         Q[2, 2] = Q[3, 3] = q * dt
-        self.kf.predict(F=F, Q=Q)
+        self.kf.predict()
         self.t_state = now
 
     def offer(self, x: float, y: float, now: float) -> str:
