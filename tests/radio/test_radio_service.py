@@ -224,18 +224,20 @@ def test_a_burst_of_10000_bad_commands_is_counted_and_memory_stays_flat(lab, mod
             pub.put(bad[i % len(bad)])
 
     burst()
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 60
     while status(client).counters["rejected"] - before < 10_000:
         assert time.monotonic() < deadline
         time.sleep(0.2)
     rss = _rss_kb(radio.proc.pid)
-    burst()
-    burst()
-    while status(client).counters["rejected"] - before < 30_000:
+    for _ in range(4):
+        burst()
+    while status(client).counters["rejected"] - before < 50_000:
         assert time.monotonic() < deadline
         time.sleep(0.2)
-    assert status(client).counters["rejected"] - before == 30_000
-    assert _rss_kb(radio.proc.pid) - rss < 2048
+    assert status(client).counters["rejected"] - before == 50_000
+    # 40,000 more bad commands: a leak of 80 bytes each would be 3 MB; the allocators' own
+    # swings (zenoh's buffers, Python's arenas) measured -1.2 to +2.3 MB over 20,000 with none
+    assert _rss_kb(radio.proc.pid) - rss < 3072
     assert not any(moving(f) for _, f in basicx_frames(modem.received))
     t_good = time.monotonic()
     client.put("cmd/robot1", VelocityCommand(t=time.time(), robot="robot1", v_m_s=0.03, omega_rad_s=0, ttl_s=1))
