@@ -65,7 +65,10 @@ class PlateFirmware:
 
     def __init__(self, params: FirmwareParams, rng: np.random.Generator, start_s: float = 0.0) -> None:
         self.p = params
-        self.rng = rng
+        self.rng = rng  # the sensor noise
+        # the glitches from a stream of their own, one uniform per sample: each stream then
+        # gives the same numbers whether a span's samples are drawn at once or in pieces
+        self.glitch_rng = np.random.default_rng(int(rng.integers(0, 2**63)))
         self.mem = np.zeros(BLOCK + 1)
         self.n = -1
         self.k = 0
@@ -83,9 +86,10 @@ class PlateFirmware:
         force = hist_f[idx] + self.p.offset_n + self.rng.normal(0.0, self.p.noise_n, times.size)
         counts = np.clip(np.rint(counts_for_force(force)), 0, 1023)
         if self.p.glitch_prob > 0:
-            glitch = self.rng.random(times.size) < self.p.glitch_prob
-            if glitch.any():
-                counts[glitch] = self.rng.choice([0.0, 1023.0], size=int(glitch.sum()))
+            u = self.glitch_rng.random(times.size)
+            glitch = u < self.p.glitch_prob
+            if glitch.any():  # half of them read 0 counts, half full scale
+                counts[glitch] = np.where(u[glitch] < self.p.glitch_prob / 2.0, 0.0, 1023.0)
         return counts / 10.0
 
     # --- the firmware ----------------------------------------------------------------------------
@@ -95,7 +99,8 @@ class PlateFirmware:
         total = float(np.floor(mem).sum())  # `int sum; sum = sum + mem[i]` truncates each step
         m = self.m
         average = (self.tot_average * m + total) / (m + BLOCK)
-        var = float(np.mean((mem - average) ** 2))
+        d = mem - average
+        var = float(d @ d) / BLOCK
         k = self.k
         if k == 0:  # float division by zero on the AVR: inf·0 → NaN, every sample rejected
             self.tot_var = math.nan
@@ -105,9 +110,10 @@ class PlateFirmware:
         if math.isnan(dev):
             return
         ok = (mem >= average - self.p.rule * dev) & (mem <= average + self.p.rule * dev)
-        n_ok = int(ok.sum())
+        n_ok = int(np.count_nonzero(ok))
         if n_ok:
-            self.tot_average = (self.tot_average * m + float(mem[ok].sum())) / (m + n_ok)
+            kept = float(mem.sum()) if n_ok == BLOCK else float(mem[ok].sum())  # usually all of them
+            self.tot_average = (self.tot_average * m + kept) / (m + n_ok)
             self.m = m + n_ok
 
     def _output(self) -> float:
@@ -127,33 +133,75 @@ class PlateFirmware:
 
     def run_until(self, t_end: float, hist_t: np.ndarray, hist_f: np.ndarray) -> list[FirmwareOutput]:
         """Run the loop up to ``t_end``; the true force is ``hist_f`` held from each ``hist_t``
-        (ascending; it must cover the span since the last call)."""
-        out: list[FirmwareOutput] = []
+        (ascending; it must cover the span since the last call).
+
+        The loop's timing never depends on the values it reads, so this plans the span first
+        (which samples go into which slots, where the block wraps, when a line is printed),
+        reads every sample of the span in one go, then runs the averages in order."""
         p = self.p
-        while self.t < t_end:
-            if self.n >= BLOCK:  # the next iteration wraps: n = 0, calAverage()
-                self.n = -1
-                self._cal_average()
-                self.t += p.calaverage_s
+        s = p.sample_s
+        # 1. the plan: ("read", first slot, count, offset in the span's samples) / ("wrap",) /
+        #    ("print", t); a read is the loop's iterations until the block wraps, TimedAction
+        #    fires or the span ends, each reading at t_i and checking the timer at t_i + s
+        plan: list[tuple] = []
+        starts: list[float] = []
+        counts: list[int] = []
+        t, n, previous_ms, offset = self.t, self.n, self.previous_ms, 0
+        while t < t_end:
+            if n >= BLOCK:  # the next iteration wraps: n = 0, calAverage()
+                n = -1
+                plan.append(("wrap",))
+                t += p.calaverage_s
                 continue
-            # samples until the block wraps or the run ends
-            room = BLOCK - self.n
-            count = min(room, max(1, int(math.ceil((t_end - self.t) / p.sample_s))))
-            # each loop iteration: read at t_i, then TimedAction.check() at t_i + sample_s
-            t_read = self.t + p.sample_s * np.arange(count)
-            t_check = t_read + p.sample_s
-            due_ms = self.previous_ms + p.output_ms
-            fire = np.flatnonzero(np.floor(t_check * 1000.0) >= due_ms)
-            if fire.size:
-                count = int(fire[0]) + 1
-                t_read, t_check = t_read[:count], t_check[:count]
-            values = self._read(t_read, hist_t, hist_f)
-            self.mem[self.n + 1 : self.n + 1 + count] = values
-            self.n += count
-            self.k += count
-            self.t = float(t_check[-1])
-            if fire.size:
-                self.previous_ms = math.floor(self.t * 1000.0)
-                out.append(FirmwareOutput(self.t, self._output()))
-                self.t += p.calaverage_s  # outputAverage() runs calAverage() too
+            count = min(BLOCK - n, max(1, int(math.ceil((t_end - t) / s))))
+            fire = _first_due(t, s, count, previous_ms + p.output_ms)
+            if fire is not None:
+                count = fire + 1
+            plan.append(("read", n + 1, count, offset))
+            starts.append(t)
+            counts.append(count)
+            offset += count
+            n += count
+            t = (t + s * (count - 1)) + s  # the last iteration's timer check
+            if fire is not None:
+                previous_ms = math.floor(t * 1000.0)
+                plan.append(("print", t))
+                t += p.calaverage_s  # outputAverage() runs calAverage() too
+        self.t, self.n, self.previous_ms = t, n, previous_ms
+        if not plan:
+            return []
+        # 2. every sample of the span at once: t_i = start + s·i within each read
+        values = np.empty(0)
+        if counts:
+            within = np.arange(offset) - np.repeat(np.cumsum(counts) - counts, counts)
+            values = self._read(np.repeat(starts, counts) + s * within, hist_t, hist_f)
+        # 3. the firmware's averages, in order
+        out: list[FirmwareOutput] = []
+        mem = self.mem
+        for step in plan:
+            if step[0] == "read":
+                _, first, count, off = step
+                mem[first : first + count] = values[off : off + count]
+                self.k += count
+            elif step[0] == "wrap":
+                self._cal_average()
+            else:
+                out.append(FirmwareOutput(step[1], self._output()))
         return out
+
+
+def _first_due(t: float, s: float, count: int, due_ms: int) -> int | None:
+    """The first of ``count`` iterations from ``t`` whose timer check (t + s·i + s) reaches
+    ``due_ms``, or None: TimedAction fires when floor(check·1000) >= due."""
+    def due(i: int) -> bool:
+        return math.floor((t + s * i + s) * 1000.0) >= due_ms
+
+    if not due(count - 1):
+        return None
+    # a first guess from the arithmetic, then the exact test on either side (rounding)
+    i = min(max(int(math.ceil((due_ms / 1000.0 - t) / s)) - 1, 0), count - 1)
+    while i > 0 and due(i - 1):
+        i -= 1
+    while not due(i):
+        i += 1
+    return i

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.firmware import CAL_OFFSET_N, FirmwareParams, PlateFirmware, counts_for_force, force_for_average
+from sim.firmware import CAL_OFFSET_N, FirmwareOutput, FirmwareParams, PlateFirmware, counts_for_force, force_for_average
 from sim.physics import BodyPose
 from sim.uwb_model import TagMount, UwbModel, UwbParams
 
@@ -78,6 +78,74 @@ def test_same_seed_same_lines_other_seed_other_noise():
 def test_full_scale_saturates_at_1023_counts():
     outs = run_firmware(FirmwareParams(), ([0.0], [5000.0]), seconds=3)
     assert outs[-1].force_n == pytest.approx(force_for_average(102.3), abs=0.5)
+
+
+class ChunkedFirmware(PlateFirmware):
+    """The firmware loop as first written: a read per stretch of iterations, the averages as
+    the Arduino code spells them. `run_until` plans a span and reads it at once; the two must
+    print the same lines at the same times."""
+
+    def _cal_average(self) -> None:
+        mem = self.mem[:250]
+        total = float(np.floor(mem).sum())
+        m = self.m
+        average = (self.tot_average * m + total) / (m + 250)
+        var = float(np.mean((mem - average) ** 2))
+        k = self.k
+        self.tot_var = math.nan if k == 0 else self.tot_var * ((k - 250.0) / k) + 250 * var / k
+        dev = math.sqrt(self.tot_var) if self.tot_var >= 0 else math.nan
+        if math.isnan(dev):
+            return
+        ok = (mem >= average - self.p.rule * dev) & (mem <= average + self.p.rule * dev)
+        if ok.sum():
+            self.tot_average = (self.tot_average * m + float(mem[ok].sum())) / (m + int(ok.sum()))
+            self.m = m + int(ok.sum())
+
+    def run_until(self, t_end, hist_t, hist_f):
+        out, p = [], self.p
+        while self.t < t_end:
+            if self.n >= 250:
+                self.n = -1
+                self._cal_average()
+                self.t += p.calaverage_s
+                continue
+            count = min(250 - self.n, max(1, int(math.ceil((t_end - self.t) / p.sample_s))))
+            t_read = self.t + p.sample_s * np.arange(count)
+            t_check = t_read + p.sample_s
+            fire = np.flatnonzero(np.floor(t_check * 1000.0) >= self.previous_ms + p.output_ms)
+            if fire.size:
+                count = int(fire[0]) + 1
+                t_read, t_check = t_read[:count], t_check[:count]
+            self.mem[self.n + 1 : self.n + 1 + count] = self._read(t_read, hist_t, hist_f)
+            self.n += count
+            self.k += count
+            self.t = float(t_check[-1])
+            if fire.size:
+                self.previous_ms = math.floor(self.t * 1000.0)
+                out.append(FirmwareOutput(self.t, self._output()))
+                self.t += p.calaverage_s
+        return out
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_planned_loop_prints_what_the_iteration_by_iteration_loop_prints(seed):
+    rng = np.random.default_rng(seed)
+    hist_t = np.arange(0.0, 31.0, 1 / 120)
+    hist_f = 30 + 20 * np.sin(hist_t) + rng.normal(0, 3, hist_t.size)
+    params = FirmwareParams(glitch_prob=0.01, offset_n=1.5)
+    start = float(rng.uniform(0, 0.5))
+    planned = PlateFirmware(params, np.random.default_rng(seed + 10), start_s=start)
+    chunked = ChunkedFirmware(params, np.random.default_rng(seed + 10), start_s=start)
+    a, b = [], []
+    t = 0.0
+    while t < 30.0:  # calls at ragged times: every step, now and then a long stretch
+        t += 1 / 240 if rng.random() < 0.9 else float(rng.uniform(0.05, 1.5))
+        a += planned.run_until(t, hist_t, hist_f)
+        b += chunked.run_until(t, hist_t, hist_f)
+        assert (planned.t, planned.n, planned.k, planned.previous_ms) == (chunked.t, chunked.n, chunked.k, chunked.previous_ms)
+    assert len(a) == len(b) > 50
+    assert [o.t_s for o in a] == [o.t_s for o in b]
+    assert np.abs(np.array([o.force_n for o in a]) - [o.force_n for o in b]).max() < 1e-9
 
 
 TAGS = [
