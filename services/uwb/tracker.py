@@ -16,10 +16,13 @@ Per body, an EKF whose measurements are the tag fixes themselves, h = p + R(θ)�
 - a rigid body (`RigidFilter`, the box): constant velocity on (x, y, θ, vx, vy, ω); its 4 m
   baseline alone gives the heading to about 3° per pair of fixes.
 A body is seeded from its tags' estimates once every tag of it has a live track, gates fixes
-on its own innovation too, and is stale after `coast_s` without an accepted fix. Its products
-are written out on plain floats for the structure of F (the identity but for a few entries)
-and H (nonzero only on x, y, θ), keeping the upper triangle of the symmetric P: numpy's
-per-call overhead would cost several times the arithmetic on the way from a fix to its pose.
+on its own innovation too, and is stale after `coast_s` without an accepted fix. It is
+re-seeded from the tags' tracks once `reinit_after` fixes of any one of its tags gated in a
+row, whatever its other tags do: a seed from an outlier can fit one tag and refuse the other
+for good. Its products are written out on plain floats for the structure of F (the identity
+but for a few entries) and H (nonzero only on x, y, θ), keeping the upper triangle of the
+symmetric P: numpy's per-call overhead would cost several times the arithmetic on the way
+from a fix to its pose.
 
 Pure: time is passed in (seconds on one monotonic clock), nothing here reads a clock, a port
 or the bus, and nothing raises on a bad number — non-finite input is refused and counted.
@@ -296,7 +299,7 @@ class BodyFilter:
         self.P_upper = _upper_of_diagonal([1.0] * 6)
         self.t_state: float | None = None
         self.t_fix: float | None = None
-        self.gated_run = 0
+        self.gated_runs = {m.tag: 0 for m in body.mounts}  # per tag: its fixes gated in a row
         self._fix_var = cfg.sigma_m**2
 
     @property
@@ -315,7 +318,7 @@ class BodyFilter:
         self.x = [x, y, theta, 0.0, 0.0, 0.0]
         self.P_upper = _upper_of_diagonal(self._seed_variances(var_m2 / len(self.body.mounts), var_m2 / spread2))
         self.t_state = self.t_fix = now
-        self.gated_run = 0
+        self.gated_runs = dict.fromkeys(self.gated_runs, 0)
 
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         raise NotImplementedError
@@ -346,8 +349,8 @@ class BodyFilter:
         u5, w5 = p05 + jx * p25, p15 + jy * p25
         s00, s01, s11 = u0 + jx * u2 + self._fix_var, w0 + jx * w2, w1 + jy * w2 + self._fix_var  # S = H P Hᵀ + R
         if _mahalanobis2(dx, dy, s00, s01, s11) > self.cfg.gate_d2:
-            self.gated_run += 1
-            return REINIT if self.gated_run >= self.cfg.reinit_after else GATED
+            run = self.gated_runs[mount.tag] = self.gated_runs[mount.tag] + 1
+            return REINIT if run >= self.cfg.reinit_after else GATED
         det = s00 * s11 - s01 * s01
         if not det > 0.0:  # only a NaN S gets past the gate: refuse it loudly, not into the state
             raise np.linalg.LinAlgError("innovation covariance is not positive definite")
@@ -376,7 +379,7 @@ class BodyFilter:
             p55 - (ka5 * u5 + kb5 * w5),
         )
         self.t_fix = now
-        self.gated_run = 0
+        self.gated_runs[mount.tag] = 0
         return ACCEPTED
 
     def velocity(self) -> tuple[float, float, float]:

@@ -194,6 +194,30 @@ def test_a_body_waits_for_all_its_tags_then_goes_stale():
     assert tracker.body_state("box", 1.2).stale is True
 
 
+def test_a_body_seeded_from_an_outlier_recovers_though_its_other_tag_fits():
+    """A standing robot whose left tag's first fix is an outlier 1.1 m off: the seed is ~150°
+    wrong, and the right tag's fixes fit that wrong pose, so they keep being accepted while the
+    left tag's are refused (a sim run found this). A run of one tag's gated fixes re-seeds the
+    body from the tags' tracks, which by then follow the tags again."""
+    robot = BODIES.body("robot1")
+    truth = robot.tag_positions(-4.964, -8.5, 0.0)
+    tracker = Tracker(BODIES)
+    rng = np.random.default_rng(3)
+    tracker.on_fix(R1_RIGHT, *truth[R1_RIGHT], 0.0)
+    first = tracker.on_fix(R1_LEFT, truth[R1_LEFT][0] + 0.38, truth[R1_LEFT][1] - 1.07, 0.01)
+    assert first.body_verdict == SEEDED and abs(wrap_angle(first.body.theta_rad)) > math.radians(90)
+    verdicts = []
+    for k in range(1, 37):  # 3 s at 12 Hz a tag
+        for tag, dt in ((R1_RIGHT, 0.0), (R1_LEFT, 0.01)):
+            x, y = np.array(truth[tag]) + rng.normal(0.0, 0.05, 2)
+            out = tracker.on_fix(tag, float(x), float(y), k * DT + dt)
+            verdicts.append(out.body_verdict)
+    est = tracker.body_state("robot1", 3.0)
+    assert REINIT in verdicts  # re-seeded from the tracks, not coaxed back by the motion model
+    assert abs(math.degrees(wrap_angle(est.theta_rad))) < 10.0
+    assert math.hypot(est.x_m + 4.964, est.y_m + 8.5) < 0.05
+
+
 def test_a_command_runs_out_after_its_ttl():
     tracker = Tracker(BODIES)
     _, pairs = _drive(tracker, 0.3, 0.0, 6.0, commands=True)
@@ -299,7 +323,7 @@ def test_the_body_filters_are_the_numpy_ekf_written_out(body):
     rng = np.random.default_rng(11)
     bf.seed(BODIES.body(body).tag_positions(1.0, -2.0, 3.0), 0.02, 0.0)  # heading near ±π: it wraps
     x, P = np.array(bf.x), bf.P
-    gated_run, verdicts = 0, []
+    gated_runs, verdicts = {m.tag: 0 for m in mounts}, []  # per tag: a run of one tag re-seeds
     for i in range(300):
         dt = rng.uniform(0.001, 0.1)
         if body == "robot1":
@@ -319,10 +343,11 @@ def test_the_body_filters_are_the_numpy_ekf_written_out(body):
             zx, zy = zx + distance * math.cos(heading), zy + distance * math.sin(heading)
         expected = _ref_update(x, P, mount, zx, zy, cfg)
         if expected is None:
-            gated_run += 1
-            verdict = REINIT if gated_run >= cfg.reinit_after else GATED
+            gated_runs[mount.tag] += 1
+            verdict = REINIT if gated_runs[mount.tag] >= cfg.reinit_after else GATED
         else:
-            (x, P), gated_run, verdict = expected, 0, ACCEPTED
+            (x, P), verdict = expected, ACCEPTED
+            gated_runs[mount.tag] = 0
         verdicts.append(bf.update(mount, float(zx), float(zy), 0.0))
         assert verdicts[-1] == verdict
         _assert_same_filter(bf, x, P)
