@@ -135,7 +135,9 @@ class PhysicsParams:
     box: BoxParams = field(default_factory=BoxParams)
     robot: RobotParams = field(default_factory=RobotParams)
     workspace: WorkspaceParams = field(default_factory=WorkspaceParams)
-    dt_s: float = 1.0 / 240.0
+    # 120 Hz: steps four and eight times finer give the same push (tests/sim/test_physics.py)
+    # and the same closed-loop figures within their seed-to-seed spread (README)
+    dt_s: float = 1.0 / 120.0
     iterations: int = 20
 
 

@@ -37,9 +37,9 @@ from sim.uwb_model import TagMount, UwbFix, UwbModel
 RADIO_PROTOCOLS = ("basicx", "aria")
 PLATE_TAGS = {"robot1": "!", "robot2": "_"}  # appendix A.1
 HUB_DECIMALS = 2  # what services.uwb.dart.format_line writes by default
-# The plate force is sampled for the firmware every other physics step (120 Hz, held between
-# samples): the plate and box move at a few hertz, and the firmware averages 500 ms anyway.
-FORCE_SAMPLE_EVERY = 2
+# The plate force is sampled for the firmware at 120 Hz (held between samples): the plate and
+# box move at a few hertz, and the firmware averages 500 ms anyway.
+FORCE_SAMPLE_HZ = 120.0
 MODEM_LATENCY_S = 0.04  # 8 characters at 9600 baud (8 ms), XBee packetisation and hop, modem
 
 
@@ -135,6 +135,7 @@ class SimWorld:
         self._next_firmware_s = min(fw.next_output_s() for fw in self.firmware.values())
         self._next_blink_s = self.uwb.next_blink_s()
         self._step_count = 0
+        self._force_every = max(1, round(1.0 / (FORCE_SAMPLE_HZ * scenario.physics.dt_s)))  # steps
         self._pending: list[DeviceLine] = []  # heap by output time
         self._order = 0
         self.radio_protocol = radio_protocol
@@ -221,7 +222,7 @@ class SimWorld:
             physics.step()
             now = physics.time_s
             self._step_count += 1
-            if self._step_count % FORCE_SAMPLE_EVERY == 0:
+            if self._step_count % self._force_every == 0:
                 self._force_t.append(now)
                 for r in ROBOTS:
                     self._force_hist[r].append(physics.plate_force_n(r))

@@ -10,6 +10,7 @@ import pytest
 
 from sim.physics import G, BodyPose, BoxParams, LabPhysics, PhysicsParams, formation_poses
 
+COMMAND_EVERY = round(0.1 / PhysicsParams().dt_s)  # steps between 10 Hz commands
 FAR = {"robot1": BodyPose(-5.0, 6.0, 0.0), "robot2": BodyPose(5.0, 6.0, 0.0)}
 
 
@@ -80,7 +81,7 @@ def test_robot_reaches_commanded_speed_within_the_acceleration_limit():
     accel = lab.params.robot.accel_m_s2
     v = 0.5
     for i in range(round(3.0 / lab.params.dt_s)):
-        if i % 24 == 0:  # 10 Hz commands
+        if i % COMMAND_EVERY == 0:  # 10 Hz commands
             lab.command("robot1", v, 0.0)
         lab.step()
         if abs(lab.time_s - 1.0) < 1e-9:
@@ -96,7 +97,7 @@ def test_robot_reaches_commanded_speed_within_the_acceleration_limit():
 def test_robot_turn_rate_and_speed_are_clamped_to_the_pioneer_limits():
     lab = robot_alone()
     for i in range(round(4.0 / lab.params.dt_s)):
-        if i % 24 == 0:
+        if i % COMMAND_EVERY == 0:
             lab.command("robot1", 3.0, 9.0)
             lab.command("robot2", -3.0, -9.0)
         lab.step()
@@ -139,7 +140,7 @@ def pushing_lab(v: float = 0.2, seconds: float = 6.0, **box_changes) -> LabPhysi
     robots = formation_poses(box, 1.0, params, gap_m=0.02)
     lab = LabPhysics(params, box, robots["robot1"], robots["robot2"])
     for i in range(round(seconds / params.dt_s)):
-        if i % 24 == 0:
+        if i % COMMAND_EVERY == 0:
             for r in ("robot1", "robot2"):
                 lab.command(r, v, 0.0)
         lab.step()
@@ -181,12 +182,48 @@ def _uneven_push(dt_s: float, seconds: float = 3.0) -> LabPhysics:
     return lab
 
 
-def test_the_force_split_does_not_depend_on_the_time_step():
-    # compliant plates make the split a physical quantity (rigid pushers would not: facts.md)
-    coarse, fine = _uneven_push(1 / 240), _uneven_push(1 / 480)
+@pytest.mark.parametrize("finer_hz", [480, 960])
+def test_the_force_split_does_not_depend_on_the_time_step(finer_hz):
+    # compliant plates make the split a physical quantity (rigid pushers would not: facts.md);
+    # and the default step is fine enough: four and eight times finer give the same push
+    coarse, fine = _uneven_push(PhysicsParams().dt_s), _uneven_push(1 / finer_hz)
     for r in ("robot1", "robot2"):
-        assert coarse.plate_force_n(r) == pytest.approx(fine.plate_force_n(r), rel=0.03, abs=0.5)
-    assert coarse.pose("box").theta_rad == pytest.approx(fine.pose("box").theta_rad, abs=2e-3)
+        assert coarse.plate_force_n(r) == pytest.approx(fine.plate_force_n(r), rel=0.01, abs=0.2)
+        assert coarse.contact(r).force_n == pytest.approx(fine.contact(r).force_n, rel=0.01, abs=0.2)
+    assert coarse.pose("box").theta_rad == pytest.approx(fine.pose("box").theta_rad, abs=5e-4)
+    assert coarse.pose("box").x_m == pytest.approx(fine.pose("box").x_m, abs=2e-3)
+
+
+def _turning_push(dt_s: float, seconds: float = 8.0) -> list[tuple[float, ...]]:
+    """Straight, then robot 1 ahead (the box turns left), then robot 2 slower too: the box's
+    pose and both plate forces every 0.1 s."""
+    params = PhysicsParams(dt_s=dt_s)
+    box = BodyPose(-2.0, -5.0, 0.0)
+    robots = formation_poses(box, 1.0, params, gap_m=0.02)
+    lab = LabPhysics(params, box, robots["robot1"], robots["robot2"])
+    every = round(0.1 / dt_s)
+    out = []
+    for i in range(round(seconds / dt_s)):
+        t = i * dt_s
+        if i % every == 0:
+            lab.command("robot1", 0.2 if t < 2.0 else 0.25, 0.0)
+            lab.command("robot2", 0.2 if t < 5.0 else 0.15, 0.0)
+        lab.step()
+        if (i + 1) % every == 0:
+            b = lab.pose("box")
+            out.append((b.theta_rad, b.x_m, b.y_m, lab.plate_force_n("robot1"), lab.plate_force_n("robot2")))
+    return out
+
+
+def test_the_default_step_follows_a_much_finer_one_through_a_turning_push():
+    coarse, fine = _turning_push(PhysicsParams().dt_s), _turning_push(1 / 960)
+    assert len(coarse) == len(fine) == 80
+    assert fine[-1][0] > 0.15  # the box did turn
+    assert max(abs(a[0] - b[0]) for a, b in zip(coarse, fine)) < 1e-3
+    assert max(math.hypot(a[1] - b[1], a[2] - b[2]) for a, b in zip(coarse, fine)) < 4e-3
+    force_err = [abs(a[k] - b[k]) for a, b in zip(coarse, fine) for k in (3, 4)]
+    assert sum(force_err) / len(force_err) < 0.5  # newtons, against ~25 N a plate
+    assert sum(b[3] + b[4] for b in fine) / len(fine) > 40.0
 
 
 def test_the_robot_on_the_right_pushing_ahead_turns_the_box_left():
@@ -194,7 +231,7 @@ def test_the_robot_on_the_right_pushing_ahead_turns_the_box_left():
     lab = pushing_lab(v=0.2, seconds=3.0)
     theta0 = lab.pose("box").theta_rad
     for i in range(round(3.0 / lab.params.dt_s)):
-        if i % 24 == 0:
+        if i % COMMAND_EVERY == 0:
             lab.command("robot1", 0.25, 0.0)
             lab.command("robot2", 0.2, 0.0)
         lab.step()
@@ -222,7 +259,7 @@ def test_a_robot_slides_along_the_box_face():
     lab = LabPhysics(params, box, BodyPose(-4.0, -6.0, 0.0), BodyPose(r2.x_m, r2.y_m, math.radians(10.0)))
     lever0 = None
     for i in range(round(5.0 / params.dt_s)):
-        if i % 24 == 0:
+        if i % COMMAND_EVERY == 0:
             lab.command("robot2", 0.15, 0.0)
         lab.step()
         if lever0 is None and lab.contact("robot2").in_contact:
