@@ -44,7 +44,8 @@ def _one(job: tuple[str, str, int, dict]) -> dict:
         scenario = replace(scenario, controller_params={**scenario.controller_params, **sets})
     m = run_experiment(scenario, keep_series=False).metrics
     return {k: m[k] for k in ("scenario", "controller", "seed", "settle_time_s", "rms_crosstrack_m",
-                              "rms_crosstrack_settled_m", "completed", "realtime_factor_cpu", "max_force_n")}
+                              "rms_crosstrack_settled_m", "completed", "realtime_factor_cpu", "max_force_n",
+                              "pushing_from_s")}
 
 
 def _world_only_rtf(seconds: float = 30.0) -> float:
@@ -100,6 +101,10 @@ def run(args: argparse.Namespace) -> dict:
         out[f"{law}_line_completed"] = f"{sum(r['completed'] for r in line)}/{len(line)}"
         out[f"{law}_circle_completed"] = f"{sum(r['completed'] for r in circle)}/{len(circle)}"
         out[f"{law}_max_force_n"] = max((r["max_force_n"] or 0.0) for r in results if r["controller"] == law)
+        # the robots start in formation, so pushing should begin at once: a late start means
+        # something (a pose estimate, the formation check) held the controller in approaching
+        starts = [r["pushing_from_s"] for r in line + circle]
+        out[f"{law}_pushing_from_s_worst"] = None if None in starts else max(starts)
     out["world_only_realtime_factor_cpu"] = _world_only_rtf()
     rtf = [r["realtime_factor_cpu"] for r in results if r["realtime_factor_cpu"]]
     out["realtime_factor_cpu_mean"] = round(statistics.fmean(rtf), 1) if rtf else None
