@@ -94,7 +94,7 @@ class SimConfig:
             radio_protocol=env_choice(env, "SIM_RADIO_PROTOCOL", RADIO_PROTOCOLS, "basicx"),
             radio_addrs=tuple(sorted(addrs.items())),  # type: ignore[union-attr]
             d_m=env_float(env, "SIM_D_M", 1.0, lo=0.3, hi=1.9),
-            truth_hz=env_float(env, "SIM_TRUTH_HZ", 12.0, lo=0.1, hi=240.0),
+            truth_hz=env_float(env, "SIM_TRUTH_HZ", 12.0, lo=0.1, hi=120.0),  # at most one a physics step
             noise_m=optional("SIM_NOISE", 0.0, 10.0),
             outliers=optional("SIM_OUTLIERS", 0.0, 1.0),
             mass_kg=optional("SIM_MASS", 0.1, 1000.0),
