@@ -267,13 +267,13 @@ class Node:
         if not self._deferred:
             return
         while self._deferred:
-            self._guarded("deferred work", self._deferred.pop(0))
+            self.guarded("deferred work", self._deferred.pop(0))
         if self._alarm is not None:
             self._alarm.disarm()  # run early: the alarm would only wake us for nothing
 
-    def _guarded(self, what: str, work: Callable[[], None]) -> None:
+    def guarded(self, what: str, work: Callable[[], None]) -> None:
         """Run ``work``; a failure is counted and logged (throttled per ``what``), never raised:
-        one bad handler or tick must not stop the service."""
+        one bad handler, tick or service loop step must not stop the service."""
         try:
             work()
         except Exception as exc:
@@ -361,7 +361,7 @@ class Node:
                 self.throttled.warning(f"reject:{key}", f"rejected a message on {key}: {exc}")
                 return None
 
-        def call(msg: M, key: str) -> None:  # under the lock; `_guarded` inline, as it runs per message
+        def call(msg: M, key: str) -> None:  # under the lock; `guarded` inline, as it runs per message
             try:
                 handler(msg, key[prefix_len:])
             except Exception as exc:
@@ -494,7 +494,7 @@ class Node:
                 if self.stop_event.is_set():
                     break
                 self.run_deferred()
-                self._guarded("tick", on_tick)
+                self.guarded("tick", on_tick)
             if keeper.wait(self.stop_event):
                 self.count("overruns")
 

@@ -239,18 +239,16 @@ class Radio:
                 if node.stop_event.is_set():
                     break
                 self.wake.clear()
-                now = time.monotonic()
-                try:
-                    due = self.core.due(now)
-                    if due:
-                        node.run_deferred()  # the earlier frames' reports first, in order
-                        self.send(due)
-                except Exception as exc:  # counted like a handler failure; the loop goes on
-                    node.count("errors")
-                    node.throttled.warning("due", f"sending due frames failed: {exc!r}")
+                node.guarded("sending due frames", self._send_due)  # a failure is counted; the loop goes on
                 delay = self.core.next_deadline() - time.monotonic()
             if delay > 0:
                 self.wake.wait(min(delay, MAX_WAIT_S))
+
+    def _send_due(self) -> None:
+        due = self.core.due(time.monotonic())
+        if due:
+            self.node.run_deferred()  # the earlier frames' reports first, in order
+            self.send(due)
 
     def shutdown(self) -> None:
         """A stop to every robot, sent SHUTDOWN_STOPS times 20 ms apart (a radio may lose one)."""
