@@ -8,7 +8,9 @@ Per experiment and law it reports the mean and the worst over the seeds of the s
 never settles counts as the worst. The seeds run in parallel processes (one per core, each
 single-threaded, so each run's CPU-time real-time factor is one core's). Default 3 seeds
 (about 30 s on 2 cores); `--long` 20 seeds. No per-seed tuning: every run uses the same
-parameters (the controller's defaults, or `--set` overrides for all of them).
+parameters (the controller's defaults, or `--set` overrides for all of them). `--noise-free`
+runs the same with exact UWB fixes (no noise, outliers, bias or dropouts; the 12 Hz rate and the
+hub's latency stay): what a law could do with perfect tags, to tell control from sensing.
 """
 
 from __future__ import annotations
@@ -23,6 +25,9 @@ from multiprocessing import get_context
 # the thesis's published results (Chin 2017, §4.1–4.2) and this project's targets
 THESIS = {"line_settle_s": 100.0, "line_rms_settled_m": 0.3, "circle_rms_m": 1.6}
 TARGETS = {"line_settle_s": 40.0, "line_rms_settled_m": 0.05, "circle_rms_m": 0.25, "realtime_factor": 50.0}
+# UwbParams fields that `--noise-free` zeroes
+NOISE_FREE_UWB = {"sigma_m": 0.0, "sigma_z_m": 0.0, "outlier_prob": 0.0, "dropout_prob": 0.0,
+                  "burst_rate_hz": 0.0, "bias_sigma_m": 0.0}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,19 +35,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes (default: the cores)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter for every run")
     p.add_argument("--laws", default="thesis,best", help="comma-separated laws (default thesis,best)")
+    p.add_argument("--noise-free", action="store_true",
+                   help="exact UWB fixes: no noise, outliers, bias or dropouts (control apart from sensing)")
 
 
-def _one(job: tuple[str, str, int, dict]) -> dict:
+def job_scenario(name: str, law: str, seed: int, sets: dict, noise_free: bool = False):
+    """The scenario one benchmark run uses."""
     from dataclasses import replace
 
-    from sim.experiment import run_experiment
     from sim.scenario import builtin
 
-    name, law, seed, sets = job
     scenario = builtin(name).with_overrides(seed=seed, controller=law)
     if sets:
         scenario = replace(scenario, controller_params={**scenario.controller_params, **sets})
-    m = run_experiment(scenario, keep_series=False).metrics
+    if noise_free:
+        scenario = replace(scenario, uwb=replace(scenario.uwb, **NOISE_FREE_UWB))
+    return scenario
+
+
+def _one(job: tuple[str, str, int, dict, bool]) -> dict:
+    from sim.experiment import run_experiment
+
+    m = run_experiment(job_scenario(*job), keep_series=False).metrics
     return {k: m[k] for k in ("scenario", "controller", "seed", "settle_time_s", "rms_crosstrack_m",
                               "rms_crosstrack_settled_m", "completed", "realtime_factor_cpu", "max_force_n",
                               "pushing_from_s")}
@@ -84,10 +98,11 @@ def run(args: argparse.Namespace) -> dict:
     seeds = args.seeds or (20 if args.long else 3)
     laws = [law.strip() for law in args.laws.split(",") if law.strip()]
     sets = parse_sets(args.set)
-    jobs = [(name, law, seed, sets) for name in ("line", "circle") for law in laws for seed in range(1, seeds + 1)]
+    jobs = [(name, law, seed, sets, args.noise_free)
+            for name in ("line", "circle") for law in laws for seed in range(1, seeds + 1)]
     with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=get_context("spawn")) as pool:
         results = list(pool.map(_one, jobs))
-    out: dict = {"seeds": seeds, "runs": len(results)}
+    out: dict = {"seeds": seeds, "runs": len(results), "uwb": "noise-free" if args.noise_free else "default"}
     for law in laws:
         line = [r for r in results if r["scenario"] == "line" and r["controller"] == law]
         circle = [r for r in results if r["scenario"] == "circle" and r["controller"] == law]

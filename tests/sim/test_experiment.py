@@ -104,3 +104,31 @@ def test_taking_the_hub_numbers_directly_equals_parsing_the_lines():
     parsed = run_experiment(short_line(2, 8.0), parse_lines=True)
     assert direct.series.box_xy == parsed.series.box_xy
     assert stable(direct.metrics) == stable(parsed.metrics)
+
+
+def test_the_benchmark_s_noise_free_runs_see_the_truth_and_the_default_ones_do_not():
+    """`lab bench experiments --noise-free` tells control apart from sensing: its runs' box
+    estimate follows the truth to within the filters' lag, the default sensors' does not."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from ops.bench.experiments import job_scenario
+
+    def estimate_error(noise_free: bool) -> tuple[float, int]:
+        scenario = replace(job_scenario("line", "best", 1, {}, noise_free), duration_s=20.0)
+        result = run_experiment(scenario)
+        measured = np.array(result.series.crosstrack_measured_m)
+        true = np.array(result.series.crosstrack_true_m)
+        known = np.isfinite(measured)
+        assert known.sum() > 150
+        return float(np.sqrt(np.mean((measured[known] - true[known]) ** 2))), result.metrics["tracker_gated"]
+
+    exact, exact_gated = estimate_error(True)
+    default, default_gated = estimate_error(False)
+    assert exact < 0.02 and exact_gated == 0
+    assert default > 0.03 and default_gated > 0
+    s = job_scenario("circle", "thesis", 2, {"k_h": 50.0}, True)
+    assert (s.uwb.sigma_m, s.uwb.outlier_prob, s.uwb.bias_sigma_m, s.uwb.dropout_prob) == (0, 0, 0, 0)
+    assert s.uwb.rate_hz == 12.0 and s.uwb.latency_s > 0 and s.controller_params["k_h"] == 50.0
+    assert s.seed == 2 and s.controller == "thesis"
