@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> dict:
     out["realtime_factor_cpu_mean"] = round(statistics.fmean(rtf), 1) if rtf else None
     out["realtime_factor_cpu_min"] = round(min(rtf), 1) if rtf else None
     out.update({f"thesis_published_{k}": v for k, v in THESIS.items()})
-    if "best" in laws:
+    if "best" in laws and not args.noise_free:  # the targets are for the specified sensors
         def le(value, target):
             return value is not None and value <= target
 
