@@ -81,20 +81,26 @@ def build_scenario(args: argparse.Namespace):
     return scenario
 
 
-def check_controller_params(scenario) -> None:
+def check_scenario(scenario) -> None:
+    """CommandError if the controller parameters or the start poses would not run."""
     from services.controller.params import ControllerParams, ParamError
+    from sim.world import check_start
 
     try:
-        ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
+        params = ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
     except ParamError as exc:
         raise CommandError(f"controller parameters: {exc}") from None
+    try:
+        check_start(scenario, params.formation_d_m)
+    except ScenarioError as exc:
+        raise CommandError(str(exc)) from None
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from sim.experiment import run_experiment, write_figures
 
     scenario = build_scenario(args)
-    check_controller_params(scenario)
+    check_scenario(scenario)
     result = run_experiment(scenario)
     metrics = dict(result.metrics)
     if not args.no_figures:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ops import CommandError
-from ops.experiment import build_scenario, check_controller_params
+from ops.experiment import build_scenario, check_scenario
 from ops.launcher import Stack, _stop_on_signals
 from ops.registry import LAB_UP
 from schemas.messages import ControlStatus, Force, Path as PathMessage, Pose2D
@@ -159,7 +159,7 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
     from sim.experiment import path_samples
 
     scenario = build_scenario(args)
-    check_controller_params(scenario)
+    check_scenario(scenario)
     ports = {k: _free_device_port() for k in DEVICES}
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():

@@ -129,6 +129,8 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
     inputs_since: float | None = None
     pushing_since: float | None = None
     stopped_after_push_s = 0.0
+    reforming_s = 0.0  # approaching again after the push began: the formation broke
+    formation_breaks = 0
     unwrapped = [0.0, None]  # circle: angle travelled around the centre, last angle
 
     def send(decision) -> None:
@@ -194,6 +196,8 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
                     t_path = now
                     next_sample = now
             out = controller.step(now, inputs)
+            if t_path is not None and last_out is not None and last_out.mode == "pushing" and out.mode == "approaching":
+                formation_breaks += 1
             last_out = out
             for robot, cmd in (("robot1", out.robot1), ("robot2", out.robot2)):
                 tracker.on_command(robot, cmd.v_m_s, cmd.omega_rad_s, COMMAND_TTL_S, now)
@@ -232,6 +236,8 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
             series.mode.append(mode)
             if pushing_since is not None and mode == "stopped":
                 stopped_after_push_s += SAMPLE_PERIOD_S
+            if pushing_since is not None and mode == "approaching":
+                reforming_s += SAMPLE_PERIOD_S
             if isinstance(path, Circle):
                 a = math.atan2(box.y_m - path.cy, box.x_m - path.cx)
                 if unwrapped[1] is not None:
@@ -268,6 +274,8 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
         left_workspace=left_workspace,
         pushing_from_s=None if pushing_since is None else round(pushing_since, 3),
         stopped_after_push_s=round(stopped_after_push_s, 3),
+        formation_breaks=formation_breaks,
+        reforming_s=round(reforming_s, 3),
         max_force_true_n=round(float(np.max(series.force_true_n)), 2) if series.force_true_n else None,
         final_mode=last_out.mode if last_out is not None else None,
         final_reason=last_out.reason if last_out is not None else None,

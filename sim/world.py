@@ -31,7 +31,7 @@ from services.uwb.bodies import DEFAULT_BODY_MAP, BodyMap
 from services.uwb.dart import encode_line
 from sim.firmware import PlateFirmware
 from sim.physics import ROBOTS, BodyPose, ContactTruth, LabPhysics
-from sim.scenario import Scenario
+from sim.scenario import Scenario, ScenarioError
 from sim.uwb_model import TagMount, UwbFix, UwbModel
 
 RADIO_PROTOCOLS = ("basicx", "aria")
@@ -69,6 +69,21 @@ def start_poses(scenario: Scenario, d_m: float) -> dict[str, BodyPose]:
         "robot1": BodyPose(r.x1, r.y1, r.theta1),
         "robot2": BodyPose(r.x2, r.y2, r.theta2),
     }
+
+
+def check_start(scenario: Scenario, d_m: float) -> dict[str, BodyPose]:
+    """The start poses, or ScenarioError when a body would start outside the workspace (the
+    run would end before it began: a run ends when a body leaves it)."""
+    poses = start_poses(scenario, d_m)
+    ws = scenario.physics.workspace
+    for name, pose in poses.items():
+        if not ws.contains(pose.x_m, pose.y_m):
+            where = "" if name == "box" else " (the robots start square behind the box, in formation)"
+            raise ScenarioError(
+                f"start: {name} would start at ({pose.x_m:.2f}, {pose.y_m:.2f}), outside the "
+                f"{ws.size_x_m:g} × {ws.size_y_m:g} m workspace (|x| ≤ {ws.size_x_m / 2:g} m, "
+                f"|y| ≤ {ws.size_y_m / 2:g} m){where}")
+    return poses
 
 
 class DeviceLine:
@@ -122,7 +137,7 @@ class SimWorld:
         rng = np.random.default_rng(scenario.seed)
         # independent streams, so a change in one device does not reshuffle the others
         uwb_rng, fw1_rng, fw2_rng = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 3))
-        self.start = start_poses(scenario, d_m)
+        self.start = check_start(scenario, d_m)
         self.physics = LabPhysics(scenario.physics, self.start["box"], self.start["robot1"], self.start["robot2"])
         self.body_map = body_map
         self.uwb = UwbModel(scenario.uwb, tag_mounts(body_map), uwb_rng, start_s=0.0)

@@ -59,7 +59,7 @@ def _one(job: tuple[str, str, int, dict, bool]) -> dict:
     m = run_experiment(job_scenario(*job), keep_series=False).metrics
     return {k: m[k] for k in ("scenario", "controller", "seed", "settle_time_s", "rms_crosstrack_m",
                               "rms_crosstrack_settled_m", "completed", "realtime_factor_cpu", "max_force_n",
-                              "pushing_from_s")}
+                              "pushing_from_s", "formation_breaks", "reforming_s")}
 
 
 def _world_only_rtf(seconds: float = 30.0) -> float:
@@ -120,6 +120,10 @@ def run(args: argparse.Namespace) -> dict:
         # something (a pose estimate, the formation check) held the controller in approaching
         starts = [r["pushing_from_s"] for r in line + circle]
         out[f"{law}_pushing_from_s_worst"] = None if None in starts else max(starts)
+        # time the robots spent re-forming behind the box once the push had begun (the box waits)
+        for name, rows in (("line", line), ("circle", circle)):
+            out[f"{law}_{name}_reforming_s_mean"], out[f"{law}_{name}_reforming_s_worst"] = _stats([r["reforming_s"] for r in rows])
+            out[f"{law}_{name}_formation_breaks"] = sum(r["formation_breaks"] for r in rows)
     out["world_only_realtime_factor_cpu"] = _world_only_rtf()
     rtf = [r["realtime_factor_cpu"] for r in results if r["realtime_factor_cpu"]]
     out["realtime_factor_cpu_mean"] = round(statistics.fmean(rtf), 1) if rtf else None

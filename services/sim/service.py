@@ -26,7 +26,7 @@ from services.bus.settings import env_bool, env_choice, env_float, env_int, env_
 from services.sim.tcp import DeviceServer
 from sim.physics import BODIES, ROBOTS
 from sim.scenario import ScenarioError, parse_start, resolve
-from sim.world import RADIO_PROTOCOLS, SimWorld
+from sim.world import RADIO_PROTOCOLS, SimWorld, check_start
 
 TICK_S = 0.005  # 200 Hz: device lines leave at most 5 ms after their simulated time
 
@@ -82,7 +82,7 @@ class SimConfig:
         replay = env_path(env, "SIM_REPLAY", must_exist=True)
         addrs = env_json(env, "SIM_RADIO_ADDRS", {"robot1": 1, "robot2": 2}, check_addrs)
         seed = env_str(env, "SIM_SEED")
-        return cls(
+        config = cls(
             scenario=scenario,
             seed=env_int(env, "SIM_SEED", 0, lo=0) if seed is not None else None,
             rate=env_float(env, "SIM_RATE", 1.0, lo=0.01, hi=100.0),
@@ -103,6 +103,12 @@ class SimConfig:
             replay=str(replay) if replay is not None else None,
             replay_loop=env_bool(env, "SIM_REPLAY_LOOP", False),
         )
+        if config.replay is None:  # a replay has no world to place
+            try:
+                check_start(config.build_scenario(), config.d_m)
+            except ScenarioError as exc:
+                raise SettingsError(f"SIM_SCENARIO/SIM_START/SIM_D_M: {exc}") from None
+        return config
 
     def build_scenario(self):
         return resolve(self.scenario).with_overrides(

@@ -82,6 +82,8 @@ def test_lab_experiment_prints_one_json_line(tmp_path):
         (["line", "--start", "1,2"], "--start"),
         (["line", "--outliers", "2"], "outliers"),
         (["line", "--set", "k_nope=1"], "k_nope"),
+        (["line", "--start=-4.65,-12,0"], "box would start at (-4.65, -12.00), outside the 13 × 19 m workspace"),
+        (["line", "--start=-4.65,-9.4,0"], "robot1 would start at"),
     ],
 )
 def test_lab_experiment_bad_input_is_one_line_and_exit_1(args, words):
@@ -132,3 +134,17 @@ def test_the_benchmark_s_noise_free_runs_see_the_truth_and_the_default_ones_do_n
     assert (s.uwb.sigma_m, s.uwb.outlier_prob, s.uwb.bias_sigma_m, s.uwb.dropout_prob) == (0, 0, 0, 0)
     assert s.uwb.rate_hz == 12.0 and s.uwb.latency_s > 0 and s.controller_params["k_h"] == 50.0
     assert s.seed == 2 and s.controller == "thesis"
+
+
+def test_formation_breaks_and_reforming_time_are_counted_from_the_modes():
+    """On the circle the cluster slides along the turning box and re-forms now and then (the
+    README says why); the runner counts each break and the time spent re-forming."""
+    result = run_experiment(builtin("circle").with_overrides(seed=1, duration_s=30.0))
+    modes = result.series.mode
+    first_push = modes.index("pushing")
+    breaks = sum(1 for a, b in zip(modes[first_push:], modes[first_push + 1:]) if (a, b) == ("pushing", "approaching"))
+    reforming = 0.1 * sum(1 for m in modes[first_push:] if m == "approaching")
+    assert result.metrics["formation_breaks"] == breaks >= 1
+    assert result.metrics["reforming_s"] == pytest.approx(reforming, abs=0.05) and reforming > 1.0
+    line = run_experiment(short_line(1, 25.0)).metrics
+    assert line["formation_breaks"] == 0 and line["reforming_s"] == 0.0

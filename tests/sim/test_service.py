@@ -98,7 +98,7 @@ def test_radio_silence_lets_the_robots_stop(lab):
 
 def test_bad_settings_exit_2_naming_the_variable():
     for var, value in (("SIM_RATE", "fast"), ("SIM_SCENARIO", "square"), ("SIM_START", "1,2"),
-                       ("SIM_RADIO_ADDRS", '{"robot1": 0, "robot2": 2}')):
+                       ("SIM_START", "0,-12,0"), ("SIM_RADIO_ADDRS", '{"robot1": 0, "robot2": 2}')):
         env = dict(os.environ, **{var: value}, ZENOH_CONNECT=f"tcp/127.0.0.1:{free_port()}")
         proc = subprocess.run([sys.executable, "-m", "services.sim"], env=env, capture_output=True, text=True, timeout=30)
         assert proc.returncode == 2, (var, proc.stderr)

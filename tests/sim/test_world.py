@@ -34,6 +34,18 @@ def test_robots_start_in_formation_behind_the_box():
     assert r1.x_m < box.x_m - 0.4 and r1.theta_rad == box.theta_rad == 0.0
 
 
+def test_a_start_outside_the_workspace_is_refused_naming_the_body():
+    from sim.scenario import ScenarioError
+
+    line = builtin("line")  # box at y = -7.5, robot 1 a metre nearer the edge at -9.5
+    SimWorld(line.with_overrides(start=(-4.5, -8.45, 0.0)), d_m=1.0)  # robot 1 at -9.45: inside
+    SimWorld(line.with_overrides(start=(-4.5, -7.8, 0.0)), d_m=1.0)  # the same start, wider apart below
+    for start, d_m, body in (((-4.5, -8.55, 0.0), 1.0, "robot1"), ((0.0, 9.6, 0.0), 1.0, "box"),
+                             ((-4.5, -7.8, 0.0), 1.9, "robot1"), ((6.4, 0.0, math.pi), 1.0, "robot1")):
+        with pytest.raises(ScenarioError, match=f"start: {body} would start at .* outside the 13 × 19 m workspace"):
+            SimWorld(line.with_overrides(start=start), d_m=d_m)
+
+
 def test_pushing_through_the_radio_link_gives_hub_and_plate_lines():
     world = SimWorld(builtin("line"), epoch_s=1.7e9)
     lines = drive(world, 20.0, 0.2)
