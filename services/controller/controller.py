@@ -23,9 +23,11 @@ from the position loop) → **pushing** (v from the force loop, ω from the posi
 **done** (the box passed the end of an open path; latched until a new path). **stopped**: e-stop
 engaged, a pose older than `pose_stale_s` (0.5 s) or flagged stale, a force older than
 `force_stale_s` (1.5 s) or flagged stale, a non-finite input, a degenerate cluster, or a plate
-force over `force_limit_n`. Stopped and idle/done command v = ω = 0 at once (no ramp), reset
-the force integrators, hold the crosstrack integral, and say why in `reason`; stopped resumes
-by itself only when the cause clears (e-stop released, fresh data, force back under the limit).
+force over `force_limit_n`, or a body estimated more than `geofence_m` (0.5 m) past the
+workspace's edge. Stopped and idle/done command v = ω = 0 at once (no ramp), reset the force
+integrators, hold the crosstrack integral, and say why in `reason`; stopped resumes by itself
+only when the cause clears (e-stop released, fresh data, force back under the limit) — except
+the geofence, which holds until a new path is put (the cluster would push on outward).
 """
 
 from __future__ import annotations
@@ -41,7 +43,9 @@ from services.controller.kinematics import (
     ClusterVars, DegenerateClusterError, RobotPair, forward_position, forward_velocity, inverse_position, wrap_angle,
 )
 from services.controller.params import ControllerParams
-from services.controller.paths import Circle, PathPoint, PathTracker, Polyline, path_from_message
+from services.controller.paths import (
+    WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M, Circle, PathPoint, PathTracker, Polyline, path_from_message,
+)
 
 MODES = ("idle", "approaching", "pushing", "done", "stopped")
 DT_MAX_S = 0.5  # a longer gap between steps is integrated as this (no jump after a pause)
@@ -138,6 +142,7 @@ class Controller:
         self._closing = [False, False]  # approach phase per robot: staging (False) or closing in
         self._box_prev: PoseInput | None = None
         self._box_omega_est = 0.0
+        self._fenced: str | None = None  # why the geofence stopped the cluster, until a new path
         self.mode = "idle"
         self.reason = "no path"
         if path is not None:
@@ -173,6 +178,7 @@ class Controller:
             path = path_from_message(path)
         self._tracker = PathTracker(path) if path is not None else None
         self._crosstrack_i.reset()
+        self._fenced = None
 
     # --- the tick ---------------------------------------------------------------------------------
 
@@ -210,6 +216,10 @@ class Controller:
         point = self._tracker.update(box.x_m, box.y_m, p.lookahead_m) if box_ok else None
         if point is not None and point.done:
             return self._halt(now_s, "done", "the box passed the end of the path", measured, measured_rates, f_meas, point)
+        if self._fenced is None:
+            self._fenced = self._outside_fence(inputs)
+        if self._fenced is not None:
+            return self._halt(now_s, "stopped", self._fenced, measured, measured_rates, f_meas, point)
         if problem is not None:
             return self._halt(now_s, "stopped", problem, measured, measured_rates, f_meas, point)
         assert box is not None and r1 is not None and r2 is not None and measured is not None and point is not None
@@ -242,6 +252,18 @@ class Controller:
                 return f"stale force: {name} is {age:.2f} s old (limit {p.force_stale_s:g} s)"
             if abs(force.force_n) > p.force_limit_n:
                 return f"force over limit: {name} reads {force.force_n:.0f} N (limit {p.force_limit_n:g} N)"
+        return None
+
+    def _outside_fence(self, inputs: ControllerInputs) -> str | None:
+        """Why the geofence stops the cluster (a finite pose past the workspace's edge by more
+        than geofence_m), or None."""
+        margin = self._params.geofence_m
+        hx, hy = WORKSPACE_HALF_X_M + margin, WORKSPACE_HALF_Y_M + margin
+        for name, pose in (("box", inputs.box), ("robot1", inputs.robot1), ("robot2", inputs.robot2)):
+            if pose is not None and _finite_pose(pose) and (abs(pose.x_m) > hx or abs(pose.y_m) > hy):
+                return (f"geofence: {name} at ({pose.x_m:.2f}, {pose.y_m:.2f}) m is more than {margin:g} m past "
+                        f"the {2 * WORKSPACE_HALF_X_M:g} × {2 * WORKSPACE_HALF_Y_M:g} m workspace's edge; "
+                        f"stopped until a new path is put")
         return None
 
     def _box_omega(self, box: PoseInput) -> float:

@@ -93,6 +93,8 @@ class ControllerParams:
     force_limit_n: float = 250.0  # a plate reading above this stops the controller
     pose_stale_s: float = 0.5
     force_stale_s: float = 1.5
+    geofence_m: float = 0.5  # a body estimated this far past the 13 × 19 m workspace's edge stops
+    # the cluster until a new path is put (the UWB covers the workspace; beyond it are walls)
 
     def replace(self, values: Mapping[str, Any]) -> "ControllerParams":
         """A copy with ``values`` changed, fully validated; raises ParamError (listing every
@@ -193,6 +195,7 @@ _NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
     "force_limit_n": (0.0, 850.0, True),  # the plate reads up to 850 N
     "pose_stale_s": (0.05, 5.0, False),
     "force_stale_s": (0.1, 10.0, False),
+    "geofence_m": (0.0, 5.0, False),
 }
 _SPECS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(ControllerParams))
 

@@ -188,6 +188,25 @@ def test_done_at_the_end_of_the_path_latched_until_a_new_path():
     assert out.mode == "pushing" and out.segment == 0
 
 
+def test_a_body_past_the_geofence_stops_the_cluster_until_a_new_path():
+    ctl = Controller(ControllerParams(), LINE)
+    assert run(ctl, 0.0, 1.0)[-1].mode == "pushing"
+    # the box at x = -6.9 is inside the 0.5 m margin; its robots, 0.41 m behind it, are not
+    assert ctl.step(1.0, in_formation(1.0, box=(-6.4, -7.5, 0.0))).mode == "pushing"
+    out = ctl.step(1.1, in_formation(1.1, box=(-6.9, -7.5, 0.0)))
+    assert out.mode == "stopped" and stopped(out)
+    assert out.reason.startswith("geofence: robot1 at (-7.31, -8.50) m is more than 0.5 m past the 13 × 19 m")
+    assert ctl.step(1.2, in_formation(1.2)).mode == "stopped"  # latched: the cluster would push on outward
+    ctl.set_path(LINE)
+    assert run(ctl, 1.3, 0.5)[-1].mode == "pushing"
+    for box in ((0.0, 9.9, 0.0), (0.0, -10.1, math.pi / 2), (-7.1, -5.0, math.pi)):
+        ctl.set_path(LINE)
+        out = ctl.step(2.0, in_formation(2.0, box=box))
+        assert out.mode == "stopped" and "geofence" in out.reason and stopped(out), box
+    ctl = Controller(ControllerParams(geofence_m=2.0), LINE)  # a wider margin lets it go on
+    assert ctl.step(0.0, in_formation(0.0, box=(-6.9, -7.5, 0.0))).mode == "pushing"
+
+
 def test_polyline_segments_advance_in_the_outputs():
     ctl = Controller(ControllerParams(), polyline([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]]))
     assert run(ctl, 0.0, 0.3, box=(2.0, 0.0, 0.0))[-1].segment == 0

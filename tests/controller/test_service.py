@@ -209,6 +209,27 @@ def test_stops_on_stale_pose_stale_force_and_estop_and_resumes(controller):
         feeder.close()
 
 
+def test_the_geofence_stops_a_cluster_past_the_workspace_edge_until_a_new_path(controller):
+    client, watch, make_feeder = controller
+    client.put("control/path", LINE)
+    feeder = make_feeder()
+    inside = dict(feeder.poses)
+    try:
+        watch.wait_for(lambda s: s.mode == "pushing", what="pushing")
+        # the whole cluster 2.5 m to the left: the box at x = -7.5, 1 m past the edge at -6.5
+        feeder.poses = {b: (x - 2.5, y, th) for b, (x, y, th) in inside.items()}
+        s = watch.wait_for(lambda s: s.mode == "stopped", timeout=2, what="geofence stop")
+        assert s.reason.startswith("geofence: box at (-7.50, -7.50) m") and s.command_v_m_s == [0.0, 0.0]
+        feeder.poses = inside  # back inside: still held, it would only push on outward
+        time.sleep(0.5)
+        assert watch.status.mode == "stopped" and "geofence" in watch.status.reason
+        assert watch.last_cmd("robot1").v_m_s == 0.0 and watch.last_cmd("robot2").v_m_s == 0.0
+        client.put("control/path", LINE)  # a new path releases it
+        watch.wait_for(lambda s: s.mode == "pushing", timeout=3, what="pushing after a new path")
+    finally:
+        feeder.close()
+
+
 def test_bad_settings_exit_2_naming_the_variable(lab):
     import os
     import subprocess
