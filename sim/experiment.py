@@ -13,7 +13,9 @@ runs:
 Nothing on that path knows it is simulated; only the metrics read the truth. As in `lab up
 --sim`, the path is given PATH_DELAY_S (2 s) after the controller first has poses of all three
 bodies and both plate forces, and the run's clock starts then; it ends at the
-scenario's duration, or a second after the controller reports the end of an open path.
+scenario's duration, a second after the controller reports the end of an open path, or once
+the controller's geofence has stopped the cluster and every body is at rest (a body past the
+workspace's edge is reported, `left_workspace` and how far, and the geofence decides).
 
 `run_experiment` returns an `ExperimentResult` (metrics via `sim.metrics.run_metrics`, the time
 series, the real-time factor); `write_figures` draws the thesis's Figures 4.2–4.7 with
@@ -53,6 +55,9 @@ COMMAND_TTL_S = 0.5  # what the controller service stamps on lab/cmd/<robot>
 SAMPLE_PERIOD_S = 0.1
 PLATE_TICK_S = 0.1  # how often the force service checks its plates for staleness  # time series for metrics and figures
 DONE_TAIL_S = 1.0  # keep running this long after the path is done
+# A body past the workspace's edge ends no run: the controller's geofence decides, and once it
+# has stopped the cluster and every body is at rest (below this speed) nothing more will happen.
+AT_REST_M_S = 0.01
 MAX_WARMUP_S = 10.0  # the sensors must be publishing within this
 PATH_DELAY_S = 2.0  # the path is given this long after every pose and force first arrived
 
@@ -125,6 +130,9 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
     done_at: float | None = None
     last_out = None
     left_workspace = False
+    outside_max_m = 0.0  # the farthest a body's centre came past the workspace's edge
+    geofence_at: float | None = None
+    at_rest = False
     t_path: float | None = None  # when the path was given: the run's time origin
     inputs_since: float | None = None
     pushing_since: float | None = None
@@ -218,8 +226,14 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
             next_sample = now + SAMPLE_PERIOD_S
             box = world.truth("box")
             r1, r2 = world.truth("robot1"), world.truth("robot2")
-            if not world.in_workspace():
-                left_workspace = True
+            bodies = (box, r1, r2)
+            ws = scenario.physics.workspace
+            overrun = max(ws.overrun_m(b.x_m, b.y_m) for b in bodies)
+            outside_max_m = max(outside_max_m, overrun)
+            left_workspace = left_workspace or overrun > 0.0
+            if geofence_at is None and last_out is not None and last_out.reason.startswith("geofence"):
+                geofence_at = now - t_path
+            at_rest = all(math.hypot(b.vx_m_s, b.vy_m_s) < AT_REST_M_S for b in bodies)
             series.t.append(now - t_path)
             series.crosstrack_true_m.append(_true_crosstrack(truth_path, box.x_m, box.y_m))
             meas = last_out.crosstrack_m if last_out is not None and last_out.crosstrack_m is not None else math.nan
@@ -245,7 +259,7 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
                 unwrapped[1] = a
         if done_at is not None and now - t_path >= done_at + DONE_TAIL_S:
             break
-        if left_workspace:
+        if geofence_at is not None and at_rest:
             break
 
     wall = time.perf_counter() - wall0
@@ -259,10 +273,12 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
         force_measured_n=np.asarray(series.force_measured_n),
     )
     laps = abs(unwrapped[0]) / math.tau if isinstance(path, Circle) else None
+    # a body briefly past the edge (inside the geofence's margin) spoils no run; the geofence
+    # stops it for good, so a tripped run never reaches the end of its path or its lap
     if isinstance(path, Circle):
-        completed = not left_workspace and laps is not None and laps >= 1.0
+        completed = laps is not None and laps >= 1.0
     else:
-        completed = done_at is not None and not left_workspace
+        completed = done_at is not None
     metrics.update(
         scenario=scenario.name,
         controller=scenario.controller,
@@ -272,6 +288,8 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
         done_at_s=None if done_at is None else round(done_at, 3),
         laps=None if laps is None else round(laps, 3),
         left_workspace=left_workspace,
+        outside_workspace_max_m=round(outside_max_m, 3),
+        geofence_stop_s=None if geofence_at is None else round(geofence_at, 3),
         pushing_from_s=None if pushing_since is None else round(pushing_since, 3),
         stopped_after_push_s=round(stopped_after_push_s, 3),
         formation_breaks=formation_breaks,

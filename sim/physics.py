@@ -129,6 +129,10 @@ class WorkspaceParams:
     def contains(self, x_m: float, y_m: float) -> bool:
         return abs(x_m) <= self.size_x_m / 2.0 and abs(y_m) <= self.size_y_m / 2.0
 
+    def overrun_m(self, x_m: float, y_m: float) -> float:
+        """How far (x, y) lies past the nearest edge, metres (0 inside)."""
+        return max(abs(x_m) - self.size_x_m / 2.0, abs(y_m) - self.size_y_m / 2.0, 0.0)
+
 
 @dataclass(frozen=True)
 class PhysicsParams:

@@ -148,3 +148,18 @@ def test_formation_breaks_and_reforming_time_are_counted_from_the_modes():
     assert result.metrics["reforming_s"] == pytest.approx(reforming, abs=0.05) and reforming > 1.0
     line = run_experiment(short_line(1, 25.0)).metrics
     assert line["formation_breaks"] == 0 and line["reforming_s"] == 0.0
+
+
+def test_the_geofence_stops_a_cluster_pushed_out_of_the_workspace_and_a_body_just_past_the_edge_ends_no_run():
+    import math
+
+    # the box faces away from its path 1 m from the workspace's left edge: no room to turn
+    out = run_experiment(builtin("line").with_overrides(seed=1, start=(-5.5, -7.5, math.pi)), keep_series=False).metrics
+    assert out["left_workspace"] and not out["completed"]
+    assert out["final_mode"] == "stopped" and out["final_reason"].startswith("geofence: ")
+    assert out["duration_s"] <= out["geofence_stop_s"] + 3.0  # every body at rest within 3 s of the trip
+    assert 0.5 < out["outside_workspace_max_m"] < 1.0  # the fence's 0.5 m, the estimate's lag, the braking
+    # 2 m from the edge it turns round a little past it, inside the fence's margin, and pushes on
+    back = run_experiment(builtin("line").with_overrides(seed=1, start=(-4.5, -7.5, math.pi)), keep_series=False).metrics
+    assert back["left_workspace"] and 0.0 < back["outside_workspace_max_m"] < 0.5
+    assert back["geofence_stop_s"] is None and back["completed"] and back["final_mode"] == "done"
