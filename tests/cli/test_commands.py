@@ -9,6 +9,7 @@ import threading
 import time
 
 import pytest
+import zenoh
 
 from ops.topics import RateMeter, classify, relative_key
 from ops import CommandError
@@ -161,8 +162,9 @@ def test_echo_marks_invalid_messages_and_times_out(lab, cli):
 
     def later():
         time.sleep(0.8)
-        raw.put("lab/pose/box", b'{"t": 1, "seq": 0}')
-        raw.put("lab/pose/box", codec.encode(_pose(), 1))
+        block = zenoh.CongestionControl.BLOCK  # a session put's default, DROP, may shed under load
+        raw.put("lab/pose/box", b'{"t": 1, "seq": 0}', congestion_control=block)
+        raw.put("lab/pose/box", codec.encode(_pose(), 1), congestion_control=block)
 
     threading.Thread(target=later, daemon=True).start()
     out = cli("echo", "pose/box", "-n", "1", "--timeout", "5")

@@ -190,12 +190,17 @@ def test_bad_command_payloads_are_rejected_and_do_not_move_a_robot(lab, modem):
            b'{"t": 1, "seq": 0, "robot": "robot1", "v_m_s": 0.1, "omega_rad_s": 0, "ttl_s": 99}',
            b'{"t": 1, "seq": 0, "robot": "robot1", "v_m_s": "fast", "omega_rad_s": 0, "ttl_s": 1}',
            b"\xff\xfe" * 100, b"[" * 100_000]
-    for payload in bad:
-        raw.put("lab/cmd/robot1", payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+    for payload in bad:  # BLOCK, as our publishers do: zenoh's default may drop a put on a busy machine
+        raw.put("lab/cmd/robot1", payload, encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK)
     client.put("cmd/robot9", VelocityCommand(t=time.time(), robot="robot9", v_m_s=0.1, omega_rad_s=0, ttl_s=1))
     client.put("cmd/robot1", VelocityCommand(t=time.time(), robot="robot2", v_m_s=0.1, omega_rad_s=0, ttl_s=1))
-    time.sleep(0.5)
-    assert status(client).counters["rejected"] - before == len(bad) + 2
+    expected = len(bad) + 2
+    deadline = time.monotonic() + 5.0
+    while status(client).counters["rejected"] - before < expected and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(0.3)  # and no more than that
+    assert status(client).counters["rejected"] - before == expected
     assert not any(moving(f) for _, f in basicx_frames(modem.received))
     t_good = time.monotonic()
     client.put("cmd/robot1", VelocityCommand(t=time.time(), robot="robot1", v_m_s=0.03, omega_rad_s=0, ttl_s=1))

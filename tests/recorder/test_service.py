@@ -9,6 +9,7 @@ import signal
 import time
 
 import pytest
+import zenoh
 
 from schemas import codec
 from schemas.messages import History, Path, Pose2D, RecorderControl, RecorderSessions, ServiceStatus
@@ -134,7 +135,7 @@ def test_sequence_gaps_show_in_status_and_session_metadata(recorder):
     _control(client, "start", "lossy")
     raw = client.session
     for seq in (0, 1, 2, 6, 7, 9):  # 3, 4, 5 and 8 never sent: four lost
-        raw.put("lab/pose/box", codec.encode(_pose(), seq))
+        raw.put("lab/pose/box", codec.encode(_pose(), seq), congestion_control=zenoh.CongestionControl.BLOCK)  # never shed
     wait_for(lambda: _status(client).detail["session_messages"] >= 6, what="6 messages recorded")
     status = _status(client)
     assert status.detail["lost"] == 4 and status.detail["gaps"] == {"pose/box": 4}

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from schemas.messages import Pose2D, ServiceStatus, TagEstimate, TagFix, VelocityCommand
 from services.bus import SettingsError
@@ -175,9 +176,10 @@ def test_commands_reach_the_robot_filter_and_a_mismatched_one_is_refused(lab, hu
     for _ in range(3):
         pub.put(VelocityCommand(t=time.time(), robot="robot1", v_m_s=0.2, omega_rad_s=0.1, ttl_s=0.5))
     client.put("cmd/robot2", VelocityCommand(t=time.time(), robot="robot1", v_m_s=0.2, omega_rad_s=0.0, ttl_s=0.5))
-    client.session.put("lab/cmd/robot1", b'{"t": 1, "robot": "robot1"}')  # not a VelocityCommand
+    client.session.put("lab/cmd/robot1", b'{"t": 1, "robot": "robot1"}',  # not a VelocityCommand
+                       congestion_control=zenoh.CongestionControl.BLOCK)  # never shed under load
     deadline = time.monotonic() + 5
-    while (st := status(client)).counters.get("commands", 0) < 3:
+    while (st := status(client)).counters.get("commands", 0) < 3 or st.counters.get("rejected", 0) < 2:
         assert time.monotonic() < deadline, st.counters
     assert st.counters["commands"] == 3
     assert st.detail["tracker"].get("commands_refused", 0) == 0 and st.detail["lines"]["commands_mismatched"] == 1
