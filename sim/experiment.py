@@ -231,9 +231,9 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
             overrun = max(ws.overrun_m(b.x_m, b.y_m) for b in bodies)
             outside_max_m = max(outside_max_m, overrun)
             left_workspace = left_workspace or overrun > 0.0
-            if geofence_at is None and last_out is not None and last_out.reason.startswith("geofence"):
+            if geofence_at is None and controller.geofence_reason is not None:
                 geofence_at = now - t_path
-            at_rest = all(math.hypot(b.vx_m_s, b.vy_m_s) < AT_REST_M_S for b in bodies)
+            at_rest = geofence_at is not None and all(math.hypot(b.vx_m_s, b.vy_m_s) < AT_REST_M_S for b in bodies)
             series.t.append(now - t_path)
             series.crosstrack_true_m.append(_true_crosstrack(truth_path, box.x_m, box.y_m))
             meas = last_out.crosstrack_m if last_out is not None and last_out.crosstrack_m is not None else math.nan
@@ -259,7 +259,7 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
                 unwrapped[1] = a
         if done_at is not None and now - t_path >= done_at + DONE_TAIL_S:
             break
-        if geofence_at is not None and at_rest:
+        if at_rest:  # the geofence stopped the cluster and nothing moves any more
             break
 
     wall = time.perf_counter() - wall0

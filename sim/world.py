@@ -72,8 +72,9 @@ def start_poses(scenario: Scenario, d_m: float) -> dict[str, BodyPose]:
 
 
 def check_start(scenario: Scenario, d_m: float) -> dict[str, BodyPose]:
-    """The start poses, or ScenarioError when a body would start outside the workspace (the
-    run would end before it began: a run ends when a body leaves it)."""
+    """The start poses, or ScenarioError when a body would start outside the workspace (an
+    experiment starts inside the tracked area; the controller's geofence would stop it at once
+    or leave it to push on from outside)."""
     poses = start_poses(scenario, d_m)
     ws = scenario.physics.workspace
     for name, pose in poses.items():

@@ -168,6 +168,11 @@ class Controller:
         return self._tracker.path if self._tracker is not None else None
 
     @property
+    def geofence_reason(self) -> str | None:
+        """Why the geofence holds the cluster stopped (until a new path), or None."""
+        return self._fenced
+
+    @property
     def segment(self) -> int:
         return self._tracker.segment if self._tracker is not None else 0
 
