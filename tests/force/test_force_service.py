@@ -17,6 +17,7 @@ import pytest
 from schemas.messages import Force, ForceReading, ForceTare, ServiceStatus
 from services.force.protocol import encode_reading
 from tests.support.device import DeviceStandIn
+from tests.support.memory import settled_rss_kb
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -156,11 +157,6 @@ def test_a_silent_plate_is_flagged_stale(lab, modem, tmp_path):
     assert 1.4 <= waited <= 1.8 and m.force_n == 20.0
 
 
-def _rss_kb(pid: int) -> int:
-    with open(f"/proc/{pid}/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
-
-
 def test_a_burst_of_bad_lines_is_counted_line_for_line_and_memory_stays_flat(lab, modem, tmp_path):
     force = start_force(lab, modem, tmp_path / "tare.json")
     client = lab.client()
@@ -175,14 +171,14 @@ def test_a_burst_of_bad_lines_is_counted_line_for_line_and_memory_stays_flat(lab
         heard.wait(lambda h: any(m.force_n == float(value) for m in live(h, "robot1")), timeout=30)
 
     send_burst_then_good("50.00")
-    rss_after_first = _rss_kb(force.proc.pid)
+    rss_after_first = settled_rss_kb(force.proc.pid)
     for value in ("51.00", "52.00", "53.00"):
         send_burst_then_good(value)
     st = status(client)
     assert st.counters["lines_rejected"] == 40_000
     assert st.counters["reject_overlong"] == 4_000
     assert st.detail["lines"]["accepted"] == 4
-    growth = _rss_kb(force.proc.pid) - rss_after_first
+    growth = settled_rss_kb(force.proc.pid) - rss_after_first
     assert growth < 2048, f"the force service grew by {growth} kB over 30,000 bad lines"
 
 

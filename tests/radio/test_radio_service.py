@@ -19,6 +19,7 @@ from schemas.messages import EStop, RadioFrame, ServiceStatus, VelocityCommand
 from services.radio import aria, basicx
 from services.serial_link import LineFramer
 from tests.support.device import DeviceStandIn
+from tests.support.memory import settled_rss_kb
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -207,11 +208,6 @@ def test_bad_command_payloads_are_rejected_and_do_not_move_a_robot(lab, modem):
     modem.wait_for(lambda rx: any(t > t_good and moving(f) and f.addr == 1 for t, f in basicx_frames(rx)))
 
 
-def _rss_kb(pid: int) -> int:
-    with open(f"/proc/{pid}/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
-
-
 def test_a_burst_of_10000_bad_commands_is_counted_and_memory_stays_flat(lab, modem):
     import zenoh
 
@@ -233,7 +229,7 @@ def test_a_burst_of_10000_bad_commands_is_counted_and_memory_stays_flat(lab, mod
     while status(client).counters["rejected"] - before < 10_000:
         assert time.monotonic() < deadline
         time.sleep(0.2)
-    rss = _rss_kb(radio.proc.pid)
+    rss = settled_rss_kb(radio.proc.pid)
     for _ in range(4):
         burst()
     while status(client).counters["rejected"] - before < 50_000:
@@ -242,7 +238,7 @@ def test_a_burst_of_10000_bad_commands_is_counted_and_memory_stays_flat(lab, mod
     assert status(client).counters["rejected"] - before == 50_000
     # 40,000 more bad commands: a leak of 80 bytes each would be 3 MB; the allocators' own
     # swings (zenoh's buffers, Python's arenas) measured -1.2 to +2.3 MB over 20,000 with none
-    assert _rss_kb(radio.proc.pid) - rss < 3072
+    assert settled_rss_kb(radio.proc.pid) - rss < 3072
     assert not any(moving(f) for _, f in basicx_frames(modem.received))
     t_good = time.monotonic()
     client.put("cmd/robot1", VelocityCommand(t=time.time(), robot="robot1", v_m_s=0.03, omega_rad_s=0, ttl_s=1))

@@ -23,6 +23,7 @@ from services.uwb.bodies import DEFAULT_BODY_MAP
 from services.uwb.service import UwbConfig
 from services.uwb.dart import encode_line
 from tests.support.device import DeviceStandIn
+from tests.support.memory import settled_rss_kb
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SCENE = {"robot1": (0.0, -5.6, 0.0), "robot2": (0.0, -4.4, 0.0), "box": (1.0, -5.0, 0.0)}
@@ -129,11 +130,6 @@ def start_uwb(lab, hub, **env):
     return child
 
 
-def _rss_kb(pid: int) -> int:
-    with open(f"/proc/{pid}/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
-
-
 def test_hub_lines_become_fixes_estimates_and_poses_and_garbage_is_counted(lab, hub):
     start_uwb(lab, hub)
     client = lab.client()
@@ -201,7 +197,7 @@ def test_a_burst_of_10000_bad_lines_is_counted_and_memory_stays_flat(lab, hub):
         heard.wait(lambda h: any(m.hub_time_s == marker for m in h.raw), timeout=30, what=f"the fixes after burst {n}")
 
     burst_then_good(1)
-    rss_after_first = _rss_kb(uwb.proc.pid)
+    rss_after_first = settled_rss_kb(uwb.proc.pid)
     for n in (2, 3):
         burst_then_good(n)
     st = status(client)
@@ -210,7 +206,7 @@ def test_a_burst_of_10000_bad_lines_is_counted_and_memory_stays_flat(lab, hub):
     assert st.counters["reject_unknown_tag"] == 3_000
     assert st.counters["errors"] == 0
     assert heard.fresh_poses("box") and heard.fresh_poses("robot2")
-    growth = _rss_kb(uwb.proc.pid) - rss_after_first
+    growth = settled_rss_kb(uwb.proc.pid) - rss_after_first
     assert growth < 2048, f"the uwb service grew by {growth} kB over 20,000 bad lines"
 
 
