@@ -17,7 +17,7 @@ import pytest
 from schemas.messages import Force, ForceReading, ForceTare, ServiceStatus
 from services.force.protocol import encode_reading
 from tests.support.device import DeviceStandIn
-from tests.support.memory import settled_rss_kb
+from tests.support.memory import growth_per_round_kb
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -157,7 +157,7 @@ def test_a_silent_plate_is_flagged_stale(lab, modem, tmp_path):
     assert 1.4 <= waited <= 1.8 and m.force_n == 20.0
 
 
-def test_a_burst_of_bad_lines_is_counted_line_for_line_and_memory_stays_flat(lab, modem, tmp_path):
+def test_bursts_of_bad_lines_are_counted_line_for_line_and_memory_stays_flat(lab, modem, tmp_path):
     force = start_force(lab, modem, tmp_path / "tare.json")
     client = lab.client()
     heard = Listener(client)
@@ -166,20 +166,18 @@ def test_a_burst_of_bad_lines_is_counted_line_for_line_and_memory_stays_flat(lab
            b"!" + b"7" * 300, b"garbage", b""]
     burst = b"".join(bad[i % len(bad)] + b"\r\n" for i in range(10_000))
 
-    def send_burst_then_good(value: str) -> None:
-        modem.send(burst + f"!{value}\r\n".encode())
-        heard.wait(lambda h: any(m.force_n == float(value) for m in live(h, "robot1")), timeout=30)
+    def send_burst_then_good(n: int) -> None:
+        value = 50.0 + n  # a good reading no other round sent
+        modem.send(burst + f"!{value:.2f}\r\n".encode())
+        heard.wait(lambda h: any(m.force_n == value for m in live(h, "robot1")), timeout=30)
 
-    send_burst_then_good("50.00")
-    rss_after_first = settled_rss_kb(force.proc.pid)
-    for value in ("51.00", "52.00", "53.00"):
-        send_burst_then_good(value)
+    growth, readings = growth_per_round_kb(force.proc.pid, send_burst_then_good)
     st = status(client)
-    assert st.counters["lines_rejected"] == 40_000
-    assert st.counters["reject_overlong"] == 4_000
-    assert st.detail["lines"]["accepted"] == 4
-    growth = settled_rss_kb(force.proc.pid) - rss_after_first
-    assert growth < 2048, f"the force service grew by {growth} kB over 30,000 bad lines"
+    assert st.counters["lines_rejected"] == 90_000
+    assert st.counters["reject_overlong"] == 9_000
+    assert st.detail["lines"]["accepted"] == 9
+    # a leak of 40 bytes a line would be 400 kB a round
+    assert growth < 400, f"the force service grew by {growth} kB a round of 10,000 bad lines: {readings} kB"
 
 
 def test_a_vanished_modem_is_reopened_and_the_status_says_so(lab, tmp_path):

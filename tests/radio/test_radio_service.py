@@ -19,7 +19,7 @@ from schemas.messages import EStop, RadioFrame, ServiceStatus, VelocityCommand
 from services.radio import aria, basicx
 from services.serial_link import LineFramer
 from tests.support.device import DeviceStandIn
-from tests.support.memory import settled_rss_kb
+from tests.support.memory import growth_per_round_kb
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -208,7 +208,7 @@ def test_bad_command_payloads_are_rejected_and_do_not_move_a_robot(lab, modem):
     modem.wait_for(lambda rx: any(t > t_good and moving(f) and f.addr == 1 for t, f in basicx_frames(rx)))
 
 
-def test_a_burst_of_10000_bad_commands_is_counted_and_memory_stays_flat(lab, modem):
+def test_bursts_of_10000_bad_commands_are_counted_and_memory_stays_flat(lab, modem):
     import zenoh
 
     radio = start_radio(lab, modem)
@@ -219,26 +219,19 @@ def test_a_burst_of_10000_bad_commands_is_counted_and_memory_stays_flat(lab, mod
     bad = [b"not json", b'{"t": 1, "seq": 0, "robot": "robot1", "v_m_s": NaN, "omega_rad_s": 0, "ttl_s": 1}',
            b'{"t": 1, "seq": 0, "robot": "robot1", "v_m_s": 0.1, "omega_rad_s": 0, "ttl_s": 0}', b"\xc3\x28", b"{}"]
     before = status(client).counters["rejected"]
+    deadline = time.monotonic() + 90
 
-    def burst() -> None:
+    def feed_round(n: int) -> None:
         for i in range(10_000):
             pub.put(bad[i % len(bad)])
+        while status(client).counters["rejected"] - before < 10_000 * (n + 1):
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
 
-    burst()
-    deadline = time.monotonic() + 60
-    while status(client).counters["rejected"] - before < 10_000:
-        assert time.monotonic() < deadline
-        time.sleep(0.2)
-    rss = settled_rss_kb(radio.proc.pid)
-    for _ in range(4):
-        burst()
-    while status(client).counters["rejected"] - before < 50_000:
-        assert time.monotonic() < deadline
-        time.sleep(0.2)
-    assert status(client).counters["rejected"] - before == 50_000
-    # 40,000 more bad commands: a leak of 80 bytes each would be 3 MB; the allocators' own
-    # swings (zenoh's buffers, Python's arenas) measured -1.2 to +2.3 MB over 20,000 with none
-    assert settled_rss_kb(radio.proc.pid) - rss < 3072
+    growth, readings = growth_per_round_kb(radio.proc.pid, feed_round)
+    assert status(client).counters["rejected"] - before == 90_000
+    # a leak of 40 bytes a command would be 400 kB a round
+    assert growth < 400, f"the radio grew by {growth} kB a round of 10,000 bad commands: {readings} kB"
     assert not any(moving(f) for _, f in basicx_frames(modem.received))
     t_good = time.monotonic()
     client.put("cmd/robot1", VelocityCommand(t=time.time(), robot="robot1", v_m_s=0.03, omega_rad_s=0, ttl_s=1))

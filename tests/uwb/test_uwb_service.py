@@ -23,7 +23,7 @@ from services.uwb.bodies import DEFAULT_BODY_MAP
 from services.uwb.service import UwbConfig
 from services.uwb.dart import encode_line
 from tests.support.device import DeviceStandIn
-from tests.support.memory import settled_rss_kb
+from tests.support.memory import growth_per_round_kb
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SCENE = {"robot1": (0.0, -5.6, 0.0), "robot2": (0.0, -4.4, 0.0), "box": (1.0, -5.0, 0.0)}
@@ -182,7 +182,7 @@ def test_commands_reach_the_robot_filter_and_a_mismatched_one_is_refused(lab, hu
     assert st.counters["rejected"] == 2  # the mismatched command and the bad payload
 
 
-def test_a_burst_of_10000_bad_lines_is_counted_and_memory_stays_flat(lab, hub):
+def test_bursts_of_10000_bad_lines_are_counted_and_memory_stays_flat(lab, hub):
     uwb = start_uwb(lab, hub)
     client = lab.client()
     heard = Listener(client)
@@ -196,18 +196,15 @@ def test_a_burst_of_10000_bad_lines_is_counted_and_memory_stays_flat(lab, hub):
         hub.send(scene_lines(rng, marker))  # the next good lines are used: they come out as fixes
         heard.wait(lambda h: any(m.hub_time_s == marker for m in h.raw), timeout=30, what=f"the fixes after burst {n}")
 
-    burst_then_good(1)
-    rss_after_first = settled_rss_kb(uwb.proc.pid)
-    for n in (2, 3):
-        burst_then_good(n)
+    growth, readings = growth_per_round_kb(uwb.proc.pid, burst_then_good)
     st = status(client)
-    assert st.counters["lines_rejected"] == 30_000
-    assert st.counters["reject_too_long"] == 3_000
-    assert st.counters["reject_unknown_tag"] == 3_000
+    assert st.counters["lines_rejected"] == 90_000
+    assert st.counters["reject_too_long"] == 9_000
+    assert st.counters["reject_unknown_tag"] == 9_000
     assert st.counters["errors"] == 0
     assert heard.fresh_poses("box") and heard.fresh_poses("robot2")
-    growth = settled_rss_kb(uwb.proc.pid) - rss_after_first
-    assert growth < 2048, f"the uwb service grew by {growth} kB over 20,000 bad lines"
+    # a leak of 40 bytes a line would be 400 kB a round
+    assert growth < 400, f"the uwb service grew by {growth} kB a round of 10,000 bad lines: {readings} kB"
 
 
 def test_a_hub_that_goes_away_and_comes_back_is_survived(lab):
