@@ -35,6 +35,8 @@ import pymunk
 # (pymunk is pinned in constraints.txt; tests/sim checks these against the properties).
 from pymunk._chipmunk_cffi import lib as _cp
 
+from services.controller.paths import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
+
 G = 9.81  # m/s²
 ROBOTS = ("robot1", "robot2")
 BODIES = ("robot1", "robot2", "box")
@@ -119,12 +121,13 @@ class RobotParams:
 
 @dataclass(frozen=True)
 class WorkspaceParams:
-    """The 13 × 19 m test area (the UWB receivers' coverage), origin at its centre. It has no
-    walls: the box starting at y = −7.5 already spans y −9.5 … −5.5. ``contains`` tells an
-    experiment whether a body has left the tracked area."""
+    """The 13 × 19 m test area (the UWB receivers' coverage), origin at its centre: the size the
+    controller's geofence and path checks use. It has no walls: the box starting at y = −7.5
+    already spans y −9.5 … −5.5. ``contains`` tells an experiment whether a body has left the
+    tracked area."""
 
-    size_x_m: float = 13.0
-    size_y_m: float = 19.0
+    size_x_m: float = 2 * WORKSPACE_HALF_X_M
+    size_y_m: float = 2 * WORKSPACE_HALF_Y_M
 
     def contains(self, x_m: float, y_m: float) -> bool:
         return abs(x_m) <= self.size_x_m / 2.0 and abs(y_m) <= self.size_y_m / 2.0
