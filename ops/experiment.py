@@ -70,14 +70,10 @@ def build_scenario(args: argparse.Namespace):
         scenario = resolve(args.scenario).with_overrides(
             seed=args.seed, duration_s=args.duration, noise=args.noise, outliers=args.outliers, mass_kg=args.mass,
             mu_floor=args.friction, start=parse_start(args.start) if args.start else None, controller=args.controller,
+            controller_params=parse_sets(args.set),
         )
     except ScenarioError as exc:
         raise CommandError(str(exc)) from None
-    sets = parse_sets(args.set)
-    if sets:
-        from dataclasses import replace
-
-        scenario = replace(scenario, controller_params={**scenario.controller_params, **sets})
     return scenario
 
 

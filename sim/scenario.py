@@ -52,7 +52,8 @@ class Scenario:
 
     def with_overrides(self, **changes: Any) -> "Scenario":
         """The command-line flags: seed, duration_s, noise (σ m), outliers (fraction),
-        mass_kg, mu_floor, start (x, y, θ), controller."""
+        mass_kg, mu_floor, start (x, y, θ), controller, and controller_params (`--set`, merged
+        over the scenario's own; checked when the run builds its ControllerParams)."""
         s = self
         if changes.get("seed") is not None:
             s = replace(s, seed=int(changes["seed"]))
@@ -60,6 +61,8 @@ class Scenario:
             s = replace(s, duration_s=_positive("duration", changes["duration_s"]))
         if changes.get("controller") is not None:
             s = replace(s, controller=_choice("controller", changes["controller"], CONTROLLERS))
+        if changes.get("controller_params"):
+            s = replace(s, controller_params={**s.controller_params, **changes["controller_params"]})
         uwb = {}
         if changes.get("noise") is not None:
             uwb["sigma_m"] = _at_least("noise", changes["noise"], 0.0)

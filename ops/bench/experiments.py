@@ -45,9 +45,7 @@ def job_scenario(name: str, law: str, seed: int, sets: dict, noise_free: bool = 
 
     from sim.scenario import builtin
 
-    scenario = builtin(name).with_overrides(seed=seed, controller=law)
-    if sets:
-        scenario = replace(scenario, controller_params={**scenario.controller_params, **sets})
+    scenario = builtin(name).with_overrides(seed=seed, controller=law, controller_params=sets)
     if noise_free:
         scenario = replace(scenario, uwb=replace(scenario.uwb, **NOISE_FREE_UWB))
     return scenario

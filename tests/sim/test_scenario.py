@@ -93,6 +93,9 @@ def test_command_line_overrides():
     with pytest.raises(ScenarioError, match="outliers"):
         builtin("line").with_overrides(outliers=1.5)
     assert parse_scenario({"base": "circle"}).path.kind == "circle"
+    # --set merges over the scenario's own controller parameters
+    own = parse_scenario({"base": "line", "controller_params": {"k_h": 30.0, "lookahead_m": 0.6}})
+    assert own.with_overrides(controller_params={"k_h": 50.0}).controller_params == {"k_h": 50.0, "lookahead_m": 0.6}
 
 
 def test_the_shipped_scenario_files_load():
