@@ -1,7 +1,7 @@
 """Top-down rigid-body physics of the lab (pymunk, SI units): the 4 m box on the floor, two
 Pioneer 3-AT robots with compliant force plates, the 13 × 19 m workspace.
 
-What is modelled, and why (see README "Simulator and experiments" and facts.md):
+What is modelled, and why (see docs/simulator.md):
 
 - **Box floor friction** is Coulomb friction spread along the box's length: ``n_friction_points``
   pivot joints from the static floor to points evenly spaced along the box, each a velocity
@@ -143,7 +143,7 @@ class PhysicsParams:
     robot: RobotParams = field(default_factory=RobotParams)
     workspace: WorkspaceParams = field(default_factory=WorkspaceParams)
     # 120 Hz: steps four and eight times finer give the same push (tests/sim/test_physics.py)
-    # and the same closed-loop figures within their seed-to-seed spread (README)
+    # and the same closed-loop figures within their seed-to-seed spread (docs/simulator.md)
     dt_s: float = 1.0 / 120.0
     iterations: int = 20
 

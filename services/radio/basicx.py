@@ -1,7 +1,7 @@
 """The ASCII line protocol between the radio service and the BasicX boards on the robots, which
 turn it into Pioneer motor commands (thesis §3.3: one Ricochet modem on the lab side, one on
-each robot, every board hearing every frame). The full specification is in the README
-("Radio service"); in short, one frame per line:
+each robot, every board hearing every frame). The full specification is in docs/services/radio.md
+("Protocol: BasicX"); in short, one frame per line:
 
     $<addr>,<seq>,<kind>,<v_mm_s>,<omega_mrad_s>*<crc>\\r\\n      e.g.  $1,42,V,250,-100*8D7F
 
