@@ -1,8 +1,10 @@
 """`lab estop [--reason TEXT]` engages the emergency stop; `lab estop --release` releases it.
-Both put a `clusterbus.EStop.v1` on `lab/estop` (latched by the controller and the radio until
-released), three times 50 ms apart so a single lost sample cannot swallow it, then check that a
-service that acts on it — the radio or the controller — is alive. When none is, the exit status
-is 1: nobody heard the e-stop. It never sends motion commands itself.
+
+An engage is a `clusterbus.EStop.v1` put on `lab/estop` with a fresh id, three times 50 ms apart
+so that a single lost sample cannot swallow it. A release first asks every latch holder (radio,
+controller) which engages are in force and puts one release naming each. Either way the command
+then asks every holder until each says the state took, and exits 1 naming any that did not (or
+when no holder is alive at all). It never sends motion commands itself.
 """
 
 from __future__ import annotations
@@ -11,39 +13,95 @@ import argparse
 import socket
 import sys
 import time
+import uuid
 
 from ops import CommandError
 from ops.client import cli_node
 from schemas.messages import EStop
+from services.estop import MAX_AHEAD_S
 
-ACTORS = ("radio", "controller")  # services that stop the robots on an e-stop
+HOLDERS = ("radio", "controller")  # services that hold the latch and stop the robots
 REPEATS = 3
 REPEAT_GAP_S = 0.05
+CONFIRM_S = 3.0  # a holder that missed the put catches up at its next re-sync (1 s)
+ASK_TIMEOUT_S = 0.5
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
-    engaged = not args.release
-    reason = args.reason or ("released from the command line" if args.release else "operator e-stop from the command line")
-    msg = EStop(t=time.time(), engaged=engaged, reason=reason[:256], source=f"lab-cli@{socket.gethostname()}"[:64])
+    source = f"lab-cli@{socket.gethostname()}"[:64]
     with cli_node() as node:
-        for i in range(REPEATS):
+        if args.release:
+            return _release(node, (args.reason or "released from the command line")[:256], source)
+        return _engage(node, (args.reason or "operator e-stop from the command line")[:256], source)
+
+
+def _engage(node, reason: str, source: str) -> int:
+    engage_id = uuid.uuid4().hex[:16]
+    _put_repeated(node, [EStop(t=time.time(), engaged=True, reason=reason, source=source, id=engage_id)])
+    expected = set(node.alive(timeout=1.0)) & set(HOLDERS)
+    answers = _confirm(node, expected, lambda a: any(e["id"] == engage_id for e in a.active or ()))
+    return _report(node, "E-STOP ENGAGED", reason, expected, answers, lambda a: a.engaged)
+
+
+def _release(node, reason: str, source: str) -> int:
+    expected = set(node.alive(timeout=1.0)) & set(HOLDERS)
+    answers = _ask(node)
+    keys = list(dict.fromkeys(e["key"] for a in answers.values() for e in a.active or ()))
+    releases = [EStop(t=time.time(), engaged=False, reason=reason, source=source, clears=k) for k in keys]
+    if releases:
+        _put_repeated(node, releases)
+    answers = _confirm(node, expected | set(answers), lambda a: not a.engaged)
+    return _report(node, "e-stop released", reason, expected | set(answers), answers, lambda a: not a.engaged)
+
+
+def _put_repeated(node, msgs: list[EStop]) -> None:
+    for i in range(REPEATS):
+        if i:
+            time.sleep(REPEAT_GAP_S)
+        for msg in msgs:
             node.put("estop", msg)
-            if i < REPEATS - 1:
-                time.sleep(REPEAT_GAP_S)
-        alive = node.alive(timeout=1.0)
-    listening = [a for a in ACTORS if a in alive]
-    what = "E-STOP ENGAGED" if engaged else "e-stop released"
-    if not listening:
-        raise CommandError(
-            f"{what} on {node.key('estop')}, but no {' or '.join(ACTORS)} service is alive to act on it "
-            f"(alive: {', '.join(alive) or 'none'})"
-        )
-    print(f"{what} ({reason}); heard by {', '.join(listening)}", file=sys.stdout)
-    return 0
+
+
+def _ask(node) -> dict[str, EStop]:
+    return {m.holder: m for _k, m in node.get("estop", EStop, timeout=ASK_TIMEOUT_S) if m.holder}
+
+
+def _confirm(node, expected: set[str], took) -> dict[str, EStop]:
+    """The holders' latest answers, asked until every expected holder's satisfies ``took`` or
+    CONFIRM_S passes."""
+    deadline = time.monotonic() + CONFIRM_S
+    answers: dict[str, EStop] = {}
+    while True:
+        answers.update(_ask(node))
+        if all(h in answers and took(answers[h]) for h in expected | set(answers)) or time.monotonic() >= deadline:
+            return answers
+        time.sleep(0.1)
+
+
+def _report(node, what: str, reason: str, expected: set[str], answers: dict[str, EStop], took) -> int:
+    holders = sorted(expected | set(answers))
+    if not holders:
+        raise CommandError(f"{what} on {node.key('estop')}, but no {' or '.join(HOLDERS)} service is alive to act on it")
+    missing = [h for h in holders if h not in answers or not took(answers[h])]
+    if not missing:
+        print(f"{what} ({reason}); confirmed by {', '.join(holders)}", file=sys.stdout)
+        return 0
+    problems = []
+    for h in missing:
+        a = answers.get(h)
+        if a is None:
+            problems.append(f"{h}: no answer")
+            continue
+        ahead = time.time() - a.t
+        hint = f"; this computer's clock is {ahead:.0f} s ahead of {h}'s, and it refuses releases stamped " \
+               f"more than {MAX_AHEAD_S:g} s ahead" if ahead > MAX_AHEAD_S else ""
+        state = f"still engaged: {a.reason} ({a.source})" if a.engaged else "released"
+        problems.append(f"{h}: {state}{hint}")
+    raise CommandError(f"{what}? NOT confirmed by {'; '.join(problems)}")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("estop", help="engage the emergency stop (or --release it)")
-    p.add_argument("--release", action="store_true", help="release a latched e-stop")
+    p = sub.add_parser("estop", help="engage the emergency stop (or --release it); confirms with every latch holder")
+    p.add_argument("--release", action="store_true", help="release every engage in force")
     p.add_argument("--reason", help="why (kept in the e-stop message and the recording)")
     p.set_defaults(func=cmd_estop)

@@ -195,6 +195,11 @@ class EStop:
     engaged: bool
     reason: str
     source: str
+    id: str | None = None  # an engage: the sender's name for it
+    clears: str | None = None  # a release: the key of the engage it clears
+    holder: str | None = None  # the rest only in a latch holder's answer to a get
+    active: list[dict] | None = None  # each as $defs/engage: {key, id, reason, source, t}
+    cleared: list[str] | None = None
 
 
 @message("clusterbus.Contact.v1")

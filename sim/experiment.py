@@ -8,7 +8,8 @@ runs:
       → modem lines → services.force.plates.Plates (parser, range/outlier filter, staleness)
       → services.controller.controller.Controller.step (event-driven on box poses, ≥ 10 Hz)
       → services.radio.safety.SafetyCore (clamps, TTL, keep-alives) → services.radio encoders
-      → bytes on the simulated radio link, after its latency.
+      → services.radio.pacer.LinkPacer (one frame at a time, at the link's baud rate)
+      → bytes on the simulated radio link, through its wire and after its latency.
 
 Nothing on that path knows it is simulated; only the metrics read the truth. As in `lab up
 --sim`, the path is given PATH_DELAY_S (2 s) after the controller first has poses of all three
@@ -38,6 +39,7 @@ from services.force.filter import FilterConfig
 from services.force.plates import Plates
 from services.force.protocol import LineFormat
 from services.radio.encoders import make_encoder
+from services.radio.pacer import LinkPacer
 from services.radio.safety import Limits, SafetyCore
 from services.uwb.bodies import DEFAULT_BODY_MAP
 from services.uwb.dart import DartParser
@@ -141,10 +143,19 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
     formation_breaks = 0
     unwrapped = [0.0, None]  # circle: angle travelled around the centre, last angle
 
-    def send(decision) -> None:
-        frame_out = encoders[decision.robot].encode(decision.v_m_s, decision.omega_rad_s, decision.kind,
-                                                    keepalive=decision.keepalive)
-        world.receive_radio(link_of[decision.robot], frame_out.data)
+    pacers = {link: LinkPacer(scenario.radio_baud) for link in dict.fromkeys(link_of.values())}
+
+    def send(decision=None) -> None:
+        """As the radio service: offer the decided frame to its link's pacer, write what fits."""
+        if decision is not None:
+            pacers[link_of[decision.robot]].offer(decision)
+        now = world.time_s
+        for link, pacer in pacers.items():
+            d = pacer.take(now)
+            if d is not None:
+                frame_out = encoders[d.robot].encode(d.v_m_s, d.omega_rad_s, d.kind, keepalive=d.keepalive)
+                pacer.sent(now, len(frame_out.data))
+                world.receive_radio(link, frame_out.data)
 
     warmup_end = MAX_WARMUP_S
     radio_due_s = safety.next_deadline()  # changes only when the core sends or is commanded
@@ -154,7 +165,7 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
         # Step to the next thing this loop would act on (a line falling due, a control, plate,
         # radio or sample time, the end): the same steps as looking after every one, without
         # the look. The deadlines are those of the checks below.
-        deadlines = [next_plate_tick, next_control, radio_due_s]
+        deadlines = [next_plate_tick, next_control, radio_due_s, *(p.next_send_s() for p in pacers.values())]
         if t_path is None:
             deadlines.append(warmup_end)
         else:
@@ -221,6 +232,7 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
             for decision in safety.due(now):
                 send(decision)
             radio_due_s = safety.next_deadline()
+        send()  # a paced frame whose wire came free
 
         if t_path is not None and now >= next_sample - 1e-9:
             next_sample = now + SAMPLE_PERIOD_S

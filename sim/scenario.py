@@ -47,7 +47,8 @@ class Scenario:
     uwb: UwbParams = field(default_factory=UwbParams)
     firmware: tuple[FirmwareParams, FirmwareParams] = (FirmwareParams(), FirmwareParams())
     start_gap_m: float = 0.05  # plates this far short of the box at the start
-    radio_latency_s: float = 0.03  # lab computer → modem → BasicX board → Pioneer
+    radio_latency_s: float = 0.03  # after its last byte: modem → BasicX board → Pioneer
+    radio_baud: int = 9600  # the radio link's wire: a frame takes its bytes × 10 / baud
     command_period_s: float = 0.1  # the BasicX board re-sends its set-point to the Pioneer at 10 Hz
 
     def with_overrides(self, **changes: Any) -> "Scenario":
@@ -137,7 +138,7 @@ def resolve(spec: str) -> Scenario:
 # --- TOML ------------------------------------------------------------------------------------
 
 _TOP = {"name", "base", "duration_s", "seed", "controller", "path", "start", "box", "uwb", "force",
-        "controller_params", "start_gap_m", "radio_latency_s", "robot", "plate"}
+        "controller_params", "start_gap_m", "radio_latency_s", "radio_baud", "robot", "plate"}
 _PATH_KEYS = {"kind", "points", "center", "radius_m", "clockwise"}
 _START_KEYS = {"box"}
 
@@ -197,6 +198,11 @@ def parse_scenario(raw: dict, default_name: str = "scenario") -> Scenario:
         changes["start_gap_m"] = _at_least("start_gap_m", raw["start_gap_m"], 0.0)
     if "radio_latency_s" in raw:
         changes["radio_latency_s"] = _at_least("radio_latency_s", raw["radio_latency_s"], 0.0)
+    if "radio_baud" in raw:
+        baud = raw["radio_baud"]
+        if isinstance(baud, bool) or not isinstance(baud, int) or not 300 <= baud <= 4_000_000:
+            raise ScenarioError(f"radio_baud: an integer from 300 to 4000000, not {baud!r}")
+        changes["radio_baud"] = baud
     physics = s.physics
     if "box" in raw:
         physics = replace(physics, box=_dataclass_table("box", raw["box"], physics.box))

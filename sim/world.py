@@ -33,6 +33,7 @@ from sim.firmware import PlateFirmware
 from sim.physics import ROBOTS, BodyPose, ContactTruth, LabPhysics
 from sim.scenario import Scenario, ScenarioError
 from sim.uwb_model import TagMount, UwbFix, UwbModel
+from sim.wire import SerialWire
 
 RADIO_PROTOCOLS = ("basicx", "aria")
 PLATE_TAGS = {"robot1": "!", "robot2": "_"}  # appendix A.1
@@ -160,6 +161,7 @@ class SimWorld:
         self.arias = {r: AriaRobot() for r in ROBOTS}
         self._radio_buf = {link: bytearray() for link in ("modem", *ROBOTS)}
         self._radio_in: list[tuple[float, int, str, bytes]] = []  # heap of (deliver_s, order, link, bytes)
+        self.radio_wires = {link: SerialWire(scenario.radio_baud) for link in self._radio_buf}
         # BasicX boards re-send their set-point every command period; an ARIA link has none
         self._next_board_s = 0.0 if radio_protocol == "basicx" else math.inf
         self.radio_bytes = 0
@@ -173,11 +175,14 @@ class SimWorld:
 
     def receive_radio(self, link: str, data: bytes) -> None:
         """Bytes the radio service wrote now on ``link`` ("modem" for BasicX, the robot's
-        name for ARIA); they reach the robot after the link's latency."""
+        name for ARIA); they reach the robot once they are through the wire (queued behind what
+        is still going out, at the link's baud rate) and the link's latency."""
         if link not in self._radio_buf:
             raise ValueError(f"no radio link {link!r}")
+        wire = self.radio_wires[link]
+        done = wire.carry(self.time_s, len(data)) + len(data) * wire.byte_s
         self._order += 1
-        heapq.heappush(self._radio_in, (self.time_s + self.scenario.radio_latency_s, self._order, link, bytes(data)))
+        heapq.heappush(self._radio_in, (done + self.scenario.radio_latency_s, self._order, link, bytes(data)))
 
     def _deliver_radio(self) -> None:
         now = self.time_s

@@ -144,6 +144,7 @@ class Node:
         self._refresh_status: Callable[[], None] | None = None
         self._deferred: list[Callable[[], None]] = []  # touched under self.lock only
         self._alarm: Alarm | None = None
+        self._last_words: list[Callable[[], None]] = []
 
     # --- life cycle ------------------------------------------------------------------------
 
@@ -237,9 +238,19 @@ class Node:
             signal.signal(sig, old)
         self._old_handlers.clear()
 
+    def on_abort(self, last_words: Callable[[], None]) -> None:
+        """``last_words()`` runs when a second signal ends the process at once (the radio's
+        stop frames): without the node lock, which the interrupted thread may hold."""
+        self._last_words.append(last_words)
+
     def _on_signal(self, signum: int, _frame: object) -> None:
-        if self.stop_event.is_set():
-            os._exit(128 + signum)  # second signal: the user means it
+        if self.stop_event.is_set():  # second signal: the user means it
+            for last_words in self._last_words:
+                try:
+                    last_words()
+                except Exception as exc:
+                    log.error("on the way out: %r", exc)
+            os._exit(128 + signum)
         self.log.info("%s received, stopping", signal.Signals(signum).name)
         self.stop_event.set()
 
@@ -343,14 +354,15 @@ class Node:
         self._declared.append(zpub)
         return Publisher(self, rel_key, msg_cls, zpub)
 
-    def subscribe(self, rel_key: str, msg_cls: type[M], handler: Callable[[M, str], None], *,
-                  deferred: bool = False) -> None:
+    def subscribe(self, rel_key: str, msg_cls: type[M], handler: Callable[..., None], *,
+                  deferred: bool = False, stamped: bool = False) -> None:
         """Call ``handler(msg, relative_key)`` for each valid message on ``rel_key`` (which may
         hold wildcards), serialized with the rest of the service. ``deferred=True`` checks and
         handles each message as deferred work (`defer`: DEFER_S later, or before the next
         input), in arrival order: for an input that comes exactly when the service should keep
         off the cores — the uwb hears each command the controller sends while the radio is
-        turning it into a frame."""
+        turning it into a frame. ``stamped=True`` passes a third argument: the sample's router
+        timestamp as text (one put has the same one on every receiver), or None."""
         prefix_len = len(self.settings.prefix) + 1
 
         def check(key: str, payload: bytes) -> M | None:
@@ -361,16 +373,19 @@ class Node:
                 self.throttled.warning(f"reject:{key}", f"rejected a message on {key}: {exc}")
                 return None
 
-        def call(msg: M, key: str) -> None:  # under the lock; `guarded` inline, as it runs per message
+        def call(msg: M, key: str, stamp: str | None) -> None:  # under the lock; `guarded` inline, as it runs per message
             try:
-                handler(msg, key[prefix_len:])
+                if stamped:
+                    handler(msg, key[prefix_len:], stamp)
+                else:
+                    handler(msg, key[prefix_len:])
             except Exception as exc:
                 self._failed(f"handler for {key}", exc)
 
-        def handle_deferred(key: str, payload: bytes) -> None:
+        def handle_deferred(key: str, payload: bytes, stamp: str | None) -> None:
             msg = check(key, payload)
             if msg is not None:
-                call(msg, key)
+                call(msg, key, stamp)
 
         full_key = self.key(rel_key)
         fixed_key = None if any(c in full_key for c in "*$") else full_key  # no wildcard: every sample's key
@@ -383,6 +398,7 @@ class Node:
                 self.count("rejected")
                 return
             payload = sample.payload.to_bytes()
+            stamp = str(sample.timestamp) if stamped and sample.timestamp is not None else None
             if not deferred:
                 msg = check(key, payload)  # before taking the lock: garbage never waits for it
                 if msg is None:
@@ -391,10 +407,10 @@ class Node:
                 if self.stop_event.is_set():
                     self.count("dropped")
                 elif deferred:
-                    self.defer(lambda: handle_deferred(key, payload))
+                    self.defer(lambda: handle_deferred(key, payload, stamp))
                 else:
                     self.run_deferred()
-                    call(msg, key)
+                    call(msg, key, stamp)
 
         self._declared.append(self._session().declare_subscriber(full_key, on_sample))
 

@@ -20,14 +20,14 @@ import time
 from dataclasses import dataclass
 
 from schemas import codec
-from schemas.messages import ClusterPose, ClusterState, ControlParams, ControlStatus, EStop, Force, Path, Pose2D, VelocityCommand
+from schemas.messages import ClusterPose, ClusterState, ControlParams, ControlStatus, Force, Path, Pose2D, VelocityCommand
 from services.bus import Node, QueryError, Request, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_str
 from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput
 from services.controller.kinematics import ClusterVars
 from services.controller.params import LAWS, ControllerParams, ParamError
 from services.controller.paths import PathError, path_from_message, path_to_message
-from services.estop import EStopLatch, adopt_from_peers
+from services.estop import EStopHolder
 
 ROBOTS = ("robot1", "robot2")
 BODIES = ("box", *ROBOTS)
@@ -101,7 +101,7 @@ class ControllerService:
             self.ctl.set_path(cfg.path)
             self.path_msg = path_to_message(self.ctl.path, time.time())
         self.inputs = ControllerInputs()
-        self.latch = EStopLatch("controller")
+        self.estop = EStopHolder(node, self.on_estop_change)
         self.last_step_s = -math.inf
         self.last_rejection: str | None = None
         self.tick_us: list[float] = []
@@ -137,15 +137,9 @@ class ControllerService:
         else:
             self.inputs.force2 = force
 
-    def on_estop(self, msg: EStop, _key: str) -> None:
-        if not self.latch.apply(msg):
-            self.node.count("estop_outdated")  # older than the latched put: a late or replayed one
-            return
-        was = self.inputs.estop_engaged
-        self.inputs.estop_engaged, self.inputs.estop_reason = msg.engaged, f"{msg.reason} ({msg.source})"
-        if msg.engaged != was:
-            self.node.log.warning("e-stop %s by %s: %s", "ENGAGED" if msg.engaged else "released", msg.source, msg.reason)
-        self.node.detail["estop"] = {"engaged": msg.engaged, "reason": msg.reason, "source": msg.source}
+    def on_estop_change(self) -> None:
+        self.inputs.estop_engaged, self.inputs.estop_reason = self.estop.engaged, self.estop.latch.reason
+        self.node.detail["estop"] = self.estop.detail()
         self.step()
 
     def on_path(self, msg: Path, _key: str) -> None:
@@ -259,15 +253,10 @@ def _describe_path(p: Path) -> str:
 def serve(node: Node, cfg: ServiceConfig) -> None:
     svc = ControllerService(node, cfg)
     svc._show_config()
+    svc.estop.start()  # an e-stop engaged before we started holds before any pose moves us
     node.subscribe("pose/*", Pose2D, svc.on_pose)
     for robot in ROBOTS:
         node.subscribe(f"force/{robot}", Force, svc.on_force)
-    node.subscribe("estop", EStop, svc.on_estop)
-    newest = adopt_from_peers(node, EStopLatch("peers"))  # an e-stop engaged before we started
-    if newest is not None:
-        with node.lock:
-            svc.on_estop(newest, "estop")
-    node.queryable("estop", svc.latch.answer)  # after adopting: we must not answer ourselves
     node.subscribe("control/path", Path, svc.on_path)
     node.subscribe("control/params", ControlParams, svc.on_params)
     node.queryable("control/path", svc.get_path)

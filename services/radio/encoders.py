@@ -102,3 +102,11 @@ def make_encoder(protocol: str, robot: str, addr: int | None = None) -> Encoder:
             raise ValueError(f"{robot}: a BasicX encoder needs the board's address")
         return BasicxEncoder(robot, addr)
     raise ValueError(f"protocol {protocol!r} is not one of {PROTOCOLS}")
+
+
+def longest_frame_bytes(protocol: str, v_max_m_s: float, omega_max_rad_s: float) -> int:
+    """The most bytes one frame of ``protocol`` takes within these limits (the link budget)."""
+    enc = make_encoder(protocol, "robot", basicx.ADDR_MAX)
+    if isinstance(enc, BasicxEncoder):
+        enc.seq = basicx.SEQ_MOD - 1  # the widest sequence number
+    return max(len(enc.encode(-v_max_m_s, -omega_max_rad_s, kind, keepalive=True).data) for kind in FRAME_KINDS)

@@ -1,17 +1,24 @@
 """The radio service process: robot commands and the e-stop in, frames on the robots' links out.
 
-Wiring only. `cmd/<robot>` and `estop` handlers hand their message to the `SafetyCore` and send
-the frames it decides at once; a scheduler loop sends whatever falls due (keep-alives, the stop
-for a command whose TTL ran out) at the exact time the core names, rather than on a coarse
-tick, so a stale command is stopped at its TTL and not up to a tick later. Every frame written
-is published on `radio/<robot>/sent`. Links are `SerialLink`s (reopened with backoff); when one
-comes back, the protocol's greeting is sent and the robot's ramp restarts from standstill. On
-SIGTERM every robot is sent a stop before the links close.
+Wiring only. `cmd/<robot>` handlers hand their message to the `SafetyCore`; every frame it
+decides goes to its link's `LinkPacer`, which writes one frame at a time, paced to what the link
+carries at ``RADIO_BAUD`` (the latest frame per robot wins, stops and e-stops go first). A
+scheduler loop sends whatever falls due (keep-alives, the stop for a command whose TTL ran out,
+the next paced frame) at the time it falls due. Every frame written is published on
+`radio/<robot>/sent`. Links are `SerialLink`s (reopened with backoff); when one comes back, the
+protocol's greeting is sent and the robot's ramp restarts from standstill.
+
+Start and exit are the safe way round: the links open and the e-stop latch is restored and
+adopted from the other holders (`EStopHolder`) before the first command is taken, and the
+scheduler runs from the first command on. Every way out — SIGTERM, a second signal, an
+exception — sends each robot a stop first. Command ages are measured on a clock that keeps
+counting through a host suspend, so a command does not come back to life on resume.
 
 Link configuration: with ``RADIO_PROTOCOL=basicx`` (default) both robots' addressed frames go
 through one modem at ``RADIO_SERIAL_URL``; with ``aria`` each robot has its own transparent link,
 ``RADIO_SERIAL_URL_ROBOT1``, ``RADIO_SERIAL_URL_ROBOT2`` (a per-robot variable overrides the
-shared one in either mode; ARIA links cannot be shared, having no addresses).
+shared one in either mode; ARIA links cannot be shared, having no addresses). A configuration
+whose keep-alives alone would take more than 80 % of a link is refused at start.
 """
 
 from __future__ import annotations
@@ -27,18 +34,28 @@ from pathlib import Path
 from schemas.messages import EStop, RadioFrame, VelocityCommand
 from services.bus import Node, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_int, env_json, env_path, env_str
-from services.estop import EStopLatch, adopt_from_peers
+from services.estop import EStopHolder
 from services.force.service import check_serial_url
 from services.radio import basicx
-from services.radio.encoders import PROTOCOLS, Encoder, make_encoder
+from services.radio.encoders import PROTOCOLS, Encoder, longest_frame_bytes, make_encoder
+from services.radio.pacer import MAX_KEEPALIVE_LOAD, LinkPacer, keepalive_load, wire_time_s
 from services.radio.safety import Decision, Limits, SafetyCore
 from services.serial_link import Backoff, SerialLink
-from services.state_file import StateFileError, default_state_dir
+from services.state_file import default_state_dir
 
 DEFAULT_SERIAL_URL = "socket://127.0.0.1:5119"  # the simulator's radio modem; /dev/ttyUSB2 on the lab PC
 DEFAULT_ROBOTS = ("robot1", "robot2")
 MAX_WAIT_S = 0.05  # the scheduler re-checks at least this often (and sees a stop request)
-SHUTDOWN_STOPS = 2  # stop frames per robot on SIGTERM (a radio link may lose one)
+SHUTDOWN_STOPS = 2  # stop frames per robot on the way out (a radio link may lose one)
+SHUTDOWN_DRAIN_S = 0.5  # the most the way out waits for the paced stops to go out
+# Counts through a host suspend (Linux), unlike CLOCK_MONOTONIC: a command's TTL runs out
+# while the machine sleeps, instead of resuming where it was.
+_CLOCK = getattr(time, "CLOCK_BOOTTIME", time.CLOCK_MONOTONIC)
+
+
+def now_s() -> float:
+    """The radio's clock for command ages and the link's pacing."""
+    return time.clock_gettime(_CLOCK)
 
 
 def url_variable(robot: str) -> str:
@@ -91,7 +108,7 @@ class RadioConfig:
             alpha_max_rad_s2=math.radians(env_float(env, "RADIO_ALPHA_MAX_DEG_S2", 180.0, lo=0.1, hi=3000.0)),
             ttl_max_s=env_float(env, "RADIO_TTL_MAX_S", 1.0, lo=0.01, hi=10.0),
         )
-        return cls(
+        cfg = cls(
             protocol=protocol,
             robots=robots,
             links=tuple(links),
@@ -102,6 +119,27 @@ class RadioConfig:
             reconnect_max_s=env_float(env, "RADIO_RECONNECT_MAX_S", 2.0, lo=0.1, hi=60.0),
             state_file=env_path(env, "RADIO_STATE_FILE", default_state_dir(env) / "radio-estop.json"),
         )
+        cfg.check_link_budget()
+        return cfg
+
+    @property
+    def frame_bytes(self) -> int:
+        return longest_frame_bytes(self.protocol, self.limits.v_max_m_s, self.limits.omega_max_rad_s)
+
+    def check_link_budget(self) -> None:
+        """Refuse a configuration whose keep-alives alone fill a link: commands and stops
+        would have no room, and a robot's own watchdog would starve."""
+        per_link: dict[str, int] = {}
+        for _robot, url in self.links:
+            per_link[url] = per_link.get(url, 0) + 1
+        for url, robots in per_link.items():
+            load = keepalive_load(robots, self.rate_hz, self.frame_bytes, self.baudrate)
+            if load > MAX_KEEPALIVE_LOAD:
+                raise SettingsError(
+                    f"RADIO_BAUD={self.baudrate} carries {self.baudrate // 10} B/s, but RADIO_RATE_HZ={self.rate_hz:g} "
+                    f"keep-alives of up to {self.frame_bytes} B to {robots} robot(s) on {url} take {load:.0%} of it "
+                    f"(at most {MAX_KEEPALIVE_LOAD:.0%}): raise the baud rate or lower the rate"
+                )
 
 
 def _check_addresses(value: object, robots: tuple[str, ...]) -> None:
@@ -115,8 +153,8 @@ def _check_addresses(value: object, robots: tuple[str, ...]) -> None:
 
 
 class Radio:
-    """The service's state: encoders, links and publishers around the safety core. Every
-    method runs under the node lock."""
+    """The service's state: encoders, links, pacers and publishers around the safety core.
+    Every method runs under the node lock."""
 
     def __init__(self, node: Node, cfg: RadioConfig) -> None:
         self.node = node
@@ -131,44 +169,53 @@ class Radio:
                 self.links[url] = SerialLink(url, baudrate=cfg.baudrate, backoff=Backoff(max_s=cfg.reconnect_max_s),
                                              name=f"radio-{len(self.links) + 1}")
             self.link_of[robot] = self.links[url]
+        self.pacers = {url: LinkPacer(cfg.baudrate) for url in self.links}
         # a link carries frames only once the protocol's greeting went out on it (ARCOS ignores
         # commands before its sync); the reader thread opens the port before we can greet
         self.greeted: dict[str, bool] = {url: False for url in self.links}
         self.pubs = {r: node.publisher(f"radio/{r}/sent", RadioFrame) for r in cfg.robots}
         self.wake = threading.Event()
-        self.latch = EStopLatch("radio")
-        self._restore_latch()
+        self.estop = EStopHolder(node, self.on_estop_change, cfg.state_file)
+        node.detail["state_file"] = {"path": str(cfg.state_file)}
+        node.detail["link_budget"] = {
+            "baud": cfg.baudrate, "frame_bytes_max": cfg.frame_bytes,
+            "frame_wire_ms_max": round(wire_time_s(cfg.frame_bytes, cfg.baudrate) * 1000, 2),
+        }
 
-    def _restore_latch(self) -> None:
-        """A radio restarted while the e-stop was engaged comes back engaged."""
-        try:
-            if self.latch.load(self.cfg.state_file) and self.latch.engaged:
-                self.node.log.warning("e-stop still ENGAGED from before the restart (%s)", self.latch.state.reason)
-                self.core.estop(True, time.monotonic(), self.latch.state.reason)
-            self.node.detail["state_file"] = {"path": str(self.cfg.state_file)}
-        except StateFileError as exc:
-            self.node.count("state_file_corrupt")
-            self.node.log.error("ignoring the e-stop state file: %s", exc)
-            self.node.detail["state_file"] = {"path": str(self.cfg.state_file), "error": str(exc)}
+    # --- frames out ---------------------------------------------------------------------------------
 
     def send(self, decisions: list[Decision] | Decision | None) -> None:
+        """Queue the decided frames on their links and write what the links have room for."""
         if decisions is None:
             return
         for d in decisions if isinstance(decisions, list) else [decisions]:
-            frame = self.encoders[d.robot].encode(d.v_m_s, d.omega_rad_s, d.kind, keepalive=d.keepalive)
-            link = self.link_of[d.robot]
-            if not self.greeted[link.url] or not link.write(frame.data):
-                self.node.count("frames_unsent")
-                continue
-            self.node.count("frames_sent")
-            report = RadioFrame(
-                t=time.time(), robot=d.robot, protocol=self.cfg.protocol, frame_hex=frame.data.hex(),
-                v_m_s=frame.v_m_s, omega_rad_s=frame.omega_rad_s,
-                cmd_age_s=None if d.cmd_age_s is None else round(d.cmd_age_s, 6), reason=d.reason,
-            )
-            # the report waits until the frames of this moment are out (the other robot's may
-            # be about to arrive): the robots do not wait for telemetry
-            self.node.defer(lambda pub=self.pubs[d.robot], report=report: pub.put(report))
+            self.pacers[self.link_of[d.robot].url].offer(d)
+        self.flush()
+
+    def flush(self) -> None:
+        now = now_s()
+        for url, pacer in self.pacers.items():
+            d = pacer.take(now)
+            if d is not None:
+                self._write(self.links[url], pacer, d, now)
+
+    def _write(self, link: SerialLink, pacer: LinkPacer, d: Decision, now: float) -> None:
+        frame = self.encoders[d.robot].encode(d.v_m_s, d.omega_rad_s, d.kind, keepalive=d.keepalive)
+        if not self.greeted[link.url] or not link.write(frame.data):
+            self.node.count("frames_unsent")
+            return
+        pacer.sent(now, len(frame.data))
+        self.node.count("frames_sent")
+        age = None if d.cmd_age_s is None else round(d.cmd_age_s, 6)
+        report = RadioFrame(
+            t=time.time(), robot=d.robot, protocol=self.cfg.protocol, frame_hex=frame.data.hex(),
+            v_m_s=frame.v_m_s, omega_rad_s=frame.omega_rad_s, cmd_age_s=age, reason=d.reason,
+        )
+        # the report waits until the frames of this moment are out (the other robot's may
+        # be about to arrive): the robots do not wait for telemetry
+        self.node.defer(lambda pub=self.pubs[d.robot], report=report: pub.put(report))
+
+    # --- inputs ---------------------------------------------------------------------------------------
 
     def on_command(self, msg: VelocityCommand, key: str) -> None:
         robot = key.split("/", 1)[1]
@@ -182,57 +229,55 @@ class Radio:
             return
         self.node.count("commands")
         before = self.core.clamped, self.core.ignored
-        self.send(self.core.command(robot, msg.v_m_s, msg.omega_rad_s, msg.ttl_s, time.monotonic()))
+        self.send(self.core.command(robot, msg.v_m_s, msg.omega_rad_s, msg.ttl_s, now_s()))
         if self.core.clamped != before[0]:
             self.node.count("commands_clamped")
         if self.core.ignored != before[1]:
             self.node.count("commands_ignored_estop")
         self.wake.set()
 
-    def on_estop(self, msg: EStop, _key: str) -> None:
-        if not self.latch.apply(msg):
-            self.node.count("estop_outdated")  # older than the latched put: a late or replayed one
-            return
-        was = self.core.engaged
-        self.send(self.core.estop(msg.engaged, time.monotonic(), msg.reason))
-        if msg.engaged != was:
-            self.node.log.warning("e-stop %s by %s: %s", "ENGAGED" if msg.engaged else "released", msg.source, msg.reason)
-        try:
-            self.latch.save(self.cfg.state_file)
-        except OSError as exc:
-            self.node.count("state_file_unsaved")
-            self.node.log.error("e-stop state not saved to %s: %s", self.cfg.state_file, exc)
+    def on_estop_change(self) -> None:
+        self.send(self.core.estop(self.estop.engaged, now_s(), self.estop.latch.reason))
         self.wake.set()
 
     def on_link_state(self, link: SerialLink, connected: bool) -> None:
         self.greeted[link.url] = False
+        self.pacers[link.url].clear()
         if connected:
-            now = time.monotonic()
+            now = now_s()
             greeted = True
             for robot, lk in self.link_of.items():
                 if lk is link:
                     greeting = self.encoders[robot].hello()
                     if greeting:
                         greeted = link.write(greeting) and greeted
+                        self.pacers[link.url].sent(now, len(greeting))
                     self.core.link_restored(robot, now)
             self.greeted[link.url] = greeted
         self.wake.set()
 
     def update_status(self) -> None:
-        now = time.monotonic()
+        now = now_s()
         robots = {}
         for r in self.cfg.robots:
             robots[r] = {**self.core.state(r, now), "link": "connected" if self.link_of[r].connected else "disconnected"}
         self.node.detail["robots"] = robots
-        self.node.detail["links"] = {url: link.status() for url, link in self.links.items()}
-        s = self.latch.state
-        self.node.detail["estop"] = {"engaged": self.core.engaged, "reason": s.reason, "source": s.source, "t": s.t}
-        self.node.health = "ok" if all(link.connected for link in self.links.values()) else "degraded"
+        self.node.detail["links"] = {
+            url: {**link.status(), "waiting": self.pacers[url].waiting, "superseded": self.pacers[url].superseded,
+                  "wire_busy_s": round(self.pacers[url].busy_s, 3)}
+            for url, link in self.links.items()
+        }
+        self.node.detail["estop"] = self.estop.detail()
+        links_up = all(link.connected for link in self.links.values())
+        self.node.health = "ok" if links_up and self.estop.problem is None else "degraded"
+
+    # --- the loop ------------------------------------------------------------------------------------
 
     def run(self) -> None:
-        """Send what falls due, at the time it falls due, until the node stops."""
+        """Take commands and send what falls due, at the time it falls due, until the node stops."""
         node = self.node
         node.on_status(self.update_status)
+        node.subscribe("cmd/*", VelocityCommand, self.on_command)
         node.ready()
         while not node.stop_event.is_set():
             with node.lock:
@@ -240,43 +285,48 @@ class Radio:
                     break
                 self.wake.clear()
                 node.guarded("sending due frames", self._send_due)  # a failure is counted; the loop goes on
-                delay = self.core.next_deadline() - time.monotonic()
+                delay = min(self.core.next_deadline(), *(p.next_send_s() for p in self.pacers.values())) - now_s()
             if delay > 0:
                 self.wake.wait(min(delay, MAX_WAIT_S))
 
     def _send_due(self) -> None:
-        due = self.core.due(time.monotonic())
+        due = self.core.due(now_s())
         if due:
             self.node.run_deferred()  # the earlier frames' reports first, in order
             self.send(due)
+        else:
+            self.flush()
 
     def shutdown(self) -> None:
-        """A stop to every robot, sent SHUTDOWN_STOPS times 20 ms apart (a radio may lose one)."""
+        """A stop to every robot, SHUTDOWN_STOPS times, each round paced out before the next."""
         with self.node.lock:
-            stops = self.core.shutdown(time.monotonic())
-            for i in range(SHUTDOWN_STOPS):
-                if i:
-                    time.sleep(0.02)
+            stops = self.core.shutdown(now_s())
+            for _ in range(SHUTDOWN_STOPS):
                 self.send(stops)
+                deadline = now_s() + SHUTDOWN_DRAIN_S
+                while any(p.waiting for p in self.pacers.values()) and now_s() < deadline:
+                    time.sleep(max(0.001, min(p.next_send_s() for p in self.pacers.values()) - now_s()))
+                    self.flush()
+
+    def last_words(self) -> None:
+        """A stop frame to every robot straight onto its link, for a process killed by a second
+        signal: no lock, no pacing (the process ends next)."""
+        for robot, link in self.link_of.items():
+            link.write(self.encoders[robot].encode(0.0, 0.0, "stop").data)
 
 
 def serve(node: Node, cfg: RadioConfig) -> None:
     radio = Radio(node, cfg)
-    with contextlib.ExitStack() as readers:  # links outlive the bus loop: the shutdown stops need them
-        for link in radio.links.values():
-            def on_state(connected: bool, text: str, link: SerialLink = link) -> None:
-                with node.lock:
-                    radio.on_link_state(link, connected)
-                node.log.info("%s: %s", link.name, text)
-            readers.enter_context(link.reading(lambda _line: None, on_state, join_s=1.0))
-        node.subscribe("cmd/*", VelocityCommand, radio.on_command)
-        node.subscribe("estop", EStop, radio.on_estop)
-        newest = adopt_from_peers(node, EStopLatch("peers"))
-        if newest is not None:
-            with node.lock:
-                radio.on_estop(newest, "estop")
-        node.queryable("estop", radio.latch.answer)  # after adopting: we must not answer ourselves
+    node.on_abort(radio.last_words)
+    with contextlib.ExitStack() as readers:  # links outlive the bus loop: the stops on the way out need them
         try:
+            for link in radio.links.values():
+                def on_state(connected: bool, text: str, link: SerialLink = link) -> None:
+                    with node.lock:
+                        radio.on_link_state(link, connected)
+                    node.log.info("%s: %s", link.name, text)
+                readers.enter_context(link.reading(lambda _line: None, on_state, join_s=1.0))
+            radio.estop.start()  # the latch is known before the first command is taken
             radio.run()
         finally:
             radio.shutdown()

@@ -15,9 +15,10 @@ machine cannot keep up, the lag is reported in the status, not hidden.
 
 from __future__ import annotations
 
+
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping
 
 from schemas.messages import Contact, Pose2D
@@ -43,6 +44,7 @@ class SimConfig:
     radio2_port: int = 5120
     radio_protocol: str = "basicx"
     radio_addrs: tuple[tuple[str, int], ...] = (("robot1", 1), ("robot2", 2))
+    radio_baud: int = 9600  # the radio link's wire, as the radio's RADIO_BAUD
     d_m: float = 1.0
     truth_hz: float = 12.0
     noise_m: float | None = None
@@ -93,6 +95,7 @@ class SimConfig:
             radio2_port=port("SIM_RADIO2_PORT", 5120),
             radio_protocol=env_choice(env, "SIM_RADIO_PROTOCOL", RADIO_PROTOCOLS, "basicx"),
             radio_addrs=tuple(sorted(addrs.items())),  # type: ignore[union-attr]
+            radio_baud=env_int(env, "SIM_RADIO_BAUD", 9600, lo=300, hi=4_000_000),
             d_m=env_float(env, "SIM_D_M", 1.0, lo=0.3, hi=1.9),
             truth_hz=env_float(env, "SIM_TRUTH_HZ", 12.0, lo=0.1, hi=120.0),  # at most one a physics step
             noise_m=optional("SIM_NOISE", 0.0, 10.0),
@@ -111,10 +114,11 @@ class SimConfig:
         return config
 
     def build_scenario(self):
-        return resolve(self.scenario).with_overrides(
+        scenario = resolve(self.scenario).with_overrides(
             seed=self.seed, noise=self.noise_m, outliers=self.outliers, mass_kg=self.mass_kg,
             mu_floor=self.friction, start=self.start,
         )
+        return replace(scenario, radio_baud=self.radio_baud)
 
 
 def pose_message(t: float, body: str, pose) -> Pose2D:
@@ -191,6 +195,7 @@ def _serve_world(node: Node, config: SimConfig, servers: dict, radio_links: dict
             lag_s=round(max(0.0, target - world.time_s), 3),
             radio_bytes=world.radio_bytes,
             radio_rejected=world.radio_rejected,
+            radio_wire={link: {"baud": w.baud, "max_wait_s": round(w.max_wait_s, 4)} for link, w in world.radio_wires.items()},
             in_workspace=world.in_workspace(),
             ports=_ports_detail(servers, radio_links),
         )

@@ -224,7 +224,7 @@ def test_path_params_and_estop_with_the_controller(lab, cli):
         if status.detail.get("estop", {}).get("engaged"):
             break
         time.sleep(0.1)
-    assert status.detail["estop"]["engaged"] is True and status.detail["estop"]["reason"] == "test stop"
+    assert status.detail["estop"]["engaged"] is True and status.detail["estop"]["reason"].startswith("test stop (lab-cli@")
     assert cli("estop", "--release").returncode == 0
 
 

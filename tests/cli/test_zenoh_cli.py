@@ -104,10 +104,10 @@ def test_the_zenoh_cli_sees_every_service_and_the_recorder(stack):
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline:
                 status = client.get("service/controller/status", ServiceStatus)[0][1]
-                if status.detail.get("estop", {}).get("source") == "zenoh-cli":
+                if "zenoh-cli" in status.detail.get("estop", {}).get("reason", ""):
                     break
                 time.sleep(0.2)
-            assert status.detail["estop"] == {"engaged": True, "reason": "operator", "source": "zenoh-cli"}
+            assert status.detail["estop"] == {"engaged": True, "reason": "operator (zenoh-cli)", "in_force": 1}
     finally:
         stop.set()
         thread.join(2)

@@ -15,6 +15,7 @@ from services.bus import QueryError
 from services.controller.kinematics import inverse_position
 from services.controller.laws import formation_from_box
 from services.controller.params import ControllerParams
+from tests.support.estop import release_all
 
 BOX = (-5.0, -7.5, 0.0)  # experiment 1: 2.5 m right of the line y = -5
 LINE = Path(t=1.0, kind="polyline", points=[[-6.0, -5.0], [6.0, -5.0]])
@@ -197,7 +198,7 @@ def test_stops_on_stale_pose_stale_force_and_estop_and_resumes(controller):
         assert "e-stop engaged" in s.reason and "hand on the button" in s.reason
         time.sleep(0.5)
         assert watch.status.mode == "stopped" and watch.last_cmd("robot1").v_m_s == 0.0  # latched while poses flow
-        client.put("estop", EStop(t=time.time(), engaged=False, reason="clear", source="test"))
+        assert release_all(client)
         watch.wait_for(lambda s: s.mode == "pushing", what="resume after release")
 
         feeder.force_n = 400.0  # a plate over the limit
@@ -248,7 +249,9 @@ def test_a_controller_started_after_an_estop_adopts_it_from_the_latch_holders(la
     stand-in answering gets on `estop`, as the radio does); the controller adopts it at start,
     commands nothing, and answers gets on `estop` with it; a release moves it on."""
     holder = lab.client("latch-holder")
-    engaged = EStop(t=time.time(), engaged=True, reason="operator", source="test")
+    key = "7720141510261101872/72e46303516b42c812d0d1073f2ed060"
+    engaged = EStop(t=time.time(), engaged=True, reason="operator", source="test", holder="radio-standin",
+                    active=[{"key": key, "id": None, "reason": "operator", "source": "test", "t": 1.0}])
     holder.queryable("estop", lambda _req: engaged)
     lab.start("controller", env={"CONTROL_RATE_HZ": "10"})
     client = lab.client()
@@ -258,14 +261,15 @@ def test_a_controller_started_after_an_estop_adopts_it_from_the_latch_holders(la
     try:
         s = watch.wait_for(lambda s: s.mode == "stopped" and "e-stop" in s.reason, what="the adopted e-stop")
         assert "operator" in s.reason
-        assert all(m.engaged for _k, m in client.get("estop", EStop) if _k == "estop")
+        mine = [m for _k, m in client.get("estop", EStop) if m.holder == "controller"]
+        assert mine and mine[0].engaged and mine[0].active[0]["key"] == key
         cmd = watch.last_cmd("robot1")
         assert cmd.v_m_s == 0.0 and cmd.omega_rad_s == 0.0
-        old = EStop(t=engaged.t - 10, engaged=False, reason="stale release", source="test")
-        client.put("estop", old)  # older than the latched engage: ignored
-        time.sleep(0.5)
+        client.put("estop", EStop(t=time.time(), engaged=False, reason="names nothing", source="test"))
+        client.put("estop", EStop(t=time.time(), engaged=False, reason="names another", source="test", clears="k"))
+        time.sleep(1.5)  # and a re-sync with the stand-in, which still holds the engage
         assert watch.wait_for(lambda s: True).mode == "stopped"
-        client.put("estop", EStop(t=time.time(), engaged=False, reason="clear", source="test"))
+        client.put("estop", EStop(t=time.time(), engaged=False, reason="clear", source="test", clears=key))
         watch.wait_for(lambda s: s.mode != "stopped", what="resumption after the release")
     finally:
         feeder.close()

@@ -7,6 +7,7 @@ vanished modem → reopened, with the status saying so."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -19,6 +20,7 @@ from schemas.messages import EStop, RadioFrame, ServiceStatus, VelocityCommand
 from services.radio import aria, basicx
 from services.serial_link import LineFramer
 from tests.support.device import DeviceStandIn
+from tests.support.estop import release_all
 from tests.support.memory import growth_per_round_kb
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -40,6 +42,13 @@ def aria_packets(received) -> list[tuple[float, aria.AriaPacket]]:
         out += [(t, p) for p in dec.feed(chunk)]
     assert dec.bad_checksum == 0 and dec.skipped_bytes == 0
     return out
+
+
+def saved_engages(state_file) -> list[dict]:
+    try:
+        return json.loads(state_file.read_text())["estop"]["active"]
+    except (OSError, ValueError):
+        return []
 
 
 def moving(frame: basicx.BasicxFrame) -> bool:
@@ -100,7 +109,7 @@ def test_estop_stops_within_100_ms_and_stays_latched_until_release(lab, modem):
     assert not any(moving(f) for f in latched)
     assert {f.kind for f in latched if f.addr == 1} == {"E"} and len(latched) >= 2 * 9  # 10 Hz keep-alive
     assert status(client).detail["estop"]["engaged"] is True
-    client.put("estop", EStop(t=time.time(), engaged=False, reason="clear", source="pytest"))
+    assert release_all(client)
     t_move = modem.wait_for(lambda rx: next((t for t, f in basicx_frames(rx) if t > t_release and moving(f)), None))
     assert t_move - t_release < 0.5  # the next fresh command after the release moves it again
 
@@ -297,9 +306,9 @@ def test_an_engaged_estop_survives_a_radio_restart_and_is_answered_on_get(lab, m
     modem.wait_connected()
     client.put("estop", EStop(t=time.time(), engaged=True, reason="test", source="test"))
     deadline = time.monotonic() + 5
-    while not state.exists() and time.monotonic() < deadline:
+    while not saved_engages(state) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert '"engaged": true' in state.read_text()
+    assert [e["reason"] for e in saved_engages(state)] == ["test"]
     lab.stack.stop_child(radio)
     lab.start("radio", env)
     modem.wait_connected(count=2)

@@ -90,7 +90,7 @@ def test_aria_links_drive_the_robots_too():
 def test_garbage_on_the_modem_is_counted_and_ignored():
     world = SimWorld(builtin("line"))
     world.receive_radio("modem", b"$1,0,V,9999,0*0000\r\nhello\r\n" + b"x" * 1000)
-    world.advance(0.2)
+    world.advance(1.3)  # 1,027 bytes take 1.07 s through a 9600-baud wire
     assert world.radio_rejected >= 2
     assert abs(world.truth("robot1").vx_m_s) < 1e-6
 
