@@ -63,7 +63,7 @@ def _put_repeated(node, msgs: list[EStop]) -> None:
 
 
 def _ask(node) -> dict[str, EStop]:
-    return {m.holder: m for _k, m in node.get("estop", EStop, timeout=ASK_TIMEOUT_S) if m.holder}
+    return {m.holder: m for _k, m in node.get("estop", EStop, timeout=ASK_TIMEOUT_S, every_answer=True) if m.holder}
 
 
 def _confirm(node, expected: set[str], took) -> dict[str, EStop]:

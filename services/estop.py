@@ -272,7 +272,7 @@ class EStopHolder:
         from services.bus import QueryError
 
         try:
-            return [m for _k, m in self.node.get("estop", EStop, timeout=ADOPT_TIMEOUT_S)
+            return [m for _k, m in self.node.get("estop", EStop, timeout=ADOPT_TIMEOUT_S, every_answer=True)
                     if m.holder and m.holder != self.node.name]
         except QueryError as exc:
             self.node.log.info("an e-stop latch answered with an error: %s", exc)

@@ -460,13 +460,17 @@ class Node:
         )
         self.count("published")
 
-    def get(self, selector: str, msg_cls: type[M], *, timeout: float = 2.0, payload: Any = None) -> list[tuple[str, M]]:
+    def get(self, selector: str, msg_cls: type[M], *, timeout: float = 2.0, payload: Any = None,
+            every_answer: bool = False) -> list[tuple[str, M]]:
         """Query ``selector`` (relative, may carry ``?params``); returns valid answers as
-        ``(relative_key, message)``. Error replies raise QueryError with their text."""
+        ``(relative_key, message)``. Error replies raise QueryError with their text. zenoh keeps
+        one answer per key unless ``every_answer`` (several services answering on one key, as
+        the e-stop latch holders do)."""
         body = codec.encode(payload) if payload is not None else None
         out: list[tuple[str, M]] = []
         errors = []
-        for reply in self._session().get(self.key(selector), payload=body, timeout=timeout):
+        consolidation = zenoh.ConsolidationMode.NONE if every_answer else None
+        for reply in self._session().get(self.key(selector), payload=body, timeout=timeout, consolidation=consolidation):
             if reply.ok is None:
                 errors.append(codec.error_text(reply.err.payload.to_bytes()))
                 continue

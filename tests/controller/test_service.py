@@ -261,7 +261,7 @@ def test_a_controller_started_after_an_estop_adopts_it_from_the_latch_holders(la
     try:
         s = watch.wait_for(lambda s: s.mode == "stopped" and "e-stop" in s.reason, what="the adopted e-stop")
         assert "operator" in s.reason
-        mine = [m for _k, m in client.get("estop", EStop) if m.holder == "controller"]
+        mine = [m for _k, m in client.get("estop", EStop, every_answer=True) if m.holder == "controller"]
         assert mine and mine[0].engaged and mine[0].active[0]["key"] == key
         cmd = watch.last_cmd("robot1")
         assert cmd.v_m_s == 0.0 and cmd.omega_rad_s == 0.0

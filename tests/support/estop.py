@@ -14,7 +14,7 @@ def engage(client, reason: str = "test", t: float | None = None) -> None:
 
 def release_all(client, reason: str = "clear", t: float | None = None) -> list[str]:
     """Release every engage in force; returns the keys released."""
-    keys = list(dict.fromkeys(e["key"] for _k, a in client.get("estop", EStop, timeout=1.0) for e in a.active or ()))
+    keys = list(dict.fromkeys(e["key"] for _k, a in client.get("estop", EStop, timeout=1.0, every_answer=True) for e in a.active or ()))
     for key in keys:
         client.put("estop", EStop(t=time.time() if t is None else t, engaged=False, reason=reason, source="test",
                                   clears=key))
