@@ -15,6 +15,7 @@ BENCHMARKS = {
     "pipeline": ("ops.bench.pipeline", "hub line -> uwb -> controller -> radio -> radio frame, end to end, vs bare zenoh over 3 relay hops"),
     "tracker": ("ops.bench.tracker", "uwb filters vs raw tag midpoints on simulated runs: pose/heading RMS, update cost"),
     "control": ("ops.bench.control", "controller tick cost (best, thesis, numpy J⁻¹ baseline) and closed loop on sim physics: thesis vs best law"),
+    "estop": ("ops.bench.estop", "e-stop put -> each robot's e-stop frame off a 9600-baud wire under the lab's command load and 2x, vs the frame's wire time"),
     "recorder": ("ops.bench.recorder", "recorder: 200-byte UWB fixes at rising rates, highest lossless rate and peak RSS, vs a bare zenoh subscriber"),
 }
 

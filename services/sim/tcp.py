@@ -16,6 +16,7 @@ import logging
 import selectors
 import socket
 import threading
+import time
 from collections import deque
 
 MAX_PENDING_BYTES = 1 << 20  # per client; a serial line would have dropped far less
@@ -36,7 +37,7 @@ class DeviceServer:
         self._selector.register(self._listener, selectors.EVENT_READ, None)
         self._clients: dict[socket.socket, bytearray] = {}
         self._lock = threading.Lock()
-        self._received: deque[bytes] = deque()
+        self._received: deque[tuple[float, bytes]] = deque()  # (monotonic arrival, bytes)
         self._stop = threading.Event()
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
@@ -67,6 +68,10 @@ class DeviceServer:
 
     def take_received(self) -> list[bytes]:
         """Everything clients sent since the last call, in arrival order."""
+        return [data for _t, data in self.take_received_timed()]
+
+    def take_received_timed(self) -> list[tuple[float, bytes]]:
+        """The same, each chunk with the monotonic time it arrived."""
         with self._lock:
             out = list(self._received)
             self._received.clear()
@@ -158,7 +163,7 @@ class DeviceServer:
             if len(self._received) >= MAX_RECEIVED_CHUNKS:
                 self._received.popleft()
                 self.dropped_received += 1
-            self._received.append(data)
+            self._received.append((time.monotonic(), data))
 
     def _write(self, sock: socket.socket) -> None:
         with self._lock:
