@@ -213,8 +213,10 @@ class EStopHolder:
         with self.node.lock:
             self._restore()
         self.node.subscribe("estop", EStop, self._on_put, stamped=True)
-        self._adopt()
+        # answering before adopting is harmless (an empty latch engages and clears nothing
+        # anywhere) and lets two holders that start together find each other at once
         self.node.queryable("estop", lambda _req: self.latch.answer(time.time()))
+        self._adopt()
         threading.Thread(target=self._resync_loop, name=f"{self.node.name}-estop-resync", daemon=True).start()
 
     def detail(self) -> dict:

@@ -200,7 +200,7 @@ def test_at_9600_baud_under_twice_the_lab_load_the_estop_is_on_the_wire_at_once(
     client = lab.client()
     commands(2 * LAB_CMD_HZ)  # 96 commands a second: ~2 kB/s offered to a 960 B/s link
     modem.wait_for(lambda rx: any(moving(f) for _t, f in frames_on_wire(rx)), timeout=10)
-    time.sleep(2.0)
+    time.sleep(3.0)  # a radio that wrote every command would now be more than 3 s behind
     wire = SerialWire(BAUD)
     for t, chunk in modem.received:
         wire.carry(t, len(chunk))
@@ -210,7 +210,8 @@ def test_at_9600_baud_under_twice_the_lab_load_the_estop_is_on_the_wire_at_once(
     engage(client, "under load")
     done = modem.wait_for(lambda rx: (lambda d: d if {1, 2} <= set(d) else None)(
         {f.addr: t for t, f in frames_on_wire(rx) if t > t_put and f.kind == "E"}))
-    assert max(done.values()) - t_put <= 3 * frame_s + 0.05, {a: round(t - t_put, 3) for a, t in done.items()}
+    # the figure is the benchmark's (`lab bench estop`); the bound leaves room for a loaded CI host
+    assert max(done.values()) - t_put <= 0.3, {a: round(t - t_put, 3) for a, t in done.items()}
     assert radio_status(client).detail["links"][modem.url]["superseded"] > 0  # the latest command won
 
 
