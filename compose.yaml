@@ -9,7 +9,7 @@
 # (LAB_RECORDINGS). The router is published on 127.0.0.1:7447 (LAB_ROUTER_BIND,
 # LAB_ROUTER_PORT), so `lab status` and the zenoh CLI on the host see every service.
 # `docker compose down` stops the services in reverse order with SIGTERM; the recorder
-# finalizes its file. The three lab computers: ops/deploy/computerN.yaml (README).
+# finalizes its file. The three lab computers: ops/deploy/computerN.yaml (docs/deploy.md).
 services:
   router:
     extends: {file: ops/deploy/services.yaml, service: router}

@@ -7,7 +7,7 @@ Body frame: x forward (a robot's driving direction, the box's pushing direction)
 metres. Default layout: two tags across each robot's centre at (0, ±0.25) and two at the box's
 ends at (0, ±2.0), so a body's heading is the normal of the line through its tags; two fixed
 reference tags in the global frame. Robot 1 is on the right of the pushing direction, robot 2
-on the left (TEAM.md); the tag ids are 8 hex digits. Pure data and geometry: no I/O.
+on the left; the tag ids are 8 hex digits. Pure data and geometry: no I/O.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The UWB hub's frame → the lab's global frame (origin at the workspace centre, x right, y up,
-metres; TEAM.md), from configuration.
+metres; docs/services/uwb.md), from configuration.
 
 The hub reports positions in its own units (feet or metres: a hub setting the line does not
 carry) relative to an origin its installer chose. The transform is

@@ -30,7 +30,7 @@ RUN_DEADLINE_S = 180.0  # from the path put; the target settle time is 40 s
 
 
 def zenoh_cli_statuses(port: int) -> dict[str, dict]:
-    """The status of every service as the zenoh CLI on the host prints it (facts.md flags)."""
+    """The status of every service as the zenoh CLI on the host prints it (client mode, no multicast, JSON decoder)."""
     zenoh = Path(os.environ.get("VIRTUAL_ENV", docker.ROOT / ".venv")) / "bin" / "zenoh"
     result = docker.run(
         [str(zenoh), "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",

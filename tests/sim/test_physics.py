@@ -184,7 +184,7 @@ def _uneven_push(dt_s: float, seconds: float = 3.0) -> LabPhysics:
 
 @pytest.mark.parametrize("finer_hz", [480, 960])
 def test_the_force_split_does_not_depend_on_the_time_step(finer_hz):
-    # compliant plates make the split a physical quantity (rigid pushers would not: facts.md);
+    # compliant plates make the split a physical quantity (rigid velocity-driven pushers would not);
     # and the default step is fine enough: four and eight times finer give the same push
     coarse, fine = _uneven_push(PhysicsParams().dt_s), _uneven_push(1 / finer_hz)
     for r in ("robot1", "robot2"):

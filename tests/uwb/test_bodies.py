@@ -1,4 +1,4 @@
-"""The body map: the default layout TEAM.md fixes, tag positions from a pose, and the JSON
+"""The body map: the default layout, tag positions from a pose, and the JSON
 form with its errors."""
 
 from __future__ import annotations
