@@ -35,7 +35,7 @@ from schemas import codec
 from schemas.messages import ServiceStatus
 from services.bus.alarm import Alarm
 from services.bus.ratekeeper import Ratekeeper
-from services.bus.settings import BusSettings, exit_on_bad_settings
+from services.bus.settings import BusSettings, env_log_level, exit_on_bad_settings
 
 M = TypeVar("M")
 log = logging.getLogger("clusterbus.bus")
@@ -557,11 +557,9 @@ def run_service(
 
     ``load_config(env)`` parses the service's own variables into a frozen dataclass; ``bus``
     replaces the settings read from the ZENOH_* variables (the router builds its own)."""
-    logging.basicConfig(
-        level=os.environ.get("LAB_LOG_LEVEL", "INFO").upper(),
-        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
-    )
     env = os.environ if env is None else env
+    with exit_on_bad_settings(name):
+        logging.basicConfig(level=env_log_level(env), format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
     _die_with_launcher(env)
     with exit_on_bad_settings(name):
         bus = bus if bus is not None else BusSettings.from_env(env)

@@ -28,7 +28,7 @@ _ENDPOINT = re.compile(
     r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):\d{1,5}(#.*)?$|^unixsock-stream/.+$"
 )
 _PREFIX = re.compile(r"^[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*$")
-# connect/retry as one object: zenoh rejects sub-key paths (facts.md). 250 ms first retry, 500 ms
+# connect/retry as one object: zenoh rejects sub-key paths. 250 ms first retry, 500 ms
 # cap: a client reattaches ~0.3 s after its router returns, instead of zenoh's default ~4 s.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 500, "period_increase_factor": 2}
 
@@ -101,7 +101,63 @@ class BusSettings:
 # --- typed readers for any service's variables --------------------------------------------
 
 
-def env_str(env: Mapping[str, str], name: str, default: str | None = None, *, required: bool = False) -> str:
+@dataclass(frozen=True)
+class Setting:
+    """One variable a service reads, as `lab config` lists it."""
+
+    name: str
+    kind: str  # text | choice | number | integer | boolean | path | endpoints | json
+    default: object
+    allowed: str  # the range or the choices ("" when any value of the kind goes)
+    doc: str
+
+
+class SettingsRecorder(Mapping[str, str]):
+    """An empty environment that notes every variable read from it, with what the reader says
+    of it: a config class's ``from_env(SettingsRecorder())`` lists the service's settings (the
+    ones it reads when nothing is set; a variable read only when another is set shows too once
+    that is set in ``preset``)."""
+
+    def __init__(self, preset: Mapping[str, str] | None = None) -> None:
+        self.preset = dict(preset or {})
+        self.seen: dict[str, Setting] = {}
+
+    def __getitem__(self, name: str) -> str:
+        return self.preset[name]
+
+    def __iter__(self):
+        return iter(self.preset)
+
+    def __len__(self) -> int:
+        return len(self.preset)
+
+    def note(self, setting: Setting) -> None:
+        old = self.seen.get(setting.name)
+        if old is None or (old.kind == "text" and setting.kind != "text") or (setting.doc and not old.doc):
+            self.seen[setting.name] = Setting(setting.name, setting.kind, setting.default, setting.allowed,
+                                              setting.doc or (old.doc if old else ""))
+
+
+def _note(env: Mapping[str, str], name: str, kind: str, default: object, allowed: str = "", doc: str = "") -> None:
+    if isinstance(env, SettingsRecorder):
+        env.note(Setting(name, kind, default, allowed, doc))
+
+
+def _number(x: float) -> str:
+    return f"{int(x):,}" if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+
+def _span(lo: float | None, hi: float | None) -> str:
+    lo_s = None if lo is None or lo == -math.inf else _number(lo)
+    hi_s = None if hi is None or hi == math.inf else _number(hi)
+    if lo_s and hi_s:
+        return f"{lo_s}–{hi_s}"
+    return f"≥ {lo_s}" if lo_s else (f"≤ {hi_s}" if hi_s else "")
+
+
+def env_str(env: Mapping[str, str], name: str, default: str | None = None, *, required: bool = False,
+            doc: str = "") -> str:
+    _note(env, name, "text", default, "required" if required else "", doc)
     raw = env.get(name)
     if raw is None or raw.strip() == "":
         if required:
@@ -110,7 +166,8 @@ def env_str(env: Mapping[str, str], name: str, default: str | None = None, *, re
     return raw.strip()
 
 
-def env_choice(env: Mapping[str, str], name: str, choices: tuple[str, ...], default: str) -> str:
+def env_choice(env: Mapping[str, str], name: str, choices: tuple[str, ...], default: str, *, doc: str = "") -> str:
+    _note(env, name, "choice", default, ", ".join(choices), doc)
     value = env_str(env, name, default)
     if value not in choices:
         raise SettingsError(f"{name}={value!r}: must be one of {', '.join(choices)}")
@@ -118,8 +175,9 @@ def env_choice(env: Mapping[str, str], name: str, choices: tuple[str, ...], defa
 
 
 def env_float(
-    env: Mapping[str, str], name: str, default: float, *, lo: float = -math.inf, hi: float = math.inf
+    env: Mapping[str, str], name: str, default: float, *, lo: float = -math.inf, hi: float = math.inf, doc: str = ""
 ) -> float:
+    _note(env, name, "number", default, _span(lo, hi), doc)
     raw = env_str(env, name)
     if raw is None:
         return default
@@ -132,7 +190,9 @@ def env_float(
     return value
 
 
-def env_int(env: Mapping[str, str], name: str, default: int, *, lo: int | None = None, hi: int | None = None) -> int:
+def env_int(env: Mapping[str, str], name: str, default: int, *, lo: int | None = None, hi: int | None = None,
+            doc: str = "") -> int:
+    _note(env, name, "integer", default, _span(lo, hi), doc)
     raw = env_str(env, name)
     if raw is None:
         return default
@@ -145,7 +205,8 @@ def env_int(env: Mapping[str, str], name: str, default: int, *, lo: int | None =
     return value
 
 
-def env_bool(env: Mapping[str, str], name: str, default: bool) -> bool:
+def env_bool(env: Mapping[str, str], name: str, default: bool, *, doc: str = "") -> bool:
+    _note(env, name, "boolean", default, "true, false", doc)
     raw = env_str(env, name)
     if raw is None:
         return default
@@ -157,7 +218,9 @@ def env_bool(env: Mapping[str, str], name: str, default: bool) -> bool:
     raise SettingsError(f"{name}={raw!r}: use true or false")
 
 
-def env_path(env: Mapping[str, str], name: str, default: Path | None = None, *, must_exist: bool = False) -> Path | None:
+def env_path(env: Mapping[str, str], name: str, default: Path | None = None, *, must_exist: bool = False,
+             doc: str = "") -> Path | None:
+    _note(env, name, "path", None if default is None else str(default), "an existing file" if must_exist else "", doc)
     raw = env_str(env, name)
     if raw is None:
         return default
@@ -167,7 +230,8 @@ def env_path(env: Mapping[str, str], name: str, default: Path | None = None, *, 
     return path
 
 
-def env_endpoints(env: Mapping[str, str], name: str) -> tuple[str, ...]:
+def env_endpoints(env: Mapping[str, str], name: str, *, doc: str = "") -> tuple[str, ...]:
+    _note(env, name, "endpoints", None, "comma-separated zenoh endpoints", doc)
     raw = env_str(env, name)
     if raw is None:
         return ()
@@ -181,8 +245,10 @@ def env_endpoints(env: Mapping[str, str], name: str) -> tuple[str, ...]:
     return endpoints
 
 
-def env_json(env: Mapping[str, str], name: str, default: object, check: Callable[[object], None] | None = None) -> object:
+def env_json(env: Mapping[str, str], name: str, default: object, check: Callable[[object], None] | None = None,
+             *, doc: str = "") -> object:
     """A JSON value from a variable (e.g. a tag-to-body map); ``check`` raises ValueError to reject it."""
+    _note(env, name, "json", default, "", doc)
     raw = env_str(env, name)
     if raw is None:
         return default
@@ -193,6 +259,18 @@ def env_json(env: Mapping[str, str], name: str, default: object, check: Callable
     except ValueError as exc:
         raise SettingsError(f"{name}: {exc}") from None
     return value
+
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+def env_log_level(env: Mapping[str, str]) -> str:
+    """LAB_LOG_LEVEL, any case."""
+    level = env_str(env, "LAB_LOG_LEVEL", "INFO", doc="how much every service logs").upper()
+    _note(env, "LAB_LOG_LEVEL", "choice", "INFO", ", ".join(LOG_LEVELS), "how much every service logs")
+    if level not in LOG_LEVELS:
+        raise SettingsError(f"LAB_LOG_LEVEL={level!r}: must be one of {', '.join(LOG_LEVELS)}")
+    return level
 
 
 @contextmanager
