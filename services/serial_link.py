@@ -12,7 +12,6 @@ interprets a line, never raises out of the reader loop, and never buffers withou
 from __future__ import annotations
 
 import contextlib
-
 import logging
 import select
 import threading
@@ -20,6 +19,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import serial
+
+from services.bus.settings import SettingsError
 
 log = logging.getLogger("clusterbus.serial_link")
 
@@ -324,12 +325,12 @@ URL_SCHEMES = ("socket", "loop", "rfc2217", "spy", "alt", "hwgrep", "cp2110")  #
 
 def check_url(variable: str, url: str) -> str:
     """Check a configured device link at start-up: a pyserial URL with a scheme pyserial knows,
-    or a device path. Raises ValueError naming ``variable`` (services turn it into
-    SettingsError, exit 2); whether the device is there is the reader loop's business."""
+    or a device path. Raises SettingsError (a ValueError) naming ``variable``, so the service
+    exits 2 at start; whether the device is there is the reader loop's business."""
     if "://" in url:
         scheme = url.split("://", 1)[0]
         if scheme not in URL_SCHEMES:
-            raise ValueError(f"{variable}={url!r}: unknown pyserial URL scheme {scheme!r} (one of {', '.join(URL_SCHEMES)})")
+            raise SettingsError(f"{variable}={url!r}: unknown pyserial URL scheme {scheme!r} (one of {', '.join(URL_SCHEMES)})")
     elif not url.startswith("/") and not url.upper().startswith("COM"):
-        raise ValueError(f"{variable}={url!r}: use a device path like /dev/ttyUSB0 or a URL like socket://host:port")
+        raise SettingsError(f"{variable}={url!r}: use a device path like /dev/ttyUSB0 or a URL like socket://host:port")
     return url

@@ -32,13 +32,6 @@ def _default_state_file(env) -> Path:
     return default_state_dir(env) / "force-tare.json"
 
 
-def check_serial_url(variable: str, url: str) -> str:
-    try:
-        return check_url(variable, url)
-    except ValueError as exc:
-        raise SettingsError(str(exc)) from None
-
-
 @dataclass(frozen=True)
 class ForceConfig:
     serial_url: str
@@ -51,7 +44,7 @@ class ForceConfig:
 
     @classmethod
     def from_env(cls, env) -> "ForceConfig":
-        url = check_serial_url("FORCE_SERIAL_URL", env_str(env, "FORCE_SERIAL_URL", DEFAULT_SERIAL_URL))
+        url = check_url("FORCE_SERIAL_URL", env_str(env, "FORCE_SERIAL_URL", DEFAULT_SERIAL_URL))
         tags = env_json(env, "FORCE_TAGS", dict(protocol.DEFAULT_TAGS), _check_tags)
         decimals_raw = env_str(env, "FORCE_DECIMALS", "2")
         if decimals_raw == "any":

@@ -35,12 +35,11 @@ from schemas.messages import EStop, RadioFrame, VelocityCommand
 from services.bus import Node, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_int, env_json, env_path, env_str
 from services.estop import EStopHolder
-from services.force.service import check_serial_url
 from services.radio import basicx
 from services.radio.encoders import PROTOCOLS, Encoder, longest_frame_bytes, make_encoder
 from services.radio.pacer import MAX_KEEPALIVE_LOAD, LinkPacer, keepalive_load, wire_time_s
 from services.radio.safety import Decision, Limits, SafetyCore
-from services.serial_link import Backoff, SerialLink
+from services.serial_link import Backoff, SerialLink, check_url
 from services.state_file import default_state_dir
 
 DEFAULT_SERIAL_URL = "socket://127.0.0.1:5119"  # the simulator's radio modem; /dev/ttyUSB2 on the lab PC
@@ -92,7 +91,7 @@ class RadioConfig:
                 if protocol == "aria":
                     raise SettingsError(f"{var} is required with RADIO_PROTOCOL=aria (one transparent link per robot)")
                 url = DEFAULT_SERIAL_URL
-            links.append((r, check_serial_url(var if env_str(env, var) else "RADIO_SERIAL_URL", url)))
+            links.append((r, check_url(var if env_str(env, var) else "RADIO_SERIAL_URL", url)))
         if protocol == "aria":
             seen: dict[str, str] = {}
             for r, url in links:

@@ -48,11 +48,7 @@ class UwbConfig:
 
     @classmethod
     def from_env(cls, env: Mapping[str, str]) -> "UwbConfig":
-        url = env_str(env, "UWB_SERIAL_URL", DEFAULT_SERIAL_URL)
-        try:
-            check_url("UWB_SERIAL_URL", url)
-        except ValueError as exc:
-            raise SettingsError(str(exc)) from None
+        url = check_url("UWB_SERIAL_URL", env_str(env, "UWB_SERIAL_URL", DEFAULT_SERIAL_URL))
         axes = env_str(env, "UWB_AXES", "x,y")
         try:
             parse_axes(axes)
