@@ -35,7 +35,7 @@ import pymunk
 # (pymunk is pinned in constraints.txt; tests/sim checks these against the properties).
 from pymunk._chipmunk_cffi import lib as _cp
 
-from services.controller.paths import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
+from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 
 G = 9.81  # m/s²
 ROBOTS = ("robot1", "robot2")

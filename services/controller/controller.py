@@ -43,9 +43,8 @@ from services.controller.kinematics import (
     ClusterVars, DegenerateClusterError, RobotPair, forward_position, forward_velocity, inverse_position, wrap_angle,
 )
 from services.controller.params import ControllerParams
-from services.controller.paths import (
-    WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M, Circle, PathPoint, PathTracker, Polyline, path_from_message,
-)
+from services.controller.paths import Circle, PathPoint, PathTracker, Polyline, path_from_message
+from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 
 MODES = ("idle", "approaching", "pushing", "done", "stopped")
 DT_MAX_S = 0.5  # a longer gap between steps is integrated as this (no jump after a pause)

@@ -25,12 +25,10 @@ from dataclasses import dataclass
 
 from schemas.messages import Path
 from services.controller.kinematics import wrap_angle
+from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 
-# The UWB workspace is 13 m × 19 m centred on the origin (thesis §2.2). A path may run a little
-# past its edges (e.g. a line drawn edge to edge), but a point 20 m outside is a typo or a unit
-# error (millimetres), not a plan.
-WORKSPACE_HALF_X_M = 6.5
-WORKSPACE_HALF_Y_M = 9.5
+# A path may run a little past the workspace's edges (e.g. a line drawn edge to edge), but a
+# point 20 m outside is a typo or a unit error (millimetres), not a plan.
 WORKSPACE_MARGIN_M = 20.0
 MIN_SEGMENT_M = 0.01
 MIN_RADIUS_M = 0.25  # below the UWB's ±0.3 m a circle is noise
