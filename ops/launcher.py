@@ -203,7 +203,7 @@ def _stop_on_signals(stop: threading.Event) -> None:
 
 def cmd_up(args: argparse.Namespace) -> int:
     if getattr(args, "sim", False):
-        from ops.simrun import run_live
+        from ops.live_experiment import run_live
 
         return run_live(args)
     stop = threading.Event()
@@ -238,7 +238,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
     up.add_argument("--prefix", default="lab", help="key prefix (default lab)")
     up.add_argument("--only", help="comma-separated services to start instead of all")
-    from ops.simrun import add_sim_flags
+    from ops.live_experiment import add_sim_flags
 
     add_sim_flags(up)
     up.set_defaults(func=cmd_up)

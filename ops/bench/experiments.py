@@ -91,7 +91,7 @@ def _stats(values: list[float | None], worst_is_max: bool = True) -> tuple[float
 
 
 def run(args: argparse.Namespace) -> dict:
-    from ops.experiment import parse_sets
+    from ops.scenario_flags import parse_sets
 
     seeds = args.seeds or (20 if args.long else 3)
     laws = [law.strip() for law in args.laws.split(",") if law.strip()]

@@ -35,8 +35,8 @@ def _namespace(args: argparse.Namespace, duration: float | None) -> argparse.Nam
 
 
 def run(args: argparse.Namespace) -> dict:
-    from ops.experiment import build_scenario
-    from ops.simrun import live_metrics
+    from ops.live_experiment import live_metrics
+    from ops.scenario_flags import build_scenario
     from sim.experiment import run_experiment
 
     duration = args.duration if args.duration is not None else (None if args.long else 18.0)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from ops.experiment import add_world_flags
+from ops.scenario_flags import add_world_flags
 
 
 def cmd_sim(args: argparse.Namespace) -> int:

@@ -1,21 +1,17 @@
-"""`lab experiment line|circle|FILE.toml`: one closed-loop run of the simulated lab, headless and
-faster than real time (`sim.experiment`), deterministic for a seed. Prints one JSON line of
-metrics (settle time, RMS crosstrack overall / after settling / as measured, maximum force,
-completed, real-time factor, ...) and writes the thesis's figures (overhead paths, crosstrack,
-plate forces) as PNG files into --out.
+"""The flags every simulated run takes and the scenario they describe: `lab experiment`
+(ops/headless_experiment.py), `lab up --sim` (ops/live_experiment.py), `lab sim`
+(ops/sim_devices.py) and the benchmarks share them, so one flag means one thing everywhere.
 
-Flags change the scenario: --seed, --duration, --noise (UWB σ, m), --outliers (fraction),
---mass (box, kg), --friction (floor μ), --start X,Y,THETA (box pose; robots start behind it),
---controller thesis|best; --set NAME=VALUE overrides a controller parameter (repeatable; the
-same names as `lab/control/params`). A bad scenario file or flag is one line naming the field,
-exit status 1.
+--seed, --duration, --noise (UWB σ, m), --outliers (fraction), --mass (box, kg), --friction
+(floor μ), --start X,Y,THETA (box pose; robots start behind it), --controller thesis|best;
+--set NAME=VALUE overrides a controller parameter (repeatable; the same names as
+`lab/control/params`). A bad scenario file or flag is a CommandError naming the field. Nothing
+here runs a simulation.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 from ops import CommandError
 from sim.scenario import CONTROLLERS, ScenarioError, resolve
@@ -90,26 +86,3 @@ def check_scenario(scenario) -> None:
         check_start(scenario, params.formation_d_m)
     except ScenarioError as exc:
         raise CommandError(str(exc)) from None
-
-
-def cmd_experiment(args: argparse.Namespace) -> int:
-    from sim.experiment import run_experiment, write_figures
-
-    scenario = build_scenario(args)
-    check_scenario(scenario)
-    result = run_experiment(scenario)
-    metrics = dict(result.metrics)
-    if not args.no_figures:
-        out = Path(args.out or f"out/experiments/{scenario.name}-{scenario.controller}-seed{scenario.seed}")
-        metrics["figures"] = write_figures(result, out)
-    print(json.dumps(metrics), flush=True)
-    return 0
-
-
-def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("experiment", help="run a simulated experiment headless (line, circle or a .toml scenario)")
-    p.add_argument("scenario", help="line (thesis §4.1), circle (§4.2) or a scenario FILE.toml")
-    add_scenario_flags(p)
-    p.add_argument("--out", help="directory for the PNG figures (default out/experiments/NAME-CONTROLLER-seedN)")
-    p.add_argument("--no-figures", action="store_true", help="print the metrics only")
-    p.set_defaults(func=cmd_experiment)

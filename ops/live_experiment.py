@@ -1,6 +1,6 @@
-"""`lab up --sim`: the whole lab on this machine against the simulator, end to end through the
-bus — router, sim, uwb, force, controller, radio, recorder as
-separate processes, the devices on loopback TCP — then the experiment: the controller is given
+"""`lab up --sim`: a live experiment. The whole lab on this machine against the simulator, end to
+end through the bus — router, sim, uwb, force, controller, radio, recorder as separate
+processes, the devices on loopback TCP — then the experiment: the controller is given
 the scenario's law and parameters at start, the path is put on `lab/control/path`, and the run
 is watched from ground truth (`lab/sim/truth/*`) and the controller's status until the path is
 done, the duration is up, or Ctrl-C. It prints progress once a second, then one JSON line of
@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from ops import CommandError
-from ops.experiment import build_scenario, check_scenario
 from ops.launcher import Stack, _stop_on_signals
 from ops.registry import LAB_UP
+from ops.scenario_flags import build_scenario, check_scenario
 from schemas.messages import ControlStatus, Force, Path as PathMessage, Pose2D
 from services.bus import BusSettings, Node
 
@@ -289,7 +289,7 @@ def _figures(watch: LiveWatch, scenario, args, figures, path_samples) -> list[st
 
 def add_sim_flags(up: argparse.ArgumentParser) -> None:
     """The `lab up --sim` options (added to `lab up`'s parser by ops.launcher)."""
-    from ops.experiment import add_scenario_flags
+    from ops.scenario_flags import add_scenario_flags
 
     up.add_argument("--sim", action="store_true",
                     help="run the lab against the simulator and push the scenario end to end, then print its metrics")
