@@ -34,6 +34,7 @@ from ops.registry import LAB_UP
 from ops.scenario_flags import build_scenario, check_scenario
 from schemas.messages import ControlStatus, Force, Path as PathMessage, Pose2D
 from services.bus import BusSettings, Node
+from services.bus.settings import env_path
 
 DEVICES = ("uwb", "force", "radio")
 LIVE_ORDER = ("sim", *LAB_UP)  # the simulated devices first, then the lab as `lab up` starts it
@@ -80,6 +81,12 @@ def service_envs(scenario, args: argparse.Namespace, ports: dict[str, int], stat
                   "RADIO_STATE_FILE": os.path.join(state_dir, "radio-estop.json")},
         "recorder": {"RECORDER_AUTOSTART": recording_name(scenario)},
     }
+
+
+def recordings_dir(env) -> Path:
+    """Where the recorder child writes: it inherits this environment and reads the variable
+    with the same reader and default."""
+    return env_path(env, "RECORDINGS_DIR", Path("recordings"))
 
 
 def recording_name(scenario) -> str:
@@ -183,8 +190,7 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
                 watch = metrics.pop("_watch")
                 if not getattr(args, "no_figures", False):
                     metrics["figures"] = _figures(watch, scenario, args, figures, path_samples)
-                rec_dir = os.environ.get("RECORDINGS_DIR", "recordings")
-                metrics["recording"] = os.path.join(rec_dir, envs["recorder"]["RECORDER_AUTOSTART"] + ".mcap")
+                metrics["recording"] = str(recordings_dir(os.environ) / (envs["recorder"]["RECORDER_AUTOSTART"] + ".mcap"))
                 if not metrics["completed"]:
                     status = 3
             if getattr(args, "forever", False) and not stop.is_set():
