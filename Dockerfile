@@ -33,6 +33,7 @@ COPY --from=deps /opt/clusterbus /opt/clusterbus
 COPY schemas /app/schemas
 COPY services /app/services
 COPY sim /app/sim
+COPY analysis /app/analysis
 COPY ops /app/ops
 COPY pyproject.toml /app/
 # /app runs as the dev checkout does (an editable install, made by install_app.py since the

@@ -4,7 +4,7 @@ processes, the devices on loopback TCP — then the experiment: the controller i
 the scenario's law and parameters at start, the path is put on `lab/control/path`, and the run
 is watched from ground truth (`lab/sim/truth/*`) and the controller's status until the path is
 done, the duration is up, or Ctrl-C. It prints progress once a second, then one JSON line of
-metrics (the same `sim.metrics.run_metrics` as `lab experiment`, computed from the truth on the
+metrics (the same `analysis.metrics.run_metrics` as `lab experiment`, computed from the truth on the
 bus), writes the thesis figures, and stops everything. `--forever` keeps the lab running after
 the run until Ctrl-C.
 
@@ -162,7 +162,7 @@ def run_live(args: argparse.Namespace) -> int:
 def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
     """Start the simulated lab, run the scenario through the bus, stop; (metrics, status).
     ``out`` receives the children's log lines (default stdout)."""
-    from sim import figures
+    from analysis import figures
     from sim.experiment import path_samples
 
     scenario = build_scenario(args)
@@ -207,7 +207,7 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
 
 def _experiment(stack: Stack, scenario, args: argparse.Namespace, stop: threading.Event) -> dict | None:
     from services.controller.paths import path_from_message
-    from sim.metrics import run_metrics
+    from analysis.metrics import run_metrics
 
     path = path_from_message(scenario.path)
     watch = LiveWatch(path)

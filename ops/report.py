@@ -7,7 +7,7 @@ Crosstrack is computed here from the recorded box pose and the recorded path wit
 controller's own path geometry (`services.controller.paths`): the true one from
 `lab/sim/truth/box` when the simulator ran, the measured one from `lab/pose/box`. Forces come
 from `lab/control/status` (desired and measured per robot, one time base). The metric
-definitions and the figures are `sim.metrics` and `sim.figures`, shared with the experiment
+definitions and the figures are `analysis.metrics` and `analysis.figures`, shared with the experiment
 runner. Times are the recorder's receive times, in seconds from when the (first) path was set —
 the start of the run, as the experiment runner counts it. Loss is
 counted from the recorded sequence numbers (so a truncated file is judged by what it holds).
@@ -34,7 +34,7 @@ from schemas.messages import Path
 from services.controller.paths import PathError, PathTracker, path_from_message
 from services.recorder.gaps import SequenceGaps
 from services.recorder.reader import Recording, RecordingError, open_recording
-from sim.metrics import SETTLE_BAND_M, run_metrics
+from analysis.metrics import SETTLE_BAND_M, run_metrics
 
 BODIES = ("box", "robot1", "robot2")
 
@@ -222,7 +222,7 @@ def analyse(run: RunData, band_m: float = SETTLE_BAND_M) -> Report:
 
 
 def write_figures(report: Report, out_dir: FilePath, title: str) -> dict[str, FilePath]:
-    from sim import figures  # matplotlib: only when figures are drawn
+    from analysis import figures  # matplotlib: only when figures are drawn
 
     s = report.series
     out = {

@@ -18,9 +18,9 @@ scenario's duration, a second after the controller reports the end of an open pa
 the controller's geofence has stopped the cluster and every body is at rest (a body past the
 workspace's edge is reported, `left_workspace` and how far, and the geofence decides).
 
-`run_experiment` returns an `ExperimentResult` (metrics via `sim.metrics.run_metrics`, the time
+`run_experiment` returns an `ExperimentResult` (metrics via `analysis.metrics.run_metrics`, the time
 series, the real-time factor); `write_figures` draws the thesis's Figures 4.2–4.7 with
-`sim.figures`. Pure apart from reading the wall clock for the real-time factor.
+`analysis.figures`. Pure apart from reading the wall clock for the real-time factor.
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ from services.uwb.dart import DartParser
 from services.uwb.frames import FrameTransform
 from services.uwb.hub import HubFix
 from services.uwb.tracker import Tracker, TrackerConfig
-from sim import figures
-from sim.metrics import run_metrics
+from analysis import figures
+from analysis.metrics import run_metrics
 from sim.physics import ROBOTS
 from sim.scenario import Scenario
 from sim.world import SimWorld

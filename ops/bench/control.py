@@ -10,7 +10,7 @@ transcription of Fig. 2.3 would cost.
 
 Closed loop (ideal sensing: truth poses at 12 Hz, plate forces averaged over 500 ms and
 delivered every 500 ms as the Arduino does): experiment 1 (line y = −5, box 2.5 m to its right)
-and experiment 2 (the 2.5 m circle, clockwise), each for both laws, with `sim.metrics`. The
+and experiment 2 (the 2.5 m circle, clockwise), each for both laws, with `analysis.metrics`. The
 experiment runner measures the full system with sensor models; these are the controller's own
 figures. Nothing here touches the bus.
 """
@@ -27,7 +27,7 @@ from services.controller.controller import Controller, ControllerInputs, Control
 from services.controller.kinematics import ClusterVars, RobotPair, forward_jacobian, forward_position, inverse_velocity
 from services.controller.params import ControllerParams
 from services.controller.paths import Circle, PathTracker, Polyline, circle, polyline
-from sim.metrics import run_metrics
+from analysis.metrics import run_metrics
 from sim.physics import BodyPose, LabPhysics, PhysicsParams, formation_poses
 
 CONTROL_HZ = 12.0  # a box pose per UWB cycle

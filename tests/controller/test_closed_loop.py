@@ -14,7 +14,7 @@ import pytest
 
 from ops.bench.control import EXPERIMENT_1, EXPERIMENT_2, closed_loop
 from sim.physics import BodyPose
-from sim.metrics import rms, settle_time
+from analysis.metrics import rms, settle_time
 
 CONTROL_HZ = 12.0
 

@@ -1,4 +1,4 @@
-"""sim.metrics against hand-computed answers; sim.figures writes real PNGs."""
+"""analysis.metrics against hand-computed answers; analysis.figures writes real PNGs."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from sim import figures
-from sim.metrics import rms, run_metrics, settle_time
+from analysis import figures
+from analysis.metrics import rms, run_metrics, settle_time
 
 
 def test_rms_closed_form_and_ignores_nan():

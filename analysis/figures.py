@@ -20,7 +20,6 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 import numpy as np  # noqa: E402
 
 ROBOT_COLOURS = ("tab:blue", "tab:orange")  # robot1, robot2
-WORKSPACE_M = (13.0, 19.0)  # x across 13 m, y across 19 m, origin at the centre
 
 
 def _xy(a, name: str) -> np.ndarray:
