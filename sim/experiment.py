@@ -32,7 +32,7 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
-from services.controller.controller import Controller, ControllerInputs, ForceInput, PoseInput
+from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput
 from services.controller.params import ControllerParams
 from services.controller.paths import Circle, PathTracker, path_from_message
 from services.force.filter import FilterConfig
@@ -48,9 +48,9 @@ from services.uwb.hub import HubFix
 from services.uwb.tracker import Tracker, TrackerConfig
 from analysis import figures
 from analysis.metrics import run_metrics
-from sim.physics import ROBOTS
+from sim.physics import ROBOTS, BodyPose
 from sim.scenario import Scenario
-from sim.world import SimWorld
+from sim.world import DeviceLine, SimWorld
 
 CONTROL_PERIOD_S = 0.1  # the controller's fixed-rate floor (it also steps on every box pose)
 COMMAND_TTL_S = 0.5  # what the controller service stamps on lab/cmd/<robot>
@@ -95,6 +95,282 @@ def _true_crosstrack(tracker: PathTracker, x: float, y: float) -> float:
     return tracker.update(x, y, 0.0).crosstrack_m
 
 
+class _Run:
+    """One run's world, the services' cores on its path, and what they keep between steps.
+
+    A method per device (`on_uwb_line`, `on_plate_line`), per service timer (`plate_tick`,
+    `control_step`, `radio_schedule`, and `send` for the radio's pacing) and per sample
+    (`sample`); `run_experiment` calls them in the order the loop meets them. The timers' next
+    times (`next_*`, `radio_due_s`) are read by the loop to step the world straight to them.
+    """
+
+    def __init__(self, scenario: Scenario, radio_protocol: str, parse_lines: bool) -> None:
+        self.scenario = scenario
+        self.parse_lines = parse_lines
+        params = ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
+        self.world = SimWorld(scenario, d_m=params.formation_d_m, radio_protocol=radio_protocol)
+        self.path = path_from_message(scenario.path)
+        self.controller = Controller(params)  # the path comes once the controller has every input
+        self.truth_path = PathTracker(self.path)
+        self.parser = DartParser()
+        self.frame = FrameTransform()
+        self.tracker = Tracker(DEFAULT_BODY_MAP, TrackerConfig())
+        self.plates = Plates(LineFormat(), FilterConfig())
+        self.safety = SafetyCore(ROBOTS, Limits(), period_s=0.1)
+        addrs = self.world.radio_addrs
+        self.encoders = {r: make_encoder(radio_protocol, r, addrs[r]) for r in ROBOTS}
+        self.link_of = {r: ("modem" if radio_protocol == "basicx" else r) for r in ROBOTS}
+        for r, enc in self.encoders.items():
+            hello = enc.hello()
+            if hello:
+                self.world.receive_radio(self.link_of[r], hello)
+        self.pacers = {link: LinkPacer(scenario.radio_baud) for link in dict.fromkeys(self.link_of.values())}
+
+        self.body_tags = {m.tag for b in DEFAULT_BODY_MAP.bodies for m in b.mounts}
+        self.poses: dict[str, PoseInput] = {}
+        self.forces: dict[str, ForceInput] = {}
+        self.inputs = ControllerInputs()
+        self.series = Series()
+        self.next_control = 0.0
+        self.next_plate_tick = 0.0
+        self.next_sample = 0.0
+        self.radio_due_s = self.safety.next_deadline()  # changes only when the core sends or is commanded
+        self.inputs_since: float | None = None  # when every pose and force had first arrived
+        self.t_path: float | None = None  # when the path was given: the run's time origin
+        self.last_out: ControllerOutputs | None = None
+        self.done_at: float | None = None
+        self.left_workspace = False
+        self.outside_max_m = 0.0  # the farthest a body's centre came past the workspace's edge
+        self.geofence_at: float | None = None
+        self.at_rest = False
+        self.pushing_since: float | None = None
+        self.stopped_after_push_s = 0.0
+        self.reforming_s = 0.0  # approaching again after the push began: the formation broke
+        self.formation_breaks = 0
+        self.circle_turned_rad = 0.0  # circle: angle travelled around the centre
+        self.circle_last_rad: float | None = None
+
+    # --- the loop's clock ---------------------------------------------------------------------
+
+    def running(self) -> bool:
+        """Until the scenario's duration from the path on (the path must come first)."""
+        return self.t_path is None or self.world.time_s < self.t_path + self.scenario.duration_s - 1e-9
+
+    def next_due_s(self) -> float:
+        """The next time the loop acts on (a control, plate, radio or sample time, the end):
+        lines falling due before it stop the world's advance by themselves."""
+        deadlines = [self.next_plate_tick, self.next_control, self.radio_due_s,
+                     *(p.next_send_s() for p in self.pacers.values())]
+        if self.t_path is None:
+            deadlines.append(MAX_WARMUP_S)
+        else:
+            deadlines += [self.next_sample, self.t_path + self.scenario.duration_s]
+            if self.done_at is not None:
+                deadlines.append(self.t_path + self.done_at + DONE_TAIL_S)
+        return min(deadlines)
+
+    def finished(self, now: float) -> bool:
+        """A second after an open path's end, or once the geofence has stopped the cluster and
+        nothing moves any more."""
+        if self.done_at is not None and now - self.t_path >= self.done_at + DONE_TAIL_S:
+            return True
+        return self.at_rest
+
+    # --- the devices --------------------------------------------------------------------------
+
+    def on_uwb_line(self, line: DeviceLine, now: float) -> bool:
+        """As the uwb service: hub line → fix → global frame → tracker → body pose. True when
+        it gave a pose of the box (the controller steps on those)."""
+        if self.parse_lines or line.fix is None:
+            fix = self.parser.parse(line.data.rstrip(b"\r\n"))
+            if not isinstance(fix, HubFix):
+                return False
+            tag, hx, hy = fix.tag, fix.x, fix.y
+        else:  # the same numbers without the text round trip (see DeviceLine)
+            tag, hx, hy = line.fix_as_sent()
+        if tag not in self.body_tags:
+            return False  # the reference tags' tracks feed no pose: nothing downstream needs them
+        gx, gy, _gz = self.frame.apply(hx, hy, 0.0)
+        b = self.tracker.on_fix(tag, gx, gy, now).body
+        if b is None:
+            return False
+        self.poses[b.body] = PoseInput(b.x_m, b.y_m, b.theta_rad, now, b.vx_m_s, b.vy_m_s, b.omega_rad_s, b.stale)
+        return b.body == "box"
+
+    def on_plate_line(self, line: DeviceLine, now: float) -> None:
+        """As the force service: a modem line → a plate's filtered force."""
+        result = self.plates.on_line(line.data.rstrip(b"\r\n"), now, now)
+        if result.force is not None:
+            self.forces[result.force.robot] = ForceInput(result.force.force_n, now, result.force.stale)
+
+    def plate_tick(self, now: float) -> None:
+        """The force service's staleness tick."""
+        self.next_plate_tick = now + PLATE_TICK_S
+        for stale in self.plates.on_tick(now, now):
+            self.forces[stale.robot] = ForceInput(stale.force_n, now, True)
+
+    # --- the controller -----------------------------------------------------------------------
+
+    def control_step(self, now: float) -> None:
+        """The controller service's step (on every box pose, and every CONTROL_PERIOD_S): the
+        latest inputs, the path once they have settled, the commands to the tracker's motion
+        model and to the radio's safety core."""
+        self.next_control = now + CONTROL_PERIOD_S
+        inputs, poses, forces = self.inputs, self.poses, self.forces
+        inputs.box, inputs.robot1, inputs.robot2 = poses.get("box"), poses.get("robot1"), poses.get("robot2")
+        inputs.force1, inputs.force2 = forces.get("robot1"), forces.get("robot2")
+        if self.t_path is None and len(poses) == 3 and len(forces) == 2:
+            self._give_path_once_settled(now)
+        out = self.controller.step(now, inputs)
+        self._note_mode(out, now)
+        for robot, cmd in (("robot1", out.robot1), ("robot2", out.robot2)):
+            self.tracker.on_command(robot, cmd.v_m_s, cmd.omega_rad_s, COMMAND_TTL_S, now)
+            decision = self.safety.command(robot, cmd.v_m_s, cmd.omega_rad_s, COMMAND_TTL_S, now)
+            if decision is not None:
+                self.send(decision)
+        self.radio_due_s = self.safety.next_deadline()
+
+    def _give_path_once_settled(self, now: float) -> None:
+        # as `lab up --sim` does: the path is put PATH_DELAY_S after uwb and force started
+        # publishing, so the filters have settled on the standing robots
+        if self.inputs_since is None:
+            self.inputs_since = now
+        elif now >= self.inputs_since + PATH_DELAY_S:
+            self.controller.set_path(self.path)
+            self.t_path = now
+            self.next_sample = now
+
+    def _note_mode(self, out: ControllerOutputs, now: float) -> None:
+        """Formation breaks (pushing → approaching), when the push began and when the path
+        was done, all from the path on."""
+        last = self.last_out
+        self.last_out = out
+        if self.t_path is None:
+            return
+        if last is not None and last.mode == "pushing" and out.mode == "approaching":
+            self.formation_breaks += 1
+        if out.mode == "pushing" and self.pushing_since is None:
+            self.pushing_since = now - self.t_path
+        if out.mode == "done" and self.done_at is None:
+            self.done_at = now - self.t_path
+
+    # --- the radio ----------------------------------------------------------------------------
+
+    def radio_schedule(self, now: float) -> None:
+        """The radio service's scheduler: keep-alives and TTL stops."""
+        for decision in self.safety.due(now):
+            self.send(decision)
+        self.radio_due_s = self.safety.next_deadline()
+
+    def send(self, decision=None) -> None:
+        """As the radio service: offer the decided frame to its link's pacer, write what fits."""
+        if decision is not None:
+            self.pacers[self.link_of[decision.robot]].offer(decision)
+        now = self.world.time_s
+        for link, pacer in self.pacers.items():
+            d = pacer.take(now)
+            if d is not None:
+                frame_out = self.encoders[d.robot].encode(d.v_m_s, d.omega_rad_s, d.kind, keepalive=d.keepalive)
+                pacer.sent(now, len(frame_out.data))
+                self.world.receive_radio(link, frame_out.data)
+
+    # --- the metrics' samples -----------------------------------------------------------------
+
+    def sample(self, now: float) -> None:
+        """Every SAMPLE_PERIOD_S from the path on: the truth and what the controller saw."""
+        self.next_sample = now + SAMPLE_PERIOD_S
+        world = self.world
+        box = world.truth("box")
+        r1, r2 = world.truth("robot1"), world.truth("robot2")
+        self._watch_workspace((box, r1, r2), now)
+        last_out = self.last_out
+        s = self.series
+        s.t.append(now - self.t_path)
+        s.crosstrack_true_m.append(_true_crosstrack(self.truth_path, box.x_m, box.y_m))
+        meas = last_out.crosstrack_m if last_out is not None and last_out.crosstrack_m is not None else math.nan
+        s.crosstrack_measured_m.append(meas)
+        s.box_xy.append((box.x_m, box.y_m))
+        s.robot1_xy.append((r1.x_m, r1.y_m))
+        s.robot2_xy.append((r2.x_m, r2.y_m))
+        fd = last_out.force_desired_n if last_out is not None else (0.0, 0.0)
+        fm = last_out.force_measured_n if last_out is not None else (0.0, 0.0)
+        s.force_desired_n.append((float(fd[0]), float(fd[1])))
+        s.force_measured_n.append((float(fm[0]), float(fm[1])))
+        s.force_true_n.append((world.contact("robot1").force_n, world.contact("robot2").force_n))
+        mode = last_out.mode if last_out is not None else "idle"
+        s.mode.append(mode)
+        if self.pushing_since is not None and mode == "stopped":
+            self.stopped_after_push_s += SAMPLE_PERIOD_S
+        if self.pushing_since is not None and mode == "approaching":
+            self.reforming_s += SAMPLE_PERIOD_S
+        if isinstance(self.path, Circle):
+            self._unwrap_circle(box)
+
+    def _watch_workspace(self, bodies: tuple[BodyPose, ...], now: float) -> None:
+        """How far past the workspace's edge any body came, when the geofence stopped the
+        cluster, and whether everything is at rest since."""
+        overrun = max(self.scenario.physics.workspace.overrun_m(b.x_m, b.y_m) for b in bodies)
+        self.outside_max_m = max(self.outside_max_m, overrun)
+        self.left_workspace = self.left_workspace or overrun > 0.0
+        if self.geofence_at is None and self.controller.geofence_reason is not None:
+            self.geofence_at = now - self.t_path
+        self.at_rest = self.geofence_at is not None and all(
+            math.hypot(b.vx_m_s, b.vy_m_s) < AT_REST_M_S for b in bodies)
+
+    def _unwrap_circle(self, box: BodyPose) -> None:
+        a = math.atan2(box.y_m - self.path.cy, box.x_m - self.path.cx)
+        if self.circle_last_rad is not None:
+            self.circle_turned_rad += math.remainder(a - self.circle_last_rad, math.tau)
+        self.circle_last_rad = a
+
+    # --- the result ---------------------------------------------------------------------------
+
+    def metrics(self, wall: float, cpu: float) -> dict:
+        """`sim.metrics.run_metrics` of the series, and the run's own counts and times."""
+        series, world, scenario, last_out = self.series, self.world, self.scenario, self.last_out
+        metrics = run_metrics(
+            np.asarray(series.t),
+            np.asarray(series.crosstrack_true_m),
+            crosstrack_measured_m=np.asarray(series.crosstrack_measured_m),
+            force_desired_n=np.asarray(series.force_desired_n),
+            force_measured_n=np.asarray(series.force_measured_n),
+        )
+        laps = abs(self.circle_turned_rad) / math.tau if isinstance(self.path, Circle) else None
+        # a body briefly past the edge (inside the geofence's margin) spoils no run; the geofence
+        # stops it for good, so a tripped run never reaches the end of its path or its lap
+        if isinstance(self.path, Circle):
+            completed = laps is not None and laps >= 1.0
+        else:
+            completed = self.done_at is not None
+        metrics.update(
+            scenario=scenario.name,
+            controller=scenario.controller,
+            seed=scenario.seed,
+            completed=bool(completed),
+            duration_s=round(world.time_s - (self.t_path or 0.0), 3),  # from the path on
+            done_at_s=None if self.done_at is None else round(self.done_at, 3),
+            laps=None if laps is None else round(laps, 3),
+            left_workspace=self.left_workspace,
+            outside_workspace_max_m=round(self.outside_max_m, 3),
+            geofence_stop_s=None if self.geofence_at is None else round(self.geofence_at, 3),
+            pushing_from_s=None if self.pushing_since is None else round(self.pushing_since, 3),
+            stopped_after_push_s=round(self.stopped_after_push_s, 3),
+            formation_breaks=self.formation_breaks,
+            reforming_s=round(self.reforming_s, 3),
+            max_force_true_n=round(float(np.max(series.force_true_n)), 2) if series.force_true_n else None,
+            final_mode=last_out.mode if last_out is not None else None,
+            final_reason=last_out.reason if last_out is not None else None,
+            wall_s=round(wall, 3),
+            realtime_factor=round(world.time_s / wall, 1) if wall > 0 else None,
+            # simulated seconds per second of this process's CPU time: one core, whatever else
+            # the machine is doing (the wall-clock figure above suffers from a shared machine)
+            realtime_factor_cpu=round(world.time_s / cpu, 1) if cpu > 0 else None,
+            tracker_gated=int(self.tracker.counts.get("gated", 0)),
+            radio_rejected=world.radio_rejected,
+        )
+        return metrics
+
+
 def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_series: bool = True,
                    parse_lines: bool = False) -> ExperimentResult:
     """One closed-loop run; see the module docstring for the chain. ``parse_lines`` sends every
@@ -102,222 +378,39 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
     test suite checks that)."""
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
-    params = ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
-    world = SimWorld(scenario, d_m=params.formation_d_m, radio_protocol=radio_protocol)
-    path = path_from_message(scenario.path)
-    controller = Controller(params)  # the path comes once the controller has every input (below)
-    truth_path = PathTracker(path)
-    parser = DartParser()
-    frame = FrameTransform()
-    tracker = Tracker(DEFAULT_BODY_MAP, TrackerConfig())
-    plates = Plates(LineFormat(), FilterConfig())
-    safety = SafetyCore(ROBOTS, Limits(), period_s=0.1)
-    addrs = world.radio_addrs
-    encoders = {r: make_encoder(radio_protocol, r, addrs[r]) for r in ROBOTS}
-    link_of = {r: ("modem" if radio_protocol == "basicx" else r) for r in ROBOTS}
-    for r, enc in encoders.items():
-        hello = enc.hello()
-        if hello:
-            world.receive_radio(link_of[r], hello)
-
-    body_tags = {m.tag for b in DEFAULT_BODY_MAP.bodies for m in b.mounts}
-    poses: dict[str, PoseInput] = {}
-    forces: dict[str, ForceInput] = {}
-    inputs = ControllerInputs()
-    series = Series()
+    run = _Run(scenario, radio_protocol, parse_lines)
+    world = run.world
     dt = scenario.physics.dt_s
-    next_control = 0.0
-    next_plate_tick = 0.0
-    next_sample = 0.0
-    done_at: float | None = None
-    last_out = None
-    left_workspace = False
-    outside_max_m = 0.0  # the farthest a body's centre came past the workspace's edge
-    geofence_at: float | None = None
-    at_rest = False
-    t_path: float | None = None  # when the path was given: the run's time origin
-    inputs_since: float | None = None
-    pushing_since: float | None = None
-    stopped_after_push_s = 0.0
-    reforming_s = 0.0  # approaching again after the push began: the formation broke
-    formation_breaks = 0
-    unwrapped = [0.0, None]  # circle: angle travelled around the centre, last angle
-
-    pacers = {link: LinkPacer(scenario.radio_baud) for link in dict.fromkeys(link_of.values())}
-
-    def send(decision=None) -> None:
-        """As the radio service: offer the decided frame to its link's pacer, write what fits."""
-        if decision is not None:
-            pacers[link_of[decision.robot]].offer(decision)
-        now = world.time_s
-        for link, pacer in pacers.items():
-            d = pacer.take(now)
-            if d is not None:
-                frame_out = encoders[d.robot].encode(d.v_m_s, d.omega_rad_s, d.kind, keepalive=d.keepalive)
-                pacer.sent(now, len(frame_out.data))
-                world.receive_radio(link, frame_out.data)
-
-    warmup_end = MAX_WARMUP_S
-    radio_due_s = safety.next_deadline()  # changes only when the core sends or is commanded
-    while t_path is None or world.time_s < t_path + scenario.duration_s - 1e-9:
-        if t_path is None and world.time_s > warmup_end:
+    while run.running():
+        if run.t_path is None and world.time_s > MAX_WARMUP_S:
             raise RuntimeError(f"no poses and forces after {MAX_WARMUP_S:g} s of simulated time: the sensors are not coming up")
         # Step to the next thing this loop would act on (a line falling due, a control, plate,
         # radio or sample time, the end): the same steps as looking after every one, without
         # the look. The deadlines are those of the checks below.
-        deadlines = [next_plate_tick, next_control, radio_due_s, *(p.next_send_s() for p in pacers.values())]
-        if t_path is None:
-            deadlines.append(warmup_end)
-        else:
-            deadlines += [next_sample, t_path + scenario.duration_s]
-            if done_at is not None:
-                deadlines.append(t_path + done_at + DONE_TAIL_S)
-        lines = world.advance(max(min(deadlines) - world.time_s, dt), until_due=True)
+        lines = world.advance(max(run.next_due_s() - world.time_s, dt), until_due=True)
         now = world.time_s
         box_updated = False
         for line in lines:
             if line.device == "uwb":
-                if parse_lines or line.fix is None:
-                    fix = parser.parse(line.data.rstrip(b"\r\n"))
-                    if not isinstance(fix, HubFix):
-                        continue
-                    tag, hx, hy = fix.tag, fix.x, fix.y
-                else:  # the same numbers without the text round trip (see DeviceLine)
-                    tag, hx, hy = line.fix_as_sent()
-                if tag not in body_tags:
-                    continue  # the reference tags' tracks feed no pose: nothing downstream needs them
-                gx, gy, _gz = frame.apply(hx, hy, 0.0)
-                outcome = tracker.on_fix(tag, gx, gy, now)
-                b = outcome.body
-                if b is not None:
-                    poses[b.body] = PoseInput(b.x_m, b.y_m, b.theta_rad, now, b.vx_m_s, b.vy_m_s, b.omega_rad_s, b.stale)
-                    box_updated = box_updated or b.body == "box"
+                box_updated = run.on_uwb_line(line, now) or box_updated
             else:
-                result = plates.on_line(line.data.rstrip(b"\r\n"), now, now)
-                if result.force is not None:
-                    forces[result.force.robot] = ForceInput(result.force.force_n, now, result.force.stale)
-        if now >= next_plate_tick - 1e-9:  # the force service's staleness tick
-            next_plate_tick = now + PLATE_TICK_S
-            for stale in plates.on_tick(now, now):
-                forces[stale.robot] = ForceInput(stale.force_n, now, True)
-
-        if box_updated or now >= next_control - 1e-9:
-            next_control = now + CONTROL_PERIOD_S
-            inputs.box, inputs.robot1, inputs.robot2 = poses.get("box"), poses.get("robot1"), poses.get("robot2")
-            inputs.force1, inputs.force2 = forces.get("robot1"), forces.get("robot2")
-            if t_path is None and len(poses) == 3 and len(forces) == 2:
-                # as `lab up --sim` does: the path is put PATH_DELAY_S after uwb and force
-                # started publishing, so the filters have settled on the standing robots
-                if inputs_since is None:
-                    inputs_since = now
-                elif now >= inputs_since + PATH_DELAY_S:
-                    controller.set_path(path)
-                    t_path = now
-                    next_sample = now
-            out = controller.step(now, inputs)
-            if t_path is not None and last_out is not None and last_out.mode == "pushing" and out.mode == "approaching":
-                formation_breaks += 1
-            last_out = out
-            for robot, cmd in (("robot1", out.robot1), ("robot2", out.robot2)):
-                tracker.on_command(robot, cmd.v_m_s, cmd.omega_rad_s, COMMAND_TTL_S, now)
-                decision = safety.command(robot, cmd.v_m_s, cmd.omega_rad_s, COMMAND_TTL_S, now)
-                if decision is not None:
-                    send(decision)
-            radio_due_s = safety.next_deadline()
-            if t_path is not None and out.mode == "pushing" and pushing_since is None:
-                pushing_since = now - t_path
-            if t_path is not None and out.mode == "done" and done_at is None:
-                done_at = now - t_path
-        if now >= radio_due_s:  # the radio service's scheduler: keep-alives and TTL stops
-            for decision in safety.due(now):
-                send(decision)
-            radio_due_s = safety.next_deadline()
-        send()  # a paced frame whose wire came free
-
-        if t_path is not None and now >= next_sample - 1e-9:
-            next_sample = now + SAMPLE_PERIOD_S
-            box = world.truth("box")
-            r1, r2 = world.truth("robot1"), world.truth("robot2")
-            bodies = (box, r1, r2)
-            ws = scenario.physics.workspace
-            overrun = max(ws.overrun_m(b.x_m, b.y_m) for b in bodies)
-            outside_max_m = max(outside_max_m, overrun)
-            left_workspace = left_workspace or overrun > 0.0
-            if geofence_at is None and controller.geofence_reason is not None:
-                geofence_at = now - t_path
-            at_rest = geofence_at is not None and all(math.hypot(b.vx_m_s, b.vy_m_s) < AT_REST_M_S for b in bodies)
-            series.t.append(now - t_path)
-            series.crosstrack_true_m.append(_true_crosstrack(truth_path, box.x_m, box.y_m))
-            meas = last_out.crosstrack_m if last_out is not None and last_out.crosstrack_m is not None else math.nan
-            series.crosstrack_measured_m.append(meas)
-            series.box_xy.append((box.x_m, box.y_m))
-            series.robot1_xy.append((r1.x_m, r1.y_m))
-            series.robot2_xy.append((r2.x_m, r2.y_m))
-            fd = last_out.force_desired_n if last_out is not None else (0.0, 0.0)
-            fm = last_out.force_measured_n if last_out is not None else (0.0, 0.0)
-            series.force_desired_n.append((float(fd[0]), float(fd[1])))
-            series.force_measured_n.append((float(fm[0]), float(fm[1])))
-            series.force_true_n.append((world.contact("robot1").force_n, world.contact("robot2").force_n))
-            mode = last_out.mode if last_out is not None else "idle"
-            series.mode.append(mode)
-            if pushing_since is not None and mode == "stopped":
-                stopped_after_push_s += SAMPLE_PERIOD_S
-            if pushing_since is not None and mode == "approaching":
-                reforming_s += SAMPLE_PERIOD_S
-            if isinstance(path, Circle):
-                a = math.atan2(box.y_m - path.cy, box.x_m - path.cx)
-                if unwrapped[1] is not None:
-                    unwrapped[0] += math.remainder(a - unwrapped[1], math.tau)
-                unwrapped[1] = a
-        if done_at is not None and now - t_path >= done_at + DONE_TAIL_S:
-            break
-        if at_rest:  # the geofence stopped the cluster and nothing moves any more
+                run.on_plate_line(line, now)
+        if now >= run.next_plate_tick - 1e-9:
+            run.plate_tick(now)
+        if box_updated or now >= run.next_control - 1e-9:
+            run.control_step(now)
+        if now >= run.radio_due_s:
+            run.radio_schedule(now)
+        run.send()  # a paced frame whose wire came free
+        if run.t_path is not None and now >= run.next_sample - 1e-9:
+            run.sample(now)
+        if run.finished(now):
             break
 
     wall = time.perf_counter() - wall0
     cpu = time.process_time() - cpu0
-    t = np.asarray(series.t)
-    metrics = run_metrics(
-        t,
-        np.asarray(series.crosstrack_true_m),
-        crosstrack_measured_m=np.asarray(series.crosstrack_measured_m),
-        force_desired_n=np.asarray(series.force_desired_n),
-        force_measured_n=np.asarray(series.force_measured_n),
-    )
-    laps = abs(unwrapped[0]) / math.tau if isinstance(path, Circle) else None
-    # a body briefly past the edge (inside the geofence's margin) spoils no run; the geofence
-    # stops it for good, so a tripped run never reaches the end of its path or its lap
-    if isinstance(path, Circle):
-        completed = laps is not None and laps >= 1.0
-    else:
-        completed = done_at is not None
-    metrics.update(
-        scenario=scenario.name,
-        controller=scenario.controller,
-        seed=scenario.seed,
-        completed=bool(completed),
-        duration_s=round(world.time_s - (t_path or 0.0), 3),  # from the path on
-        done_at_s=None if done_at is None else round(done_at, 3),
-        laps=None if laps is None else round(laps, 3),
-        left_workspace=left_workspace,
-        outside_workspace_max_m=round(outside_max_m, 3),
-        geofence_stop_s=None if geofence_at is None else round(geofence_at, 3),
-        pushing_from_s=None if pushing_since is None else round(pushing_since, 3),
-        stopped_after_push_s=round(stopped_after_push_s, 3),
-        formation_breaks=formation_breaks,
-        reforming_s=round(reforming_s, 3),
-        max_force_true_n=round(float(np.max(series.force_true_n)), 2) if series.force_true_n else None,
-        final_mode=last_out.mode if last_out is not None else None,
-        final_reason=last_out.reason if last_out is not None else None,
-        wall_s=round(wall, 3),
-        realtime_factor=round(world.time_s / wall, 1) if wall > 0 else None,
-        # simulated seconds per second of this process's CPU time: one core, whatever else
-        # the machine is doing (the wall-clock figure above suffers from a shared machine)
-        realtime_factor_cpu=round(world.time_s / cpu, 1) if cpu > 0 else None,
-        tracker_gated=int(tracker.counts.get("gated", 0)),
-        radio_rejected=world.radio_rejected,
-    )
-    return ExperimentResult(scenario, metrics, series if keep_series else Series(), wall)
+    metrics = run.metrics(wall, cpu)
+    return ExperimentResult(scenario, metrics, run.series if keep_series else Series(), wall)
 
 
 def path_samples(scenario: Scenario) -> np.ndarray:
