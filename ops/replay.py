@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from ops import CommandError
 from ops.client import cli_node
 from schemas import codec, key_matches, topics
-from services.recorder.reader import Channel, RecordedMessage, RecordingError, open_recording
+from services.recordings import Channel, RecordedMessage, RecordingError, open_recording
 
 REORDER_WINDOW_NS = 2_000_000_000  # a message may sit up to 2 s of log time out of file order
 COMMAND_KEYS = ("cmd/*", "estop", "force/*/tare", "recorder/control")  # never replayed by default

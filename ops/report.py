@@ -33,7 +33,7 @@ from schemas import codec, topic_for_key
 from schemas.messages import Path
 from services.controller.paths import PathError, PathTracker, path_from_message
 from services.recorder.gaps import SequenceGaps
-from services.recorder.reader import Recording, RecordingError, open_recording
+from services.recordings import Recording, RecordingError, open_recording
 from analysis.metrics import SETTLE_BAND_M, run_metrics
 
 BODIES = ("box", "robot1", "robot2")

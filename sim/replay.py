@@ -113,8 +113,8 @@ class ReplaySource:
 
 def load_replay(path: str, *, loop: bool = False) -> tuple[ReplaySource, ReplayStats]:
     """Open a recording (the recorder's reader: clear errors for a bad file) and build the
-    source. Raises ``services.recorder.reader.RecordingError`` or ValueError."""
-    from services.recorder.reader import open_recording
+    source. Raises ``services.recordings.RecordingError`` or ValueError."""
+    from services.recordings import open_recording
 
     recording = open_recording(path)
     messages = (

@@ -29,7 +29,7 @@ from ops.launcher import Stack, free_port
 from schemas import codec
 from schemas.messages import RecorderControl, RecorderSessions, ServiceStatus, TagFix
 from services.bus import BusSettings, Node
-from services.recorder.reader import open_recording
+from services.recordings import open_recording
 
 RATES_HZ = (10_000, 20_000, 30_000, 40_000, 50_000)
 LONG_RATES_HZ = (5_000, 10_000, 20_000, 30_000, 40_000, 50_000, 60_000, 80_000)

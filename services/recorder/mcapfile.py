@@ -17,10 +17,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 import services
+from services.recordings import END_METADATA, FORMAT, SESSION_METADATA
 
-FORMAT = "clusterbus-recording/1"  # bumped when a reader could misread a file of this layout
-SESSION_METADATA = "clusterbus.session"
-END_METADATA = "clusterbus.session.end"
 CHUNK_BYTES = 1 << 20  # a chunk closes at 1 MiB, or at each flush (at least once a second)
 UINT32 = 0xFFFFFFFF
 

@@ -205,7 +205,7 @@ def _serve_world(node: Node, config: SimConfig, servers: dict, radio_links: dict
 
 
 def _serve_replay(node: Node, config: SimConfig, servers: dict, radio_links: dict) -> None:
-    from services.recorder.reader import RecordingError
+    from services.recordings import RecordingError
     from sim.replay import load_replay
 
     try:

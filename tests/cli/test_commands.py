@@ -15,7 +15,7 @@ from ops.topics import RateMeter, classify, relative_key
 from ops import CommandError
 from schemas import codec
 from schemas.messages import ControlParams, Path, Pose2D, ServiceStatus
-from services.recorder.reader import open_recording
+from services.recordings import open_recording
 from tests.cli import in_process, run_lab
 from tests.recorder.test_service import wait_ready
 

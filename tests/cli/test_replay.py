@@ -20,7 +20,7 @@ from schemas import codec
 from schemas.messages import EStop, ForceReading, Pose2D, TagFix, VelocityCommand
 from services.bus import BusSettings, Node
 from services.recorder.core import Recorder, RecorderConfig
-from services.recorder.reader import open_recording
+from services.recordings import open_recording
 from tests.cli import in_process, run_lab
 
 T0 = 1_797_000_000.0

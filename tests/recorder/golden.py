@@ -18,7 +18,7 @@ from pathlib import Path
 from schemas import codec
 from schemas.messages import ClusterPose, ControlStatus, Force, Path as PathMsg, Pose2D
 from services.recorder.core import Recorder, RecorderConfig
-from services.recorder.reader import open_recording
+from services.recordings import open_recording
 
 OUT = Path(__file__).resolve().parent.parent / "data" / "recordings"
 T0 = 1_797_000_000.0

@@ -21,7 +21,7 @@ from schemas import codec
 from schemas.messages import EStop, Path as PathMsg, Pose2D, TagFix
 from services.recorder.core import Recorder, RecorderConfig, SessionError
 from services.recorder.history import Window
-from services.recorder.reader import RecordingError, open_recording
+from services.recordings import RecordingError, open_recording
 
 DATA = Path(__file__).resolve().parent.parent / "data"
 T0 = 1_797_000_000.0

@@ -14,7 +14,7 @@ import zenoh
 from schemas import codec
 from schemas.messages import History, Path, Pose2D, RecorderControl, RecorderSessions, ServiceStatus
 from services.bus import QueryError
-from services.recorder.reader import open_recording
+from services.recordings import open_recording
 from tests.support.poll import wait_for
 
 

@@ -109,7 +109,7 @@ def write_recording(path) -> None:
     """A small recording as the recorder writes it: hub and modem lines in the raw keys."""
     # the replay reads files with the recorder's own reader and writer (its issue lands them)
     RecordingWriter = pytest.importorskip("services.recorder.mcapfile").RecordingWriter
-    pytest.importorskip("services.recorder.reader")
+    pytest.importorskip("services.recordings")
     buf = io.BytesIO()
     writer = RecordingWriter(buf, {"name": "replay-test"})
     uwb = writer.channel("lab/uwb/tag/0021B001/raw", "clusterbus.TagFix.v1", None, {})
@@ -151,7 +151,7 @@ def test_replay_feeds_the_recorded_lines_into_the_device_ports(lab, tmp_path):
 
 def test_replay_of_a_file_that_is_not_mcap_is_reported_not_a_crash(lab, tmp_path):
     bad = tmp_path / "notes.mcap"
-    pytest.importorskip("services.recorder.reader")
+    pytest.importorskip("services.recordings")
     bad.write_text("not a recording")
     env = ports()
     env.update(SIM_REPLAY=str(bad))
@@ -190,7 +190,7 @@ def test_lab_sim_flags_reach_the_service():
 
 def test_a_replayed_session_is_reprocessed_by_the_real_uwb_and_force_services(lab, tmp_path):
     RecordingWriter = pytest.importorskip("services.recorder.mcapfile").RecordingWriter
-    pytest.importorskip("services.recorder.reader")
+    pytest.importorskip("services.recordings")
     from schemas.messages import Force
     from services.uwb.dart import format_line
 

@@ -1,7 +1,10 @@
-"""Reading a recording back, finished or not: the session metadata, the channels, and the
-messages in file order. A file the recorder finished has a summary; one it never finished
-(killed, disk full, still recording) is read record by record up to its last complete chunk, and
-`problem` says where and why it ended. Chunk and data-section CRCs are checked.
+"""Clusterbus recordings read back, finished or not: the session metadata, the channels, and
+the messages in file order, plus the names the format is known by (the recorder's writer,
+`services.recorder.mcapfile`, uses the same). A file the recorder finished has a summary; one
+it never finished (killed, disk full, still recording) is read record by record up to its last
+complete chunk, and `problem` says where and why it ended. Chunk and data-section CRCs are
+checked. It is shared, not the recorder's: `lab replay`, `lab report`, the simulator's replay
+and the benches read recordings too.
 
 Every way a file can be wrong — not MCAP, not a clusterbus recording, another format version,
 truncated, corrupt — becomes a `RecordingError` with a sentence for the user (or, for a file
@@ -22,7 +25,9 @@ from mcap.records import Channel as McapChannel
 from mcap.records import Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from services.recorder.mcapfile import END_METADATA, FORMAT, SESSION_METADATA
+FORMAT = "clusterbus-recording/1"  # bumped when a reader could misread a file of this layout
+SESSION_METADATA = "clusterbus.session"
+END_METADATA = "clusterbus.session.end"
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_LIMIT_BYTES = 256 << 20  # a corrupt length field must not make us allocate gigabytes
