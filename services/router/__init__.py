@@ -1,2 +1,2 @@
 """The lab's zenoh router: the router built into the eclipse-zenoh package, configured from
-ops/router.json5, with the usual liveliness token and status queryable."""
+services/router/router.json5, with the usual liveliness token and status queryable."""

@@ -1,5 +1,5 @@
 """Runs a zenoh session in router mode: a full zenoh router (clients route through it, routers
-link to each other), not a relay of ours. Config from ops/router.json5 unless ZENOH_CONFIG names
+link to each other), not a relay of ours. Config from router.json5 beside this file unless ZENOH_CONFIG names
 another; ZENOH_LISTEN overrides the listen endpoints and ZENOH_CONNECT links other routers.
 
 The router's liveliness token and status queryable live on a second, client session connected
@@ -19,7 +19,7 @@ import zenoh
 
 from services.bus import BusSettings, Node, SettingsError, exit_on_bad_settings, run_service
 
-DEFAULT_CONFIG = Path(str(resources.files("ops") / "router.json5"))
+DEFAULT_CONFIG = Path(str(resources.files("services.router") / "router.json5"))
 
 
 def router_settings(env) -> BusSettings:
