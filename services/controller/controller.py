@@ -331,104 +331,39 @@ class Controller:
         f_meas: tuple[float, ...],
         point: PathPoint,
     ) -> ControllerOutputs:
+        """Approaching or pushing: measure the robots against their slots behind the box, choose
+        the mode, run the line controller, the position loop and (pushing) the force loop, and
+        turn the selected requests into rate-limited commands."""
         p = self._params
         bx, by, bth = box.x_m, box.y_m, box.theta_rad
         desired = laws.formation_from_box(bx, by, bth, p.formation_r_m, p.formation_d_m)
         slots = inverse_position(desired)
-        errors = (math.hypot(slots.x1 - r1.x_m, slots.y1 - r1.y_m), math.hypot(slots.x2 - r2.x_m, slots.y2 - r2.y_m))
-        head_errors = (abs(wrap_angle(bth - r1.theta_rad)), abs(wrap_angle(bth - r2.theta_rad)))
-        if self._formed:
-            if max(errors) > p.formation_exit_m or max(head_errors) > min(2 * p.formation_heading_tol_rad, math.pi):
-                self._formed = False
-        elif max(errors) <= p.formation_tol_m and max(head_errors) <= p.formation_heading_tol_rad:
-            self._formed = True
-        pushing = self._formed
+        errors, head_errors = _slot_errors(slots, bth, r1, r2)
+        pushing = self._choose_mode(errors, head_errors)
         best = p.law == "best"
-
         lever1 = laws.lever_arm(r1.x_m, r1.y_m, bx, by, bth)
         lever2 = laws.lever_arm(r2.x_m, r2.y_m, bx, by, bth)
-
-        # line controller: desired box heading and torque
         v_ref = max(0.0, 0.5 * (self._v_prev[0] + self._v_prev[1]))  # what the box is being pushed at
-        if best:
-            contribution = self._crosstrack_i.step(point.crosstrack_m, dt if pushing else 0.0, p.k_i_ct, p.i_max_m, p.i_band_m)
-            theta_d, psi = laws.best_line_heading(point.bearing_rad, point.crosstrack_m + contribution, p.lookahead_m, p.psi_max_rad)
-            omega_ref = point.curvature_1_m * v_ref if p.curvature_ff else 0.0
-            torque = laws.best_torque(theta_d, bth, omega_ref, box_omega, p.k_h, p.k_omega)
-            lever = max(abs(lever1), abs(lever2), p.lever_min_m)
-            turn_max = min(p.yaw_rate_max_rad_s, (p.v_fwd_m_s - p.push_v_min_m_s) / lever)
-            omega_cmd = laws.turn_rate_command(theta_d, bth, omega_ref, p.k_yaw, turn_max)
-        else:
-            theta_d, psi = laws.thesis_line_heading(point.bearing_rad, point.crosstrack_m, p.k_ct, p.psi_max_rad)
-            omega_ref = omega_cmd = 0.0
-            torque = laws.heading_torque(theta_d, bth, p.k_h)
+        theta_d, psi, omega_cmd, torque = self._line_control(point, dt, pushing, bth, box_omega, v_ref, lever1, lever2)
         f_des = laws.allocate_forces(torque, p.force_nominal_n, lever1, lever2, p.force_min_n, p.force_max_n, p.lever_min_m)
 
-        # position loop: while pushing, the cluster loop (errors → cluster velocities → J⁻¹ →
-        # headings → ω); while approaching, each robot's staged way into its slot (v and ω)
-        c, s = math.cos(bth), math.sin(bth)
         if pushing:
-            # the formation moves with the box: centre velocity V·n̂ + ω × (c − b) = V·n̂ − r·ω·â
-            v_push = max(v_ref, p.v_fwd_m_s)
-            w_ff = omega_cmd if best else box_omega
-            ff = ClusterVars(v_push * c + p.formation_r_m * w_ff * s, v_push * s - p.formation_r_m * w_ff * c, w_ff, 0.0, 0.0, 0.0)
-            cmd = laws.cluster_velocity_command(desired, measured, ff, p.k_cluster_xy, p.k_cluster_theta, p.k_cluster_d, (-s, c), p.slot_deadband_m)
-            vx1, vy1, vx2, vy2 = laws.robot_velocities(measured, cmd)
-            motions = [
-                laws.drive_velocity(
-                    vx, vy, pose.theta_rad, bth, p.k_heading, p.omega_max_rad_s, p.speed_threshold_m_s, p.v_max_m_s,
-                    reverse=False, clamp_center_rad=bth, clamp_rad=p.push_heading_max_rad, omega_ff=w_ff,
-                )
-                for (vx, vy), pose in (((vx1, vy1), r1), ((vx2, vy2), r2))
-            ]
-            self._closing = [True, True]  # if the formation breaks, start from lined-up
-        else:
-            gains = laws.ApproachGains(p.k_approach, p.approach_v_max_m_s, p.k_heading, p.omega_max_rad_s,
-                                       p.approach_stage_m, p.approach_arrive_m, p.approach_lateral_ok_m)
-            motions = []
-            for k, (pose, sx, sy) in enumerate(((r1, slots.x1, slots.y1), (r2, slots.x2, slots.y2))):
-                motion, self._closing[k] = laws.approach_motion(pose.x_m, pose.y_m, pose.theta_rad, sx, sy, bth, self._closing[k], gains)
-                motions.append(motion)
-
-        # force loop → v (pushing)
-        v_force = [0.0, 0.0]
-        if pushing:
-            offsets = laws.turn_speed_offsets(omega_cmd, lever1, lever2) if best else (0.0, 0.0)
-            e = (f_des[0] - f_meas[0], f_des[1] - f_meas[1])
-            if best:
-                common = 0.5 * (e[0] + e[1]) * (1.0 - p.force_common_i)
-                e_i = (e[0] - common, e[1] - common)
-            else:
-                e_i = e
-            for k in (0, 1):
-                high, low = self._saturated[k]
-                trim = self._force_pi[k].step(e[k], e_i[k], dt, p.force_kp, p.force_ki, p.force_pi_v_max_m_s, high, low)
-                v_force[k] = p.v_fwd_m_s + offsets[k] + trim
+            motions = self._push_motions(desired, measured, bth, omega_cmd if best else box_omega, v_ref, r1, r2)
+            v_force = self._force_loop(f_des, f_meas, omega_cmd, lever1, lever2, dt)
             selection = laws.PUSHING
         else:
+            motions = self._approach_motions(slots, bth, r1, r2)
             for pi in self._force_pi:
                 pi.reset()
+            v_force = [0.0, 0.0]
             selection = laws.POSITIONING
         loops = (
             laws.LoopOutputs(motions[0].v_m_s, motions[0].omega_rad_s, v_force[0]),
             laws.LoopOutputs(motions[1].v_m_s, motions[1].omega_rad_s, v_force[1]),
         )
-        commands = []
-        for k in (0, 1):
-            v_req, w = laws.select(loops[k], selection)
-            v_lo = 0.0 if pushing else -p.v_max_m_s  # a pusher never backs away from the box
-            v = laws.rate_limit(self._v_prev[k], laws.clamp(v_req, v_lo, p.v_max_m_s), p.accel_max_m_s2 * dt)
-            self._saturated[k] = (v < v_req - 1e-9, v > v_req + 1e-9)
-            self._v_prev[k] = v
-            commands.append(RobotCommand(v, w))
+        commands = self._commands(loops, selection, pushing, dt)
 
-        if pushing:
-            reason = f"pushing along segment {point.segment}" if isinstance(self.path, Polyline) else "pushing around the circle"
-        else:
-            worst = 0 if errors[0] + head_errors[0] >= errors[1] + head_errors[1] else 1
-            phase = "closing in" if self._closing[worst] else "lining up"
-            reason = (f"approaching: robot{worst + 1} {phase}, {errors[worst]:.2f} m from its slot, "
-                      f"{math.degrees(head_errors[worst]):.0f}° off the box heading")
+        reason = self._push_reason(point) if pushing else self._approach_reason(errors, head_errors)
         self.mode, self.reason = ("pushing" if pushing else "approaching"), reason
         return ControllerOutputs(
             t_s=now_s, mode=self.mode, reason=reason, law=p.law, robot1=commands[0], robot2=commands[1],
@@ -438,3 +373,131 @@ class Controller:
             lever_m=(lever1, lever2), force_desired_n=f_des, force_measured_n=(f_meas[0], f_meas[1]),
             integrators=self._integrators(),
         )
+
+    # --- the steps of an active tick --------------------------------------------------------------
+
+    def _choose_mode(self, errors: tuple[float, float], head_errors: tuple[float, float]) -> bool:
+        """Pushing (True) or approaching, with hysteresis: into formation within formation_tol_m
+        and formation_heading_tol_rad, out of it past formation_exit_m or twice the heading
+        tolerance."""
+        p = self._params
+        if self._formed:
+            if max(errors) > p.formation_exit_m or max(head_errors) > min(2 * p.formation_heading_tol_rad, math.pi):
+                self._formed = False
+        elif max(errors) <= p.formation_tol_m and max(head_errors) <= p.formation_heading_tol_rad:
+            self._formed = True
+        return self._formed
+
+    def _line_control(
+        self, point: PathPoint, dt: float, pushing: bool, bth: float, box_omega: float, v_ref: float,
+        lever1: float, lever2: float,
+    ) -> tuple[float, float, float, float]:
+        """The line controller: desired box heading θ_D, ψ, the cluster's turn-rate command
+        (0 for the thesis law) and the torque on the box T_O."""
+        p = self._params
+        if p.law == "best":
+            contribution = self._crosstrack_i.step(point.crosstrack_m, dt if pushing else 0.0, p.k_i_ct, p.i_max_m, p.i_band_m)
+            theta_d, psi = laws.best_line_heading(point.bearing_rad, point.crosstrack_m + contribution, p.lookahead_m, p.psi_max_rad)
+            omega_ref = point.curvature_1_m * v_ref if p.curvature_ff else 0.0
+            torque = laws.best_torque(theta_d, bth, omega_ref, box_omega, p.k_h, p.k_omega)
+            lever = max(abs(lever1), abs(lever2), p.lever_min_m)
+            turn_max = min(p.yaw_rate_max_rad_s, (p.v_fwd_m_s - p.push_v_min_m_s) / lever)
+            omega_cmd = laws.turn_rate_command(theta_d, bth, omega_ref, p.k_yaw, turn_max)
+        else:
+            theta_d, psi = laws.thesis_line_heading(point.bearing_rad, point.crosstrack_m, p.k_ct, p.psi_max_rad)
+            omega_cmd = 0.0
+            torque = laws.heading_torque(theta_d, bth, p.k_h)
+        return theta_d, psi, omega_cmd, torque
+
+    def _push_motions(
+        self, desired: ClusterVars, measured: ClusterVars, bth: float, w_ff: float, v_ref: float,
+        r1: PoseInput, r2: PoseInput,
+    ) -> list[laws.RobotMotion]:
+        """The position loop while pushing: cluster errors → cluster velocities → J⁻¹ → each
+        robot's heading and ω, the formation moving with the box."""
+        p = self._params
+        c, s = math.cos(bth), math.sin(bth)
+        # the formation moves with the box: centre velocity V·n̂ + ω × (c − b) = V·n̂ − r·ω·â
+        v_push = max(v_ref, p.v_fwd_m_s)
+        ff = ClusterVars(v_push * c + p.formation_r_m * w_ff * s, v_push * s - p.formation_r_m * w_ff * c, w_ff, 0.0, 0.0, 0.0)
+        cmd = laws.cluster_velocity_command(desired, measured, ff, p.k_cluster_xy, p.k_cluster_theta, p.k_cluster_d, (-s, c), p.slot_deadband_m)
+        vx1, vy1, vx2, vy2 = laws.robot_velocities(measured, cmd)
+        motions = [
+            laws.drive_velocity(
+                vx, vy, pose.theta_rad, bth, p.k_heading, p.omega_max_rad_s, p.speed_threshold_m_s, p.v_max_m_s,
+                reverse=False, clamp_center_rad=bth, clamp_rad=p.push_heading_max_rad, omega_ff=w_ff,
+            )
+            for (vx, vy), pose in (((vx1, vy1), r1), ((vx2, vy2), r2))
+        ]
+        self._closing = [True, True]  # if the formation breaks, start from lined-up
+        return motions
+
+    def _approach_motions(self, slots: RobotPair, bth: float, r1: PoseInput, r2: PoseInput) -> list[laws.RobotMotion]:
+        """The position loop while approaching: each robot's staged way into its slot (v and ω)."""
+        p = self._params
+        gains = laws.ApproachGains(p.k_approach, p.approach_v_max_m_s, p.k_heading, p.omega_max_rad_s,
+                                   p.approach_stage_m, p.approach_arrive_m, p.approach_lateral_ok_m)
+        motions = []
+        for k, (pose, sx, sy) in enumerate(((r1, slots.x1, slots.y1), (r2, slots.x2, slots.y2))):
+            motion, self._closing[k] = laws.approach_motion(pose.x_m, pose.y_m, pose.theta_rad, sx, sy, bth, self._closing[k], gains)
+            motions.append(motion)
+        return motions
+
+    def _force_loop(
+        self, f_des: tuple[float, float], f_meas: tuple[float, ...], omega_cmd: float, lever1: float, lever2: float,
+        dt: float,
+    ) -> list[float]:
+        """The force loop while pushing: each robot's v, the push speed plus its turn offset
+        (best law) plus its plate-force PI's trim."""
+        p = self._params
+        best = p.law == "best"
+        offsets = laws.turn_speed_offsets(omega_cmd, lever1, lever2) if best else (0.0, 0.0)
+        e = (f_des[0] - f_meas[0], f_des[1] - f_meas[1])
+        if best:
+            common = 0.5 * (e[0] + e[1]) * (1.0 - p.force_common_i)
+            e_i = (e[0] - common, e[1] - common)
+        else:
+            e_i = e
+        v_force = [0.0, 0.0]
+        for k in (0, 1):
+            high, low = self._saturated[k]
+            trim = self._force_pi[k].step(e[k], e_i[k], dt, p.force_kp, p.force_ki, p.force_pi_v_max_m_s, high, low)
+            v_force[k] = p.v_fwd_m_s + offsets[k] + trim
+        return v_force
+
+    def _commands(
+        self, loops: tuple[laws.LoopOutputs, laws.LoopOutputs], selection: laws.Selection, pushing: bool, dt: float,
+    ) -> list[RobotCommand]:
+        """The selected loop's requests, clamped (a pusher never backs away from the box) and
+        rate-limited; notes which way each saturated for the force PI's anti-windup."""
+        p = self._params
+        commands = []
+        for k in (0, 1):
+            v_req, w = laws.select(loops[k], selection)
+            v_lo = 0.0 if pushing else -p.v_max_m_s
+            v = laws.rate_limit(self._v_prev[k], laws.clamp(v_req, v_lo, p.v_max_m_s), p.accel_max_m_s2 * dt)
+            self._saturated[k] = (v < v_req - 1e-9, v > v_req + 1e-9)
+            self._v_prev[k] = v
+            commands.append(RobotCommand(v, w))
+        return commands
+
+    def _push_reason(self, point: PathPoint) -> str:
+        if isinstance(self.path, Polyline):
+            return f"pushing along segment {point.segment}"
+        return "pushing around the circle"
+
+    def _approach_reason(self, errors: tuple[float, float], head_errors: tuple[float, float]) -> str:
+        """The robot farther from its slot (distance plus heading error), and its phase."""
+        worst = 0 if errors[0] + head_errors[0] >= errors[1] + head_errors[1] else 1
+        phase = "closing in" if self._closing[worst] else "lining up"
+        return (f"approaching: robot{worst + 1} {phase}, {errors[worst]:.2f} m from its slot, "
+                f"{math.degrees(head_errors[worst]):.0f}° off the box heading")
+
+
+def _slot_errors(
+    slots: RobotPair, bth: float, r1: PoseInput, r2: PoseInput,
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Each robot's distance from its slot (m) and its heading's from the box's (rad, ≥ 0)."""
+    errors = (math.hypot(slots.x1 - r1.x_m, slots.y1 - r1.y_m), math.hypot(slots.x2 - r2.x_m, slots.y2 - r2.y_m))
+    head_errors = (abs(wrap_angle(bth - r1.theta_rad)), abs(wrap_angle(bth - r2.theta_rad)))
+    return errors, head_errors
