@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -20,7 +21,7 @@ from schemas import codec, key_matches
 from schemas.messages import ControlParams, Path, RecorderControl, RecorderSessions
 from services.bus import Node, QueryError, Request, run_service
 from services.recorder.core import Recorder, RecorderConfig, SessionError
-from services.recorder.history import WindowError, history_reply, parse_window
+from services.recorder.history import History, WindowError, history_reply, parse_window
 
 TICK_S = 0.1
 # Put-only keys whose owners also answer a get: asked once at the start of a session, so a path
@@ -28,12 +29,71 @@ TICK_S = 0.1
 ASK_AT_START = (("control/path", Path), ("control/params", ControlParams))
 
 
-def serve(node: Node, config: RecorderConfig) -> None:
-    recorder = Recorder(config, prefix=node.settings.prefix, host=node.detail.get("host"))
-    prefix_len = len(node.settings.prefix) + 1
-    subscribers = []
+class _RecorderService:
+    """The recorder's bus side: the `Recorder` core and a handler per key it declares, each
+    called under the node's lock (the raw sample callbacks take it themselves)."""
 
-    def on_sample_for(pattern: str):
+    def __init__(self, node: Node, config: RecorderConfig) -> None:
+        self.node = node
+        self.config = config
+        self.recorder = Recorder(config, prefix=node.settings.prefix, host=node.detail.get("host"))
+        self.subscribers: list[zenoh.Subscriber] = []
+        self._lost_reported = 0
+
+    # --- the steps of `serve` -----------------------------------------------------------------
+
+    def declare(self) -> None:
+        """The recorded key expressions (raw), recorder/control, recorder/sessions, history/**."""
+        node = self.node
+        for pattern in self.config.keys:
+            self.subscribers.append(node.session.declare_subscriber(node.key(pattern), self._on_sample_for(pattern)))
+        node.subscribe("recorder/control", RecorderControl, self.on_control_put)
+        node.queryable("recorder/control", self.on_control_get)
+        node.queryable("recorder/sessions", lambda _req: self.recorder.sessions_message(time.time()))
+        node.queryable("history/**", self.on_history)
+
+    def autostart(self) -> None:
+        """A session at once when RECORDER_AUTOSTART names one."""
+        if self.config.autostart:
+            with self.node.lock:
+                self.control(RecorderControl(t=time.time(), action="start", name=self.config.autostart,
+                                             source="RECORDER_AUTOSTART"))
+
+    def tick(self) -> None:
+        """Every TICK_S: flush, rotate, refresh the status."""
+        self.recorder.tick(time.time())
+        self.refresh()
+
+    def close(self) -> None:
+        """Undeclare the raw subscribers, then close the session's file."""
+        for sub in self.subscribers:
+            try:
+                sub.undeclare()
+            except zenoh.ZError as exc:
+                self.node.log.debug("undeclare: %s", exc)
+        with self.node.lock:
+            self.recorder.close(time.time())
+            self.refresh()
+
+    def refresh(self) -> None:
+        """The status detail, the lost-message count and the health (degraded while the last
+        session failed and none is open)."""
+        node, recorder = self.node, self.recorder
+        node.detail.update(recorder.status_detail())
+        if recorder.gaps.total_lost > self._lost_reported:
+            node.count("lost", recorder.gaps.total_lost - self._lost_reported)
+            self._lost_reported = recorder.gaps.total_lost
+        last = recorder.finished[0] if recorder.finished else None
+        node.health = "degraded" if recorder.session is None and last is not None and last.state == "failed" else "ok"
+
+    # --- the recorded keys --------------------------------------------------------------------
+
+    def _on_sample_for(self, pattern: str) -> Callable[[zenoh.Sample], None]:
+        """The raw callback for one recorded key expression: the bytes as published, recorded
+        only by the first key expression that covers the key."""
+        node, recorder = self.node, self.recorder
+        prefix_len = len(node.settings.prefix) + 1
+
         def on_sample(sample: zenoh.Sample) -> None:
             received_ns = time.time_ns()
             key = str(sample.key_expr)[prefix_len:]
@@ -52,7 +112,9 @@ def serve(node: Node, config: RecorderConfig) -> None:
                 node.throttled.warning(f"reject:{key}", f"not recorded, a bad message on {key}: {reason}")
         return on_sample
 
-    def ask_latched(session_name: str) -> None:
+    def ask_latched(self, session_name: str) -> None:
+        """ASK_AT_START's keys, asked once for a new session (in a thread of its own)."""
+        node, recorder = self.node, self.recorder
         for key, cls in ASK_AT_START:
             if recorder.route(key).owner is None:
                 continue
@@ -69,37 +131,45 @@ def serve(node: Node, config: RecorderConfig) -> None:
                         continue
                     recorder.on_message(rel, payload, time.time_ns())
 
-    def control(msg: RecorderControl) -> RecorderSessions:
+    # --- recorder/control, recorder/sessions, history/** -----------------------------------------
+
+    def control(self, msg: RecorderControl) -> RecorderSessions:
+        """Start or stop a session; QueryError with the core's reason if it refuses."""
+        recorder = self.recorder
         now = time.time()
         try:
             if msg.action == "start":
                 session = recorder.start(now, msg.name, msg.params, msg.source or "")
-                threading.Thread(target=ask_latched, args=(session.name,), daemon=True, name="ask-latched").start()
+                threading.Thread(target=self.ask_latched, args=(session.name,), daemon=True, name="ask-latched").start()
             else:
                 session = recorder.stop(now)
         except SessionError as exc:
             raise QueryError(str(exc)) from None
-        refresh()
+        self.refresh()
         return recorder.sessions_message(now, only=session)
 
-    def on_control_put(msg: RecorderControl, _key: str) -> None:
+    def on_control_put(self, msg: RecorderControl, _key: str) -> None:
         try:
-            control(msg)
+            self.control(msg)
         except QueryError as exc:
-            node.log.warning("recorder/control %s refused: %s", msg.action, exc)
+            self.node.log.warning("recorder/control %s refused: %s", msg.action, exc)
 
-    def on_control_get(request: Request) -> RecorderSessions:
+    def on_control_get(self, request: Request) -> RecorderSessions:
+        """No payload: the open session (or none); a RecorderControl payload: do it."""
+        recorder = self.recorder
         if not request.payload:
             now = time.time()
             return recorder.sessions_message(now, only=recorder.session) if recorder.session else \
-                RecorderSessions(t=now, recording=False, directory=str(config.recordings_dir), sessions=[])
+                RecorderSessions(t=now, recording=False, directory=str(self.config.recordings_dir), sessions=[])
         try:
             msg = codec.decode(RecorderControl, request.payload)
         except codec.MessageError as exc:
             raise QueryError(f"not a clusterbus.RecorderControl.v1 payload: {exc}") from None
-        return control(msg)
+        return self.control(msg)
 
-    def on_history(request: Request):
+    def on_history(self, request: Request) -> list[tuple[str, History]]:
+        """history/<key or pattern>?<window>: each matching key's recent messages."""
+        recorder = self.recorder
         now = time.time()
         pattern = request.key[len("history/"):] if request.key.startswith("history/") else "**"
         try:
@@ -113,47 +183,21 @@ def serve(node: Node, config: RecorderConfig) -> None:
                 raise QueryError(f"no keys matching {pattern} in the recorder's history")
         else:
             if pattern not in history.keys() and recorder.route(pattern).owner is None:
-                raise QueryError(f"the recorder keeps no history of {pattern} (it subscribes {', '.join(config.keys)})")
+                raise QueryError(f"the recorder keeps no history of {pattern} (it subscribes {', '.join(self.config.keys)})")
             keys = [pattern]
         return [(f"history/{k}", history_reply(k, history.window(k, window), window, now, history.oldest_t(k)))
                 for k in keys]
 
-    lost_reported = 0
 
-    def refresh() -> None:
-        nonlocal lost_reported
-        node.detail.update(recorder.status_detail())
-        if recorder.gaps.total_lost > lost_reported:
-            node.count("lost", recorder.gaps.total_lost - lost_reported)
-            lost_reported = recorder.gaps.total_lost
-        last = recorder.finished[0] if recorder.finished else None
-        node.health = "degraded" if recorder.session is None and last is not None and last.state == "failed" else "ok"
-
-    def tick() -> None:
-        recorder.tick(time.time())
-        refresh()
-
+def serve(node: Node, config: RecorderConfig) -> None:
+    service = _RecorderService(node, config)
     try:
-        for pattern in config.keys:
-            subscribers.append(node.session.declare_subscriber(node.key(pattern), on_sample_for(pattern)))
-        node.subscribe("recorder/control", RecorderControl, on_control_put)
-        node.queryable("recorder/control", on_control_get)
-        node.queryable("recorder/sessions", lambda _req: recorder.sessions_message(time.time()))
-        node.queryable("history/**", on_history)
-        if config.autostart:
-            with node.lock:
-                control(RecorderControl(t=time.time(), action="start", name=config.autostart, source="RECORDER_AUTOSTART"))
-        refresh()
-        node.spin(TICK_S, tick)
+        service.declare()
+        service.autostart()
+        service.refresh()
+        node.spin(TICK_S, service.tick)
     finally:
-        for sub in subscribers:
-            try:
-                sub.undeclare()
-            except zenoh.ZError as exc:
-                node.log.debug("undeclare: %s", exc)
-        with node.lock:
-            recorder.close(time.time())
-            refresh()
+        service.close()
 
 
 def main(env=None) -> int:

@@ -112,6 +112,23 @@ def test_sigterm_finalizes_the_file_within_two_seconds(recorder):
     assert sum(1 for m in rec.messages() if m.channel.topic == "lab/pose/robot1") == 30
 
 
+def test_autostart_records_from_the_start_and_finalizes_on_sigterm(lab, tmp_path):
+    child = lab.start("recorder", env={"RECORDINGS_DIR": str(tmp_path), "RECORDER_AUTOSTART": "auto-run"})
+    client = lab.client()
+    wait_ready(client)
+    assert _status(client).detail["recording"] == "auto-run"
+    pub = client.publisher("pose/box", Pose2D)
+    for i in range(10):
+        pub.put(_pose(x=i))
+    wait_for(lambda: _status(client).detail["session_messages"] >= 10, what="10 messages recorded")
+    child.proc.send_signal(signal.SIGTERM)
+    assert child.proc.wait(5) == 0
+    child.expected_exit = True
+    rec = open_recording(tmp_path / "auto-run.mcap")
+    assert rec.finished and rec.session["source"] == "RECORDER_AUTOSTART"
+    assert [json.loads(m.data)["x_m"] for m in rec.messages() if m.channel.topic == "lab/pose/box"] == list(range(10))
+
+
 def test_kill_9_leaves_everything_before_the_last_flush_readable(recorder):
     child, client, tmp_path = recorder
     _control(client, "start", "killed")
