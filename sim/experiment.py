@@ -32,12 +32,16 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
+from analysis import figures
+from analysis.metrics import run_metrics
 from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput
 from services.controller.params import ControllerParams
 from services.controller.paths import Circle, PathTracker, path_from_message
+from services.controller.service import COMMAND_TTL_S
 from services.force.filter import FilterConfig
 from services.force.plates import Plates
 from services.force.protocol import LineFormat
+from services.force.service import TICK_S as PLATE_TICK_S
 from services.radio.encoders import make_encoder
 from services.radio.pacer import LinkPacer
 from services.radio.safety import Limits, SafetyCore
@@ -46,16 +50,12 @@ from services.uwb.dart import DartParser
 from services.uwb.frames import FrameTransform
 from services.uwb.hub import HubFix
 from services.uwb.tracker import Tracker, TrackerConfig
-from analysis import figures
-from analysis.metrics import run_metrics
 from sim.physics import ROBOTS, BodyPose
 from sim.scenario import Scenario
 from sim.world import DeviceLine, SimWorld
 
 CONTROL_PERIOD_S = 0.1  # the controller's fixed-rate floor (it also steps on every box pose)
-COMMAND_TTL_S = 0.5  # what the controller service stamps on lab/cmd/<robot>
-SAMPLE_PERIOD_S = 0.1
-PLATE_TICK_S = 0.1  # how often the force service checks its plates for staleness  # time series for metrics and figures
+SAMPLE_PERIOD_S = 0.1  # time series for metrics and figures
 DONE_TAIL_S = 1.0  # keep running this long after the path is done
 # A body past the workspace's edge ends no run: the controller's geofence decides, and once it
 # has stopped the cluster and every body is at rest (below this speed) nothing more will happen.

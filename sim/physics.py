@@ -35,6 +35,7 @@ import pymunk
 # (pymunk is pinned in constraints.txt; tests/sim checks these against the properties).
 from pymunk._chipmunk_cffi import lib as _cp
 
+from services.scalar import clamp, wrap_angle
 from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 
 G = 9.81  # m/s²
@@ -43,14 +44,6 @@ BODIES = ("robot1", "robot2", "box")
 
 # collision types (for anyone adding handlers; contacts are read from the box's arbiters)
 _BOX, _CHASSIS, _PLATE = 1, 2, 3
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap to (−π, π]."""
-    a = math.fmod(a + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
 
 
 @dataclass(frozen=True)
@@ -303,9 +296,11 @@ class LabPhysics:
             else:
                 target_v, target_w = r.cmd_v, r.cmd_omega
             if target_v != r.v_set:
-                r.v_set += _clamp(target_v - r.v_set, rp.accel_m_s2 * dt)
+                dv = rp.accel_m_s2 * dt
+                r.v_set += clamp(target_v - r.v_set, -dv, dv)
             if target_w != r.omega_set:
-                r.omega_set += _clamp(target_w - r.omega_set, rp.rot_accel_rad_s2 * dt)
+                dw = rp.rot_accel_rad_s2 * dt
+                r.omega_set += clamp(target_w - r.omega_set, -dw, dw)
             self._drive_setpoint(r)
         self.space.step(dt)
         self.time_s += dt
@@ -412,10 +407,6 @@ def _set_pose(body: pymunk.Body, pose: BodyPose) -> None:
     body.angle = pose.theta_rad
     body.velocity = (pose.vx_m_s, pose.vy_m_s)
     body.angular_velocity = pose.omega_rad_s
-
-
-def _clamp(x: float, limit: float) -> float:
-    return min(max(x, -limit), limit)
 
 
 def formation_poses(

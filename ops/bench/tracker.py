@@ -22,8 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.scalar import wrap_angle
 from services.uwb.bodies import DEFAULT_BODY_MAP, BodyMap
-from services.uwb.tracker import Tracker, TrackerConfig, wrap_angle
+from services.uwb.tracker import Tracker, TrackerConfig
 
 FIX_HZ = 12.0  # per tag, as the thesis's hub
 CMD_HZ = 10.0

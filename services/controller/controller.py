@@ -40,10 +40,11 @@ from typing import Any
 from schemas.messages import Path as PathMessage
 from services.controller import laws
 from services.controller.kinematics import (
-    ClusterVars, DegenerateClusterError, RobotPair, forward_position, forward_velocity, inverse_position, wrap_angle,
+    ClusterVars, DegenerateClusterError, RobotPair, forward_position, forward_velocity, inverse_position,
 )
 from services.controller.params import ControllerParams
 from services.controller.paths import Circle, PathPoint, PathTracker, Polyline, path_from_message
+from services.scalar import wrap_angle
 from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 
 MODES = ("idle", "approaching", "pushing", "done", "stopped")

@@ -59,7 +59,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-TWO_PI = 2.0 * math.pi
+from services.scalar import wrap_angle
+
 # Half-separation below which the cluster frame is meaningless. Two Pioneers are ~0.5 m wide, so
 # centres 10 cm apart can only come from a bad pose, never from a real formation.
 D_MIN_M = 0.05
@@ -89,12 +90,6 @@ class ClusterVars(NamedTuple):
     d: float
     phi1: float
     phi2: float
-
-
-def wrap_angle(angle_rad: float) -> float:
-    """The same angle in (−π, π] (also the thesis's `heading error conditioner`)."""
-    a = math.remainder(angle_rad, TWO_PI)  # in [−π, π]
-    return a + TWO_PI if a <= -math.pi else a
 
 
 def _check_d(d: float, d_min: float) -> None:

@@ -21,13 +21,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from services.controller.kinematics import ClusterVars, inverse_velocity, wrap_angle
+from services.controller.kinematics import ClusterVars, inverse_velocity
+from services.scalar import clamp, wrap_angle
 
 HALF_PI = 0.5 * math.pi
-
-
-def clamp(x: float, lo: float, hi: float) -> float:
-    return lo if x < lo else hi if x > hi else x
 
 
 # --- formation ---------------------------------------------------------------------------------

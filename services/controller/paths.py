@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 
 from schemas.messages import Path
-from services.controller.kinematics import wrap_angle
+from services.scalar import wrap_angle
 from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 
 # A path may run a little past the workspace's edges (e.g. a line drawn edge to edge), but a

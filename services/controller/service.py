@@ -31,6 +31,7 @@ from services.estop import EStopHolder
 
 ROBOTS = ("robot1", "robot2")
 BODIES = ("box", *ROBOTS)
+COMMAND_TTL_S = 0.5  # CONTROL_TTL_S's default: what the controller stamps on lab/cmd/<robot>
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,7 @@ class ServiceConfig:
                 raise SettingsError(f"CONTROL_PATH: {exc}") from None
         return cls(
             rate_hz=env_float(env, "CONTROL_RATE_HZ", 10.0, lo=1.0, hi=200.0),
-            ttl_s=env_float(env, "CONTROL_TTL_S", 0.5, lo=0.05, hi=10.0),
+            ttl_s=env_float(env, "CONTROL_TTL_S", COMMAND_TTL_S, lo=0.05, hi=10.0),
             params=params,
             path=path,
         )

@@ -25,7 +25,7 @@ from services.state_file import default_state_dir
 from services.serial_link import Backoff, SerialLink, check_url
 
 DEFAULT_SERIAL_URL = "socket://127.0.0.1:5118"  # the simulator's force modem; /dev/ttyUSB1 on the lab PC
-TICK_S = 0.1
+TICK_S = 0.1  # the plate tick: stale plates are reported at 10 Hz
 
 
 def _default_state_file(env) -> Path:

@@ -21,6 +21,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from services.scalar import clamp
+
 REASONS = ("command", "keepalive", "stale", "estop", "no_command", "shutdown")
 
 
@@ -50,11 +52,6 @@ class Decision:
     omega_rad_s: float
     cmd_age_s: float | None
     keepalive: bool = False
-
-
-def clamp(x: float, limit: float) -> float:
-    """``x`` limited to [−limit, +limit]."""
-    return max(-limit, min(limit, x))
 
 
 def slew(prev: float, target: float, rate_max: float, dt_s: float) -> float:
@@ -121,7 +118,7 @@ class SafetyCore:
             self.ignored += 1
             return None
         lim = self.limits
-        v, w = clamp(v_m_s, lim.v_max_m_s), clamp(omega_rad_s, lim.omega_max_rad_s)
+        v, w = clamp(v_m_s, -lim.v_max_m_s, lim.v_max_m_s), clamp(omega_rad_s, -lim.omega_max_rad_s, lim.omega_max_rad_s)
         if v != v_m_s or w != omega_rad_s:
             self.clamped += 1
         state.cmd = _Command(v, w, now_s, min(ttl_s, lim.ttl_max_s))

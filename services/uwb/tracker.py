@@ -38,6 +38,7 @@ from typing import NamedTuple
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
+from services.scalar import wrap_angle
 from services.uwb.bodies import ROBOT, Body, BodyMap, Mount
 
 # Verdicts of one fix at a tag track / a body filter.
@@ -46,12 +47,6 @@ GATED = "gated"
 SEEDED = "seeded"  # first fix, or first after the track went stale
 REINIT = "reinit"  # re-seeded after reinit_after gated fixes in a row
 MAX_PREDICT_STEP_S = 0.1  # the unicycle model is integrated in steps no longer than this
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap to (−π, π]."""
-    r = math.remainder(a, math.tau)
-    return math.pi if r == -math.pi else r
 
 
 @dataclass(frozen=True)

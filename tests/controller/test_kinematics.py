@@ -1,6 +1,6 @@
 """Cluster kinematics against closed-form facts: round trips on random configurations, both
 Jacobians against central finite differences of the position kinematics, J·J⁻¹ = I, the
-robot-1-on-the-right convention, angle wrapping, and a clear error for a degenerate cluster."""
+robot-1-on-the-right convention, and a clear error for a degenerate cluster."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ import pytest
 
 from services.controller.kinematics import (
     ClusterVars, DegenerateClusterError, RobotPair, forward_jacobian, forward_position, forward_velocity,
-    inverse_jacobian, inverse_position, inverse_velocity, wrap_angle,
+    inverse_jacobian, inverse_position, inverse_velocity,
 )
+from services.scalar import wrap_angle
 
 ROBOT_ANGLES = (2, 5)
 CLUSTER_ANGLES = (2, 4, 5)
@@ -127,23 +128,6 @@ def test_a_pure_cluster_rotation_moves_robot_one_forward_when_turning_left():
     rates = inverse_velocity(ClusterVars(0.0, 0.0, 0.0, 1.0, 0.0, 0.0), ClusterVars(0.0, 0.0, 0.5, 0.0, 0.0, 0.0))
     assert rates.x1 == pytest.approx(0.5) and rates.x2 == pytest.approx(-0.5)
     assert rates.theta1 == pytest.approx(0.5) and rates.theta2 == pytest.approx(0.5)
-
-
-@pytest.mark.parametrize("angle, wrapped", [
-    (0.0, 0.0), (math.pi, math.pi), (-math.pi, math.pi), (3 * math.pi, math.pi), (-3 * math.pi, math.pi),
-    (2 * math.pi, 0.0), (math.pi + 0.1, -math.pi + 0.1), (-math.pi - 0.1, math.pi - 0.1), (7.0, 7.0 - 2 * math.pi),
-])
-def test_wrap_angle_lands_in_minus_pi_exclusive_to_pi_inclusive(angle, wrapped):
-    assert wrap_angle(angle) == pytest.approx(wrapped, abs=1e-12)
-
-
-def test_wrap_angle_range_on_random_angles():
-    rng = random.Random(6)
-    for _ in range(10_000):
-        a = rng.uniform(-100, 100)
-        w = wrap_angle(a)
-        assert -math.pi < w <= math.pi
-        assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9) and math.isclose(math.sin(w), math.sin(a), abs_tol=1e-9)
 
 
 def test_a_degenerate_cluster_raises_a_clear_error_not_nan():

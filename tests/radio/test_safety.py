@@ -1,4 +1,4 @@
-"""services.radio.safety against hand-worked answers: clamps, the acceleration limit, TTL
+"""services.radio.safety against hand-worked answers: the acceleration limit, TTL
 expiry on the receiver's clock, the latched e-stop, keep-alives, and the shutdown stop."""
 
 from __future__ import annotations
@@ -8,15 +8,14 @@ import math
 import pytest
 
 from services.radio.encoders import AriaEncoder, BasicxEncoder
-from services.radio.safety import Limits, SafetyCore, clamp, slew
+from services.radio.safety import Limits, SafetyCore, slew
 from services.radio import aria, basicx
 
 LIM = Limits(v_max_m_s=0.7, omega_max_rad_s=math.radians(140), accel_max_m_s2=0.5,
              alpha_max_rad_s2=math.radians(180), ttl_max_s=1.0)
 
 
-def test_clamp_and_slew():
-    assert clamp(2.0, 0.7) == 0.7 and clamp(-2.0, 0.7) == -0.7 and clamp(0.3, 0.7) == 0.3
+def test_slew():
     assert slew(0.0, 0.5, 0.5, 0.1) == pytest.approx(0.05)  # speeding up: 0.5 m/s² · 0.1 s
     assert slew(0.4, 0.5, 0.5, 0.1) == pytest.approx(0.45)
     assert slew(0.4, 0.1, 0.5, 0.1) == 0.1  # slowing down is free

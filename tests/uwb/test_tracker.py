@@ -11,20 +11,15 @@ import math
 import numpy as np
 import pytest
 
+from services.scalar import wrap_angle
 from services.uwb.bodies import DEFAULT_BODY_MAP as BODIES
 from services.uwb.tracker import (
-    ACCEPTED, GATED, REINIT, SEEDED, Command, TagTrack, Tracker, TrackerConfig, rigid_fit, wrap_angle,
+    ACCEPTED, GATED, REINIT, SEEDED, Command, TagTrack, Tracker, TrackerConfig, rigid_fit,
 )
 
 DT = 1 / 12  # 12 Hz per tag
 R1_LEFT, R1_RIGHT = BODIES.body("robot1").tags
 BOX_LEFT, BOX_RIGHT = BODIES.body("box").tags
-
-
-def test_wrap_angle_range():
-    assert wrap_angle(math.pi) == math.pi and wrap_angle(-math.pi) == math.pi
-    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-    assert wrap_angle(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
 
 
 def test_static_tag_converges_to_the_least_squares_line_through_its_fixes():
