@@ -178,44 +178,54 @@ def missing_services() -> list[str]:
     return [name for name in PIPELINE_SERVICES if name not in SERVICES]
 
 
-def run(args: argparse.Namespace) -> dict:
-    seconds = args.seconds or (60.0 if args.long else 10.0)
-    period = 1.0 / args.rate
-    n = int(seconds * args.rate)
-    warmup = int(2.0 * args.rate)
-    missing = missing_services()
-    log = open(args.log, "w") if args.log else open(os.devnull, "w")
-    stack = Stack(port=free_port(), out=log)
-    ends: list[TcpEnd] = []
-    relays: list[subprocess.Popen] = []
-    seen: dict[str, list[float]] = {"pose": [], "cmd": []}
-    listener = None
-    try:
-        stack.start_router()
-        env = stack.child_env()
-        # bare: three relay processes between two TCP ends of ours
+class _Rig:
+    """What a run starts and must stop again: the router and the services (`Stack`), the
+    bench's TCP ends, the bare relays, and the listener of the shares' phase."""
+
+    def __init__(self, log_path: str | None) -> None:
+        self.log = open(log_path, "w") if log_path else open(os.devnull, "w")
+        self.stack = Stack(port=free_port(), out=self.log)
+        self.ends: list[TcpEnd] = []
+        self.relays: list[subprocess.Popen] = []
+        self.seen: dict[str, list[float]] = {"pose": [], "cmd": []}
+        self.listener = None
+        self.bare_in: TcpEnd | None = None
+        self.bare_out: TcpEnd | None = None
+        self.hub: TcpEnd | None = None
+        self.modem: TcpEnd | None = None
+
+    def start_bare(self) -> None:
+        """The baseline: three relay processes between two TCP ends of ours."""
+        env = self.stack.child_env()
         bare_in, bare_out = TcpEnd("bare-in"), TcpEnd("bare-out")
-        ends += [bare_in, bare_out]
+        self.bare_in, self.bare_out = bare_in, bare_out
+        self.ends += [bare_in, bare_out]
         for role, arg in (("out", str(bare_out.port)), ("mid", "-"), ("in", str(bare_in.port))):
             proc = subprocess.Popen([sys.executable, "-m", "ops.bench.pipeline", "relay", role, arg], env=env,
-                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True)
-            relays.append(proc)
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log, text=True)
+            self.relays.append(proc)
             if proc.stdout.readline().strip() != "ready":
                 raise RuntimeError(f"the bare relay {role!r} did not start")
         bare_in.wait_connected(10)
         bare_out.wait_connected(10)
-        # the pipeline: uwb reads our hub socket, radio writes to our modem socket
-        hub = modem = None
-        if not missing:
-            hub, modem = TcpEnd("hub"), TcpEnd("modem")
-            ends += [hub, modem]
-            stack.start("uwb", {"UWB_SERIAL_URL": hub.url})
-            stack.start("controller", {"CONTROL_RATE_HZ": "1"})  # its timer never fires while fixes flow
-            stack.start("radio", {"RADIO_SERIAL_URL": modem.url, "RADIO_RATE_HZ": "1"})  # keep-alives 1 Hz
-            stack.wait_alive(list(PIPELINE_SERVICES), timeout_s=30)
-            hub.wait_connected(15)
-            modem.wait_connected(15)
-        time.sleep(0.5)  # interests propagate through the router
+
+    def start_pipeline(self) -> None:
+        """The pipeline: uwb reads our hub socket, radio writes to our modem socket."""
+        stack = self.stack
+        hub, modem = TcpEnd("hub"), TcpEnd("modem")
+        self.hub, self.modem = hub, modem
+        self.ends += [hub, modem]
+        stack.start("uwb", {"UWB_SERIAL_URL": hub.url})
+        stack.start("controller", {"CONTROL_RATE_HZ": "1"})  # its timer never fires while fixes flow
+        stack.start("radio", {"RADIO_SERIAL_URL": modem.url, "RADIO_RATE_HZ": "1"})  # keep-alives 1 Hz
+        stack.wait_alive(list(PIPELINE_SERVICES), timeout_s=30)
+        hub.wait_connected(15)
+        modem.wait_connected(15)
+
+    def end_to_end_phase(self, warmup: int, n: int, period: float) -> tuple[list[float], dict[int, float]]:
+        """Hub lines (when the pipeline runs) and bare messages interleaved, half a period
+        apart: the write times of each after the warm-up, the bare ones by sequence number."""
+        hub, bare_in = self.hub, self.bare_in
         writes: list[float] = []
         bare_writes: dict[int, float] = {}
         pad = b"x" * BARE_PAD
@@ -231,46 +241,64 @@ def run(args: argparse.Namespace) -> dict:
             t = bare_in.send(b"%d " % i + pad + b"\n")
             if i >= warmup:
                 bare_writes[i] = t
-        # The shares, in a phase of their own: listening to pose/box and cmd/robot1 wakes this
-        # process while the frame is on its way (~5 % of the pipeline's p50), so the end-to-end
-        # figures above were taken without it.
+        return writes, bare_writes
+
+    def share_phase(self, first: int, count: int, period: float) -> list[float]:
+        """Hub lines only, with the bench listening to pose/box and cmd/robot1: their write
+        times. Line numbers go on from ``first``."""
+        self.listener = _listen(self.stack, self.seen)
+        time.sleep(0.3)
         share_writes: list[float] = []
-        if hub is not None:
-            listener = _listen(stack, seen)
-            time.sleep(0.3)
-            start = time.monotonic()
-            for i in range(warmup + n, warmup + n + max(SHARE_LINES_MIN, n // 4)):
-                _sleep_until(start + (i - warmup - n) * period)
-                share_writes.append(hub.send(_hub_line(i, time.time())))
-        time.sleep(0.5)
-    finally:
-        if listener is not None:
-            listener.close()
-        for proc in relays:
+        start = time.monotonic()
+        for i in range(first, first + count):
+            _sleep_until(start + (i - first) * period)
+            share_writes.append(self.hub.send(_hub_line(i, time.time())))
+        return share_writes
+
+    def close(self) -> None:
+        """The listener, the relays (their stdin closed, killed after 3 s), the stack, our
+        sockets and the log."""
+        if self.listener is not None:
+            self.listener.close()
+        for proc in self.relays:
             try:
                 proc.stdin.close()
             except (OSError, AttributeError):
                 pass
-        for proc in relays:
+        for proc in self.relays:
             try:
                 proc.wait(3)
             except subprocess.TimeoutExpired:
                 proc.kill()
-        stack.stop()
-        for end in ends:
+        self.stack.stop()
+        for end in self.ends:
             end.close()
-        log.close()
+        self.log.close()
 
-    # bare: exact matching by sequence number
-    bare_lat = []
-    buf = b""
-    for t, data in bare_out.arrivals:
-        buf += data
-        *lines, buf = buf.split(b"\n")
-        for line in lines:
-            seq = int(line.split(b" ", 1)[0])
-            if seq in bare_writes:
-                bare_lat.append((t - bare_writes[seq]) * 1e3)
+
+def run(args: argparse.Namespace) -> dict:
+    seconds = args.seconds or (60.0 if args.long else 10.0)
+    period = 1.0 / args.rate
+    n = int(seconds * args.rate)
+    warmup = int(2.0 * args.rate)
+    missing = missing_services()
+    rig = _Rig(args.log)
+    try:
+        rig.stack.start_router()
+        rig.start_bare()
+        if not missing:
+            rig.start_pipeline()
+        time.sleep(0.5)  # interests propagate through the router
+        writes, bare_writes = rig.end_to_end_phase(warmup, n, period)
+        # The shares, in a phase of their own: listening to pose/box and cmd/robot1 wakes this
+        # process while the frame is on its way (~5 % of the pipeline's p50), so the end-to-end
+        # figures above were taken without it.
+        share_writes = rig.share_phase(warmup + n, max(SHARE_LINES_MIN, n // 4), period) if rig.hub is not None else []
+        time.sleep(0.5)
+    finally:
+        rig.close()
+
+    bare_lat = _bare_latencies_ms(rig.bare_out.arrivals, bare_writes)
     bare = _percentiles(bare_lat)
     result: dict = {
         "rate_hz": args.rate,
@@ -284,21 +312,43 @@ def run(args: argparse.Namespace) -> dict:
         result.update(e2e_p50_ms=None, e2e_p99_ms=None, ratio=None, targets_met=False,
                       missing=f"not registered in ops/registry.py: {', '.join(missing)}")
         return result
-    e2e, unmatched, _ = _match_pipeline(writes, modem.arrivals, {"pose": [], "cmd": []})
-    _, share_unmatched, shares = _match_pipeline(share_writes, modem.arrivals, seen)
+    result.update(_pipeline_figures(writes, share_writes, rig.modem.arrivals, rig.seen, n, bare["p99"]))
+    return result
+
+
+def _bare_latencies_ms(arrivals: list[tuple[float, bytes]], bare_writes: dict[int, float]) -> list[float]:
+    """Each bare message's time from write to arrival, matched exactly by its sequence number."""
+    bare_lat = []
+    buf = b""
+    for t, data in arrivals:
+        buf += data
+        *lines, buf = buf.split(b"\n")
+        for line in lines:
+            seq = int(line.split(b" ", 1)[0])
+            if seq in bare_writes:
+                bare_lat.append((t - bare_writes[seq]) * 1e3)
+    return bare_lat
+
+
+def _pipeline_figures(writes: list[float], share_writes: list[float], arrivals: list[tuple[float, bytes]],
+                      seen: dict[str, list[float]], n: int, bare_p99_ms: float | None) -> dict:
+    """End to end (from the first phase), the services' shares (from the second), the ratio to
+    the bare p99 and whether the targets are met."""
+    e2e, unmatched, _ = _match_pipeline(writes, arrivals, {"pose": [], "cmd": []})
+    _, share_unmatched, shares = _match_pipeline(share_writes, arrivals, seen)
     unmatched += share_unmatched
     e = _percentiles(e2e)
-    result.update(
-        e2e_p50_ms=e["p50"],
-        e2e_p99_ms=e["p99"],
-        e2e_max_ms=e["max"],
-        e2e_missed=n - len(e2e),
-        unmatched_frames=unmatched,
-    )
+    result: dict = {
+        "e2e_p50_ms": e["p50"],
+        "e2e_p99_ms": e["p99"],
+        "e2e_max_ms": e["max"],
+        "e2e_missed": n - len(e2e),
+        "unmatched_frames": unmatched,
+    }
     for stage in ("uwb", "controller", "radio"):
         q = _percentiles(shares[stage])
         result[f"{stage}_p50_ms"], result[f"{stage}_p99_ms"] = q["p50"], q["p99"]
-    result["ratio"] = round(e["p99"] / bare["p99"], 2) if e["p99"] is not None and bare["p99"] else None
+    result["ratio"] = round(e["p99"] / bare_p99_ms, 2) if e["p99"] is not None and bare_p99_ms else None
     result["targets_met"] = bool(result["ratio"] is not None and e["p99"] <= 5.0 and result["ratio"] <= 2.0
                                  and result["e2e_missed"] == 0)
     return result
