@@ -42,7 +42,8 @@ def test_lab_up_starts_prefixes_logs_and_stops_on_sigterm():
         router = next(r for r in rows if r["service"] == "router")
         assert router["health"] == "ok" and router["alive"]
         table = subprocess.run(_lab("status"), env=_env(port), capture_output=True, text=True)
-        assert table.stdout.splitlines()[0].split()[:3] == ["service", "health", "uptime_s"]
+        assert table.stdout.splitlines()[0].split() == ["service", "health", "uptime", "what"]
+        assert max(len(line) for line in table.stdout.splitlines()) <= 100
         assert table.returncode in (0, 1)  # 1: a device service is degraded (no hardware here)
         up.send_signal(signal.SIGTERM)
         out, _ = up.communicate(timeout=10)
