@@ -1,5 +1,11 @@
 """The `lab` command. Each subcommand lives in its own module under ops/ and registers itself
-through `add_parser(subparsers)`; this file only lists them and maps failures to exit codes."""
+through `add_parser(subparsers)`; this file only lists them and maps failures to exit codes.
+
+It must import no command module to print `lab --help` or `lab --version`, and only the named
+command's module to run or explain one: some pull in numpy, scipy, matplotlib or zenoh, and
+`lab --help` would otherwise take seconds. So the top-level help comes from the COMMANDS table,
+and failures the bus layer raises are named only once a command module has loaded it.
+"""
 
 from __future__ import annotations
 
@@ -10,30 +16,29 @@ import signal
 import sys
 
 from ops import CommandError
-from services.bus import BusUnavailable, SettingsError
 
-# command -> the module whose add_parser(subparsers) defines it (a module may define several).
-# Only the module of the command being run is imported: `lab health`, run by every container's
-# healthcheck, must not pay for numpy, scipy and matplotlib.
-COMMANDS = {
-    "up": "ops.launcher",
-    "router": "ops.launcher",
-    "run": "ops.launcher",
-    "status": "ops.status",
-    "health": "ops.health",
-    "bench": "ops.bench",
-    "experiment": "ops.headless_experiment",
-    "sim": "ops.sim_devices",
-    "record": "ops.record",
-    "history": "ops.history",
-    "replay": "ops.replay",
-    "topics": "ops.topics",
-    "echo": "ops.topics",
-    "hz": "ops.topics",
-    "path": "ops.pathcmd",
-    "params": "ops.params",
-    "estop": "ops.estop",
-    "report": "ops.report",
+# command -> (the module whose add_parser(subparsers) defines it, its one-line help). A module
+# may define several commands. The help is what `lab --help` lists, written here so that
+# listing it imports nothing; tests/cli/test_help.py checks it against each module's own.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("ops.launcher", "start the router and every service on loopback (no Docker)"),
+    "router": ("ops.launcher", "run the zenoh router (ZENOH_LISTEN overrides tcp/0.0.0.0:7447)"),
+    "run": ("ops.launcher", "run one service in the foreground (what a container runs)"),
+    "status": ("ops.status", "one line per live service (health, uptime, what it is doing); SERVICE for its detail"),
+    "health": ("ops.health", "exit 0 if SERVICE answers its status query with health ok (container healthcheck)"),
+    "bench": ("ops.bench", "run a benchmark and print its figures"),
+    "experiment": ("ops.headless_experiment", "run a simulated experiment headless (line, circle or a .toml scenario)"),
+    "sim": ("ops.sim_devices", "run the simulated lab (device ports + ground truth) in real time, or replay a recording"),
+    "record": ("ops.record", "start, stop and list recording sessions (MCAP)"),
+    "history": ("ops.history", "a key's recent samples from the recorder's ring buffer"),
+    "replay": ("ops.replay", "publish a recording again (log-time order, original spacing / --rate)"),
+    "topics": ("ops.topics", "keys seen on the bus with their rates, beside the topic list's"),
+    "echo": ("ops.topics", "print the messages on a key (wildcards allowed)"),
+    "hz": ("ops.topics", "measure a key's rate (arrivals and t stamps), jitter and loss"),
+    "path": ("ops.pathcmd", "set the path (line X1,Y1 X2,Y2 ... | circle R) or show it"),
+    "params": ("ops.params", "show the controller's parameters, or `params set k=v ...`"),
+    "estop": ("ops.estop", "engage the emergency stop (or --release it); confirms with every latch holder"),
+    "report": ("ops.report", "metrics and thesis-style figures of a recorded run (PNG + one HTML page)"),
 }
 
 
@@ -46,14 +51,41 @@ class LabParser(argparse.ArgumentParser):
         self._negative_number_matcher = re.compile(r"^-\d*\.?\d+([eE][-+]?\d+)?(,[-+]?\d*\.?\d+([eE][-+]?\d+)?)*$")
 
 
+class _Version(argparse.Action):
+    """`--version`: services.__version__, imported only when asked (it reads the installed
+    package's metadata, which `lab --help` need not pay for)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None) -> None:
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        from services import __version__
+
+        print(f"clusterbus {__version__}")
+        parser.exit()
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    """The parser for ``argv``: just the named command's module, or every module for help."""
+    """The parser for ``argv``: the named command's module defines its commands; the others
+    are stubs that only list their help from COMMANDS, made only when the top-level help or an
+    unknown command's error will list them (each argparse parser costs a few translation look-ups)."""
+    argv = argv or []
     parser = LabParser(prog="lab", description="clusterbus: run, watch and measure the robot lab")
+    parser.add_argument("--version", action=_Version, help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    first = next((a for a in (argv or []) if not a.startswith("-")), None)
-    modules = [COMMANDS[first]] if first in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
-    for module in modules:
-        importlib.import_module(module).add_parser(sub)
+    at = next((i for i, a in enumerate(argv) if not a.startswith("-")), len(argv))
+    wanted = COMMANDS[argv[at]][0] if at < len(argv) and argv[at] in COMMANDS else None
+    listed = wanted is None or any(a in ("-h", "--help") for a in argv[:at])
+    for name, (module, text) in COMMANDS.items():
+        if name in sub.choices:  # defined with its module's other commands
+            continue
+        if module == wanted:
+            importlib.import_module(module).add_parser(sub)
+            for defined, (mod, one_line) in COMMANDS.items():
+                if mod == module and defined in sub.choices and sub.choices[defined].description is None:
+                    sub.choices[defined].description = one_line  # heads `lab VERB --help`
+        elif listed:
+            sub.add_parser(name, help=text, add_help=False)
     return parser
 
 
@@ -64,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     # command, as it stops the services (which install their own handlers).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser(argv).parse_args(argv)
+    from services.bus import BusUnavailable, SettingsError  # loaded by most commands' modules anyway
+
     try:
         return int(args.func(args) or 0)
     except (CommandError, BusUnavailable, SettingsError) as exc:
