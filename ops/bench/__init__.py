@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import sys
+import time
 
 BENCHMARKS = {
     "bus": ("ops.bench.bus", "typed JSON bus layer vs bare zenoh: latency at 100 Hz, flat-out rate"),
@@ -18,6 +20,15 @@ BENCHMARKS = {
     "estop": ("ops.bench.estop", "e-stop put -> each robot's e-stop frame off a 9600-baud wire under the lab's command load and 2x, vs the frame's wire time"),
     "recorder": ("ops.bench.recorder", "recorder: 200-byte UWB fixes at rising rates, highest lossless rate and peak RSS, vs a bare zenoh subscriber"),
 }
+
+
+def progress(bench: str, done: int, total: int, started: float, unit: str = "runs") -> None:
+    """One line on stderr for a finished step of a long benchmark ("experiments: 12/80 runs,
+    1 min 40 s"): stdout stays the figures alone, one JSON object with --json. ``started`` is
+    a time.monotonic() stamp."""
+    s = int(time.monotonic() - started)
+    elapsed = f"{s} s" if s < 60 else f"{s // 60} min {s % 60:02d} s"
+    print(f"{bench}: {done}/{total} {unit}, {elapsed}", file=sys.stderr, flush=True)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -10,7 +10,8 @@ single-threaded, so each run's CPU-time real-time factor is one core's). Default
 (about 30 s on 2 cores); `--long` 20 seeds. No per-seed tuning: every run uses the same
 parameters (the controller's defaults, or `--set` overrides for all of them). `--noise-free`
 runs the same with exact UWB fixes (no noise, outliers, bias or dropouts; the 12 Hz rate and the
-hub's latency stay): what a law could do with perfect tags, to tell control from sensing.
+hub's latency stay): what a law could do with perfect tags, to tell control from sensing. Each
+finished run prints a progress line on stderr ("experiments: 12/80 runs, 1 min 40 s").
 """
 
 from __future__ import annotations
@@ -19,8 +20,11 @@ import argparse
 import math
 import os
 import statistics
-from concurrent.futures import ProcessPoolExecutor
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
+
+from ops.bench import progress
 
 # the thesis's published results (Chin 2017, §4.1–4.2) and this project's targets
 THESIS = {"line_settle_s": 100.0, "line_rms_settled_m": 0.3, "circle_rms_m": 1.6}
@@ -64,8 +68,6 @@ def _world_only_rtf(seconds: float = 30.0) -> float:
     """Baseline for the real-time factor, in this process: the simulated lab alone (physics,
     hub, plate firmware, modem, robot-side radio) driven by a fixed command, no filters and
     no controller — what the closed loop adds shows against it."""
-    import time
-
     from services.radio.encoders import BasicxEncoder
     from sim.scenario import builtin
     from sim.world import SimWorld
@@ -98,8 +100,13 @@ def run(args: argparse.Namespace) -> dict:
     sets = parse_sets(args.set)
     jobs = [(name, law, seed, sets, args.noise_free)
             for name in ("line", "circle") for law in laws for seed in range(1, seeds + 1)]
+    started = time.monotonic()
     with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=get_context("spawn")) as pool:
-        results = list(pool.map(_one, jobs))
+        futures = [pool.submit(_one, job) for job in jobs]
+        for done, future in enumerate(as_completed(futures), 1):
+            future.result()  # a failed run's error ends the bench, as pool.map's did
+            progress("experiments", done, len(jobs), started)
+        results = [future.result() for future in futures]  # in job order
     out: dict = {"seeds": seeds, "runs": len(results), "uwb": "noise-free" if args.noise_free else "default"}
     for law in laws:
         line = [r for r in results if r["scenario"] == "line" and r["controller"] == law]
