@@ -23,6 +23,7 @@ import socket
 import tempfile
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 
@@ -83,7 +84,7 @@ def service_envs(scenario, args: argparse.Namespace, ports: dict[str, int], stat
     }
 
 
-def recordings_dir(env) -> Path:
+def recordings_dir(env: Mapping[str, str]) -> Path:
     """Where the recorder child writes: it inherits this environment and reads the variable
     with the same reader and default."""
     return env_path(env, "RECORDINGS_DIR", Path("recordings"))
