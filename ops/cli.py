@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import re
 import signal
 import sys
@@ -26,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("ops.launcher", "run one service in the foreground (what a container runs)"),
     "status": ("ops.status", "one line per live service (health, uptime, what it is doing); SERVICE for its detail"),
     "health": ("ops.health", "exit 0 if SERVICE answers its status query with health ok (container healthcheck)"),
+    "config": ("ops.config", "every setting of every service: default, range, meaning"),
     "bench": ("ops.bench", "run a benchmark and print its figures"),
     "experiment": ("ops.headless_experiment", "run a simulated experiment headless (line, circle or a .toml scenario)"),
     "sim": ("ops.sim_devices", "run the simulated lab (device ports + ground truth) in real time, or replay a recording"),
@@ -99,7 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     from services.bus import BusUnavailable, SettingsError  # loaded by most commands' modules anyway
 
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a reader that has gone (`lab config | head`) shows here, not at exit
+        return code
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the exit's flush stays quiet
+        return 141  # as a shell reports a command stopped by SIGPIPE
     except (CommandError, BusUnavailable, SettingsError) as exc:
         print(f"lab {args.command}: {exc}", file=sys.stderr)
         return 1

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -118,3 +119,15 @@ def test_help_before_a_command_still_lists_every_command():
     assert set(listing._subparsers._group_actions[0].choices) == set(COMMANDS)
     assert "report" in listing.format_help() and "one line per live service" in listing.format_help()
     assert set(build_parser(["status", "--json"])._subparsers._group_actions[0].choices) == {"status"}
+
+
+def test_a_reader_that_has_gone_is_no_traceback():
+    """`lab config | head`: the pipe closes under the command; it stops quietly."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        out = subprocess.run([sys.executable, "-m", "ops.cli", "config"], stdout=write_end, stderr=subprocess.PIPE,
+                             text=True, timeout=60)
+    finally:
+        os.close(write_end)
+    assert out.returncode == 141 and out.stderr == "", out.stderr
