@@ -1,5 +1,5 @@
 """services.serial_link: the pure line framer against hand-made byte streams, and the link
-against real pyserial URLs (a TCP server in the test for socket://, and loop://): lines arrive,
+against real pyserial URLs (the device stand-in for socket://, and loop://): lines arrive,
 an overlong line is dropped, a vanished socket is reopened with backoff."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import time
 import pytest
 
 from services.serial_link import Backoff, LineFramer, SerialLink
+from tests.support.device import DeviceStandIn
 
 
 def test_framer_splits_lines_across_chunks_and_strips_cr():
@@ -35,26 +36,6 @@ def test_framer_drops_an_overlong_line_whole_and_keeps_its_bound():
     assert framer.overlong == 2
 
 
-class HubStandIn:
-    """A TCP server on loopback that accepts one client at a time and writes what it is told."""
-
-    def __init__(self) -> None:
-        self.server = socket.socket()
-        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.server.bind(("127.0.0.1", 0))
-        self.server.listen(1)
-        self.port = self.server.getsockname()[1]
-        self.url = f"socket://127.0.0.1:{self.port}"
-
-    def accept(self, timeout: float = 5.0) -> socket.socket:
-        self.server.settimeout(timeout)
-        conn, _ = self.server.accept()
-        return conn
-
-    def close(self) -> None:
-        self.server.close()
-
-
 def _wait(pred, timeout=5.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -65,34 +46,33 @@ def _wait(pred, timeout=5.0):
 
 
 def test_socket_link_reads_lines_survives_the_socket_closing_and_reports_state():
-    hub = HubStandIn()
+    hub = DeviceStandIn()
     stop = threading.Event()
     lines: list[bytes] = []
     states: list[bool] = []
     link = SerialLink(hub.url, max_line_bytes=32, backoff=Backoff(0.05, 0.2), name="test")
     thread = link.start_reader(stop, lines.append, lambda up, _text: states.append(up))
     try:
-        conn = hub.accept()
+        hub.wait_connected(timeout_s=5)
         # pyserial's socket:// open() ends with reset_input_buffer(), which discards whatever
         # arrived meanwhile: only bytes sent after the link reports connected are promised.
         assert _wait(lambda: link.connected)
-        conn.sendall(b"one\r\ntwo\n" + b"x" * 100 + b"\nthree\n")
+        hub.send(b"one\r\ntwo\n" + b"x" * 100 + b"\nthree\n")
         assert _wait(lambda: len(lines) == 3)
         assert lines == [b"one", b"two", b"three"] and link.framer.overlong == 1
         assert link.connected and states == [True]
-        conn.close()  # the hub goes away ...
+        hub.drop_clients()  # the hub goes away ...
         assert _wait(lambda: states[:2] == [True, False])
         assert link.failures >= 1
-        conn = hub.accept()  # ... and takes the link's next attempt: it reopened by itself
+        hub.wait_connected(timeout_s=5, count=2)  # ... and takes the link's next attempt: it reopened by itself
         assert _wait(lambda: link.connected)
-        conn.sendall(b"four\n")
+        hub.send(b"four\n")
         assert _wait(lambda: lines[-1:] == [b"four"])
         assert states == [True, False, True] and link.opens == 2
-        conn.close()
     finally:
         stop.set()
         thread.join(3)
-        hub.close()
+        hub.stop()
     assert not thread.is_alive()
 
 

@@ -28,13 +28,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 
 import numpy as np
 
 from ops.launcher import Stack, free_port
 from ops.registry import SERVICES
 from services.bus import BusSettings
+from services.sim.tcp import DeviceServer
 
 PIPELINE_SERVICES = ("uwb", "controller", "radio")
 BOX_TAGS = ("0021B001", "0021B002")  # the default body map's box end tags, (0, ±2.0) on the box
@@ -49,67 +49,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=20.0, help="hub lines (and bare messages) per second (default 20)")
     p.add_argument("--seconds", type=float, default=None, help="measured time (default 10, --long 60)")
     p.add_argument("--log", default=None, help="write the children's logs to this file (default: discarded)")
-
-
-# --- the bench's TCP ends ----------------------------------------------------------------------
-
-
-class TcpEnd:
-    """A loopback TCP server for one client (a service's pyserial ``socket://`` link, or a
-    relay). Arrivals are time-stamped on receipt by a reader thread."""
-
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self.server = socket.socket()
-        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.server.bind(("127.0.0.1", 0))
-        self.server.listen(1)
-        self.port = self.server.getsockname()[1]
-        self.url = f"socket://127.0.0.1:{self.port}"
-        self.conn: socket.socket | None = None
-        self.arrivals: list[tuple[float, bytes]] = []
-        self._connected = threading.Event()
-        self._on_data: Callable[[float, bytes], None] | None = None
-        threading.Thread(target=self._serve, daemon=True, name=f"bench-{name}").start()
-
-    def _serve(self) -> None:
-        try:
-            conn, _ = self.server.accept()
-        except OSError:
-            return
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.conn = conn
-        self._connected.set()
-        while True:
-            try:
-                data = conn.recv(65536)
-            except OSError:
-                return
-            t = time.monotonic()
-            if not data:
-                return
-            self.arrivals.append((t, data))
-            if self._on_data is not None:
-                self._on_data(t, data)
-
-    def wait_connected(self, timeout_s: float) -> None:
-        if not self._connected.wait(timeout_s):
-            raise RuntimeError(f"nothing connected to the bench's {self.name} socket in {timeout_s:.0f} s")
-
-    def send(self, data: bytes) -> float:
-        """Write ``data``; returns the monotonic time just before the write."""
-        assert self.conn is not None
-        t = time.monotonic()
-        self.conn.sendall(data)
-        return t
-
-    def close(self) -> None:
-        for s in (self.conn, self.server):
-            if s is not None:
-                try:
-                    s.close()
-                except OSError:
-                    pass
 
 
 # --- the bare relays (child processes: `python -m ops.bench.pipeline relay ROLE ...`) ---------
@@ -185,19 +124,20 @@ class _Rig:
     def __init__(self, log_path: str | None) -> None:
         self.log = open(log_path, "w") if log_path else open(os.devnull, "w")
         self.stack = Stack(port=free_port(), out=self.log)
-        self.ends: list[TcpEnd] = []
+        self.ends: list[DeviceServer] = []
         self.relays: list[subprocess.Popen] = []
         self.seen: dict[str, list[float]] = {"pose": [], "cmd": []}
         self.listener = None
-        self.bare_in: TcpEnd | None = None
-        self.bare_out: TcpEnd | None = None
-        self.hub: TcpEnd | None = None
-        self.modem: TcpEnd | None = None
+        self.bare_in: DeviceServer | None = None
+        self.bare_out: DeviceServer | None = None
+        self.hub: DeviceServer | None = None
+        self.modem: DeviceServer | None = None
 
     def start_bare(self) -> None:
         """The baseline: three relay processes between two TCP ends of ours."""
         env = self.stack.child_env()
-        bare_in, bare_out = TcpEnd("bare-in"), TcpEnd("bare-out")
+        bare_in = DeviceServer("bare-in", max_received_chunks=None)  # keeps every arrival for the figures
+        bare_out = DeviceServer("bare-out", max_received_chunks=None)
         self.bare_in, self.bare_out = bare_in, bare_out
         self.ends += [bare_in, bare_out]
         for role, arg in (("out", str(bare_out.port)), ("mid", "-"), ("in", str(bare_in.port))):
@@ -212,7 +152,8 @@ class _Rig:
     def start_pipeline(self) -> None:
         """The pipeline: uwb reads our hub socket, radio writes to our modem socket."""
         stack = self.stack
-        hub, modem = TcpEnd("hub"), TcpEnd("modem")
+        hub = DeviceServer("hub", max_received_chunks=None)
+        modem = DeviceServer("modem", max_received_chunks=None)
         self.hub, self.modem = hub, modem
         self.ends += [hub, modem]
         stack.start("uwb", {"UWB_SERIAL_URL": hub.url})
@@ -272,7 +213,7 @@ class _Rig:
                 proc.kill()
         self.stack.stop()
         for end in self.ends:
-            end.close()
+            end.stop()
         self.log.close()
 
 
@@ -298,7 +239,7 @@ def run(args: argparse.Namespace) -> dict:
     finally:
         rig.close()
 
-    bare_lat = _bare_latencies_ms(rig.bare_out.arrivals, bare_writes)
+    bare_lat = _bare_latencies_ms(rig.bare_out.take_received_timed(), bare_writes)
     bare = _percentiles(bare_lat)
     result: dict = {
         "rate_hz": args.rate,
@@ -312,7 +253,7 @@ def run(args: argparse.Namespace) -> dict:
         result.update(e2e_p50_ms=None, e2e_p99_ms=None, ratio=None, targets_met=False,
                       missing=f"not registered in ops/registry.py: {', '.join(missing)}")
         return result
-    result.update(_pipeline_figures(writes, share_writes, rig.modem.arrivals, rig.seen, n, bare["p99"]))
+    result.update(_pipeline_figures(writes, share_writes, rig.modem.take_received_timed(), rig.seen, n, bare["p99"]))
     return result
 
 

@@ -26,7 +26,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 def modem():
     dev = DeviceStandIn()
     yield dev
-    dev.close()
+    dev.stop()
 
 
 class Listener:
@@ -189,21 +189,21 @@ def test_a_vanished_modem_is_reopened_and_the_status_says_so(lab, tmp_path):
         modem.wait_connected()
         client = lab.client()
         heard = Listener(client)
-        modem.close()
+        modem.stop()
         deadline = time.monotonic() + 5
         while (st := status(client)).detail["link"]["connected"]:
             assert time.monotonic() < deadline
             time.sleep(0.05)
         assert st.health == "degraded" and st.detail["link"]["last_error"], st.detail["link"]
         modem = DeviceStandIn(port)
-        modem.wait_connected(timeout=5)
+        modem.wait_connected(timeout_s=5)
         wait_link_open(client)
         modem.send(b"_33.00\r\n")
         heard.wait(lambda h: live(h, "robot2"))
         st = status(client)
         assert st.detail["link"]["connected"] is True and st.detail["link"]["opens"] == 2
     finally:
-        modem.close()
+        modem.stop()
 
 
 @pytest.mark.parametrize("env,variable", [

@@ -64,7 +64,7 @@ class Commands:
 def modem():
     dev = DeviceStandIn()
     yield dev
-    dev.close()
+    dev.stop()
 
 
 @pytest.fixture
@@ -110,7 +110,7 @@ def test_a_release_from_a_fast_clock_cannot_outlive_the_next_engage(lab, modem, 
     lab.start("controller")
     client = lab.client()
     commands()
-    modem.wait_for(lambda rx: any(moving(f) for _t, f in frames_on_wire(rx)), timeout=10)
+    modem.wait_for(lambda rx: any(moving(f) for _t, f in frames_on_wire(rx)), timeout_s=10)
 
     engage(client, "first", t=time.time() + 4.0)  # a laptop 4 s fast: within what a holder trusts
     wait_until(lambda: all(h.engaged for h in holders(client).values()) and len(holders(client)) == 2, what="engaged")
@@ -199,7 +199,7 @@ def test_at_9600_baud_under_twice_the_lab_load_the_estop_is_on_the_wire_at_once(
     lab.start("radio", {"RADIO_SERIAL_URL": modem.url, "RADIO_BAUD": str(BAUD)})
     client = lab.client()
     commands(2 * LAB_CMD_HZ)  # 96 commands a second: ~2 kB/s offered to a 960 B/s link
-    modem.wait_for(lambda rx: any(moving(f) for _t, f in frames_on_wire(rx)), timeout=10)
+    modem.wait_for(lambda rx: any(moving(f) for _t, f in frames_on_wire(rx)), timeout_s=10)
     time.sleep(3.0)  # a radio that wrote every command would now be more than 3 s behind
     wire = SerialWire(BAUD)
     for t, chunk in modem.received:
@@ -218,7 +218,7 @@ def test_at_9600_baud_under_twice_the_lab_load_the_estop_is_on_the_wire_at_once(
 def test_a_second_signal_still_sends_the_stops(lab, modem, commands):
     radio = lab.start("radio", {"RADIO_SERIAL_URL": modem.url})
     commands()
-    modem.wait_for(lambda rx: any(moving(f) for _t, f in frames_on_wire(rx)), timeout=10)
+    modem.wait_for(lambda rx: any(moving(f) for _t, f in frames_on_wire(rx)), timeout_s=10)
     radio.expected_exit = True
     t0 = time.monotonic()
     radio.proc.send_signal(signal.SIGTERM)

@@ -59,7 +59,7 @@ def moving(frame: basicx.BasicxFrame) -> bool:
 def modem():
     dev = DeviceStandIn()
     yield dev
-    dev.close()
+    dev.stop()
 
 
 def start_radio(lab, modem, **env):
@@ -78,13 +78,13 @@ def test_killed_controller_is_followed_by_a_stop_within_the_ttl(lab, modem):
     start_radio(lab, modem)
     controller = lab.start("cmd-standin", {"STANDIN_TTL_S": str(ttl), "STANDIN_V_M_S": "0.2"},
                            package="tests.support.cmd_publisher")
-    modem.wait_for(lambda rx: any(f.addr == 1 and f.v_mm_s == 200 for _, f in basicx_frames(rx)), timeout=10)
+    modem.wait_for(lambda rx: any(f.addr == 1 and f.v_mm_s == 200 for _, f in basicx_frames(rx)), timeout_s=10)
     controller.expected_exit = True
     t_kill = time.monotonic()
     controller.proc.send_signal(signal.SIGKILL)
     controller.proc.wait()
     stop = modem.wait_for(lambda rx: next(((t, f) for t, f in basicx_frames(rx)
-                                           if t > t_kill and f.addr == 1 and f.kind == "S"), None), timeout=3)
+                                           if t > t_kill and f.addr == 1 and f.kind == "S"), None), timeout_s=3)
     t_stop, _ = stop
     assert t_stop - t_kill <= ttl + 0.05, f"stop {t_stop - t_kill:.3f} s after the kill, TTL {ttl} s"
     time.sleep(0.3)
@@ -96,7 +96,7 @@ def test_estop_stops_within_100_ms_and_stays_latched_until_release(lab, modem):
     start_radio(lab, modem)
     lab.start("cmd-standin", {"STANDIN_TTL_S": "0.5", "STANDIN_V_M_S": "0.3"}, package="tests.support.cmd_publisher")
     client = lab.client()
-    modem.wait_for(lambda rx: any(f.addr == 1 and f.v_mm_s == 300 for _, f in basicx_frames(rx)), timeout=10)
+    modem.wait_for(lambda rx: any(f.addr == 1 and f.v_mm_s == 300 for _, f in basicx_frames(rx)), timeout_s=10)
     t_put = time.monotonic()
     client.put("estop", EStop(t=time.time(), engaged=True, reason="test", source="pytest"))
     estops = modem.wait_for(lambda rx: {f.addr: t for t, f in basicx_frames(rx) if t > t_put and f.kind == "E"}
@@ -163,7 +163,7 @@ def test_limits_are_enforced_on_the_wire_aria(lab):
         assert counters["commands_clamped"] == 25
     finally:
         for link in links:
-            link.close()
+            link.stop()
 
 
 def test_sigterm_sends_stop_frames_before_exiting(lab, modem):
@@ -259,14 +259,14 @@ def test_vanished_modem_is_reopened_and_the_status_says_so(lab):
         while status(client).detail.get("robots", {}).get("robot1", {}).get("link") != "connected":
             assert time.monotonic() < deadline
             time.sleep(0.05)
-        modem.close()  # unplugged: the connection and the listener are gone
+        modem.stop()  # unplugged: the connection and the listener are gone
         deadline = time.monotonic() + 5
         while (st := status(client)).health != "degraded":
             assert time.monotonic() < deadline, st.detail
             time.sleep(0.05)
         assert st.detail["robots"]["robot1"]["link"] == "disconnected"
         modem = DeviceStandIn(port)  # plugged back in
-        modem.wait_connected(timeout=5)
+        modem.wait_connected(timeout_s=5)
         modem.wait_for(lambda rx: len(basicx_frames(rx)) >= 4)  # frames flow again
         deadline = time.monotonic() + 5
         while (st := status(client)).health != "ok":
@@ -274,7 +274,7 @@ def test_vanished_modem_is_reopened_and_the_status_says_so(lab):
             time.sleep(0.05)
         assert st.counters["frames_unsent"] > 0  # what could not go out was counted, not queued
     finally:
-        modem.close()
+        modem.stop()
 
 
 @pytest.mark.parametrize("env,variable", [

@@ -47,7 +47,7 @@ GARBAGE_REASONS = {"reject_not_ascii": 2, "reject_too_few_fields": 1, "reject_me
 def hub():
     dev = DeviceStandIn()
     yield dev
-    dev.close()
+    dev.stop()
 
 
 def scene_lines(rng, hub_time: float, sigma: float = 0.05) -> bytes:
@@ -216,7 +216,7 @@ def test_a_hub_that_goes_away_and_comes_back_is_survived(lab):
         client = lab.client()
         heard = Listener(client)
         heard.wait(lambda h: h.fresh_poses("robot1"), what="poses before the outage")
-        hub.close()  # the hub vanishes: nothing listens any more
+        hub.stop()  # the hub vanishes: nothing listens any more
         deadline = time.monotonic() + 5
         while (st := status(client)).detail["connected"]:
             assert time.monotonic() < deadline
@@ -226,7 +226,7 @@ def test_a_hub_that_goes_away_and_comes_back_is_survived(lab):
         feeder.close()
         hub = DeviceStandIn(port)  # the hub comes back on the same port
         feeder = HubFeeder(hub, seed=2)
-        hub.wait_connected(timeout=5)
+        hub.wait_connected(timeout_s=5)
         back = time.monotonic()
         heard.wait(lambda h: len(h.fresh_poses("robot1", back)) >= 5, what="poses after the outage")
         heard.wait(lambda h: h.fresh_poses("box", back), what="box poses after the outage")
@@ -238,7 +238,7 @@ def test_a_hub_that_goes_away_and_comes_back_is_survived(lab):
             assert time.monotonic() < deadline, "health did not return to ok"
     finally:
         feeder.close()
-        hub.close()
+        hub.stop()
 
 
 BAD_SETTINGS = [
