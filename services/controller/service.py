@@ -35,14 +35,14 @@ COMMAND_TTL_S = 0.5  # CONTROL_TTL_S's default: what the controller stamps on la
 
 
 @dataclass(frozen=True)
-class ServiceConfig:
+class ControllerConfig:
     rate_hz: float  # fixed-rate floor of the command stream
     ttl_s: float  # how long the radio may act on one command
     params: ControllerParams
     path: Path | None  # followed from the start, if given
 
     @classmethod
-    def from_env(cls, env) -> "ServiceConfig":
+    def from_env(cls, env) -> "ControllerConfig":
         overrides: dict = {}
         raw = env_str(env, "CONTROL_PARAMS")
         if raw is not None:
@@ -92,7 +92,7 @@ def _pair(p: tuple[float, float] | None) -> list[float] | None:
 class ControllerService:
     """Bus state around one `Controller`. Every method runs under the node lock."""
 
-    def __init__(self, node: Node, cfg: ServiceConfig) -> None:
+    def __init__(self, node: Node, cfg: ControllerConfig) -> None:
         self.node = node
         self.cfg = cfg
         self.period_s = 1.0 / cfg.rate_hz
@@ -251,7 +251,7 @@ def _describe_path(p: Path) -> str:
     return "polyline " + " → ".join(f"({x:g}, {y:g})" for x, y in p.points)
 
 
-def serve(node: Node, cfg: ServiceConfig) -> None:
+def serve(node: Node, cfg: ControllerConfig) -> None:
     svc = ControllerService(node, cfg)
     svc._show_config()
     svc.estop.start()  # an e-stop engaged before we started holds before any pose moves us
@@ -270,4 +270,4 @@ def serve(node: Node, cfg: ServiceConfig) -> None:
 
 
 def main(env=None) -> int:
-    return run_service("controller", ServiceConfig.from_env, serve, env)
+    return run_service("controller", ControllerConfig.from_env, serve, env)
