@@ -1,6 +1,7 @@
 """`lab bench NAME`: benchmarks that print their figures, with their baseline measured in the
 same run. Each module under ops/bench/ defines `add_arguments(parser)` and `run(args) -> dict`
-and finishes within 30 s by default (`--long` for a steadier figure)."""
+and finishes within 30 s by default (`--long` for a steadier figure). `lab bench all` runs every
+one with its defaults; `--write-docs` makes docs/benchmarks.md of the results (ops/bench/docs.py)."""
 
 from __future__ import annotations
 
@@ -40,6 +41,42 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         bp.add_argument("--long", action="store_true", help="run longer for steadier figures")
         importlib.import_module(module).add_arguments(bp)
         bp.set_defaults(func=lambda args, module=module: _run(module, args))
+    ap = names.add_parser("all", help="every benchmark above with its defaults, one after another")
+    ap.add_argument("--json", action="store_true", help="print one JSON object only")
+    ap.add_argument("--long", action="store_true", help="each with --long")
+    ap.add_argument("--write-docs", action="store_true", help="write docs/benchmarks.md from the results")
+    ap.set_defaults(func=_run_all)
+
+
+def _defaults(module: str, long: bool) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--long", action="store_true")
+    importlib.import_module(module).add_arguments(parser)
+    return parser.parse_args(["--json", "--long"] if long else ["--json"])
+
+
+def _run_all(args: argparse.Namespace) -> int:
+    import datetime
+
+    from ops.bench import docs
+
+    results = {}
+    started = time.monotonic()
+    for i, (name, (module, _text)) in enumerate(BENCHMARKS.items()):
+        results[name] = importlib.import_module(module).run(_defaults(module, args.long))
+        progress("all", i + 1, len(BENCHMARKS), started, unit=f"benchmarks ({name} done)")
+    if args.write_docs:
+        page = docs.render(results, {n: text for n, (_m, text) in BENCHMARKS.items()}, long=args.long,
+                           when=datetime.date.today())
+        docs.PAGE.write_text(page)
+        print(f"wrote {docs.PAGE}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(results))
+    else:
+        for name, result in results.items():
+            print(f"{name}: targets_met={result.get('targets_met', '-')}")
+    return 0
 
 
 def _run(module: str, args: argparse.Namespace) -> int:
