@@ -30,10 +30,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 import pymunk
-# pymunk's Body properties cost ~0.5 µs a read (a Python property and a Vec2d each, the setters
-# a __setattr__ hook); what runs every physics step calls chipmunk through pymunk's own binding
-# (pymunk is pinned in constraints.txt; tests/sim checks these against the properties).
-from pymunk._chipmunk_cffi import lib as _cp
+from pymunk._chipmunk_cffi import lib as _cp  # private: used by _body_state alone
 
 from services.scalar import clamp, wrap_angle
 from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
@@ -318,14 +315,13 @@ class LabPhysics:
         # drifts to does not matter; only its velocity, along the chassis's heading.
         # Skipped while nothing changed: a heading change under 1e-4 rad moves the drive
         # direction by at most 0.07 mm/s at 0.7 m/s.
-        angle = _cp.cpBodyGetAngle(r.body._body)
+        angle = _body_state(r.body)[2]
         key = r.drive_key
         if key is not None and key[0] == r.v_set and key[1] == r.omega_set and abs(key[2] - angle) < 1e-4:
             return
         r.drive_key = (r.v_set, r.omega_set, angle)
-        sp = r.setpoint._body
-        _cp.cpBodySetVelocity(sp, (r.v_set * math.cos(angle), r.v_set * math.sin(angle)))
-        _cp.cpBodySetAngularVelocity(sp, r.omega_set)
+        r.setpoint.velocity = (r.v_set * math.cos(angle), r.v_set * math.sin(angle))
+        r.setpoint.angular_velocity = r.omega_set
 
     def _plate_contacts(self) -> dict[str, ContactTruth]:
         """Each plate's contact with the box over the last step, from the box's arbiters: the
@@ -363,9 +359,8 @@ class LabPhysics:
     # --- reading --------------------------------------------------------------------------------
 
     def pose(self, name: str) -> BodyPose:
-        body = (self.box if name == "box" else self.robots[name].body)._body
-        p, v = _cp.cpBodyGetPosition(body), _cp.cpBodyGetVelocity(body)
-        return BodyPose(p.x, p.y, wrap_angle(_cp.cpBodyGetAngle(body)), v.x, v.y, _cp.cpBodyGetAngularVelocity(body))
+        x, y, angle, vx, vy, omega = _body_state(self.box if name == "box" else self.robots[name].body)
+        return BodyPose(x, y, wrap_angle(angle), vx, vy, omega)
 
     def poses(self) -> dict[str, BodyPose]:
         return {name: self.pose(name) for name in BODIES}
@@ -380,15 +375,13 @@ class LabPhysics:
         along the robot's forward axis (compression positive, as the Vernier plate reports)."""
         r = self.robots[robot]
         pp = r.params.plate
-        body, plate = r.body._body, r.plate._body
-        bp, ppos = _cp.cpBodyGetPosition(body), _cp.cpBodyGetPosition(plate)
-        angle = _cp.cpBodyGetAngle(body)
+        bx, by, angle, bvx, bvy, w = _body_state(r.body)
+        px, py, _angle, pvx, pvy, _omega = _body_state(r.plate)
         c, s = math.cos(angle), math.sin(angle)
-        dx, dy = ppos.x - bp.x, ppos.y - bp.y
+        dx, dy = px - bx, py - by
         compression = pp.mount_x_m - (c * dx + s * dy)
         # plate velocity relative to the chassis point under it (v + ω × r), along robot x
-        bv, pv, w = _cp.cpBodyGetVelocity(body), _cp.cpBodyGetVelocity(plate), _cp.cpBodyGetAngularVelocity(body)
-        rel_x, rel_y = pv.x - (bv.x - w * dy), pv.y - (bv.y + w * dx)
+        rel_x, rel_y = pvx - (bvx - w * dy), pvy - (bvy + w * dx)
         compression_rate = -(rel_x * c + rel_y * s)
         return pp.stiffness_n_m * compression + pp.damping_n_s_m * compression_rate
 
@@ -407,6 +400,17 @@ def _set_pose(body: pymunk.Body, pose: BodyPose) -> None:
     body.angle = pose.theta_rad
     body.velocity = (pose.vx_m_s, pose.vy_m_s)
     body.angular_velocity = pose.omega_rad_s
+
+
+def _body_state(body: pymunk.Body) -> tuple[float, float, float, float, float, float]:
+    """(x, y, angle, vx, vy, ω) of ``body``, the numbers its pymunk properties give, read from
+    chipmunk through pymunk's own cffi binding. The properties cost a Python property call and
+    a Vec2d each, and the physics reads bodies several times a step: this is the one place that
+    uses pymunk's private API (pinned in constraints.txt; tests/sim/test_physics.py fails when
+    an upgrade changes it)."""
+    b = body._body
+    p, v = _cp.cpBodyGetPosition(b), _cp.cpBodyGetVelocity(b)
+    return p.x, p.y, _cp.cpBodyGetAngle(b), v.x, v.y, _cp.cpBodyGetAngularVelocity(b)
 
 
 def formation_poses(

@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import math
 
+import pymunk
 import pytest
 
-from sim.physics import G, BodyPose, BoxParams, LabPhysics, PhysicsParams, formation_poses
+from sim.physics import G, BodyPose, BoxParams, LabPhysics, PhysicsParams, _body_state, formation_poses
 
 COMMAND_EVERY = round(0.1 / PhysicsParams().dt_s)  # steps between 10 Hz commands
 FAR = {"robot1": BodyPose(-5.0, 6.0, 0.0), "robot2": BodyPose(5.0, 6.0, 0.0)}
@@ -270,9 +271,18 @@ def test_a_robot_slides_along_the_box_face():
     assert abs(lab.pose("box").x_m) < 1e-3
 
 
+def test_the_private_chipmunk_reading_is_pymunk_s_own():
+    """`_body_state` reads through pymunk's private cffi binding: a pymunk upgrade that moves
+    or changes it fails here (or at the import above), not quietly inside a run."""
+    body = pymunk.Body(2.0, 3.0)
+    body.position, body.angle = (1.25, -3.5), 7.0  # an angle past 2π: read back unwrapped
+    body.velocity, body.angular_velocity = (0.3, -0.4), -1.5
+    assert _body_state(body) == (1.25, -3.5, 7.0, 0.3, -0.4, -1.5)
+
+
 def test_the_direct_chipmunk_readings_equal_pymunk_s_properties():
-    """physics.py reads and drives bodies through chipmunk directly on its per-step path; the
-    numbers must be pymunk's own."""
+    """physics.py reads bodies through chipmunk directly on its per-step path; the numbers must
+    be pymunk's own."""
     box = BodyPose(0.0, 0.0, 0.3)
     lab = LabPhysics(PhysicsParams(), box, *formation_poses(box, 1.0).values())
     for k in range(300):
