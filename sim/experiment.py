@@ -326,7 +326,7 @@ class _Run:
     # --- the result ---------------------------------------------------------------------------
 
     def metrics(self, wall: float, cpu: float) -> dict:
-        """`sim.metrics.run_metrics` of the series, and the run's own counts and times."""
+        """`analysis.metrics.run_metrics` of the series, and the run's own counts and times."""
         series, world, scenario, last_out = self.series, self.world, self.scenario, self.last_out
         metrics = run_metrics(
             np.asarray(series.t),
