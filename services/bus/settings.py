@@ -50,11 +50,11 @@ class BusSettings:
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "BusSettings":
         env = os.environ if env is None else env
-        mode = env_choice(env, "ZENOH_MODE", MODES, "client")
-        connect = env_endpoints(env, "ZENOH_CONNECT")
-        listen = env_endpoints(env, "ZENOH_LISTEN")
-        config_file = env_path(env, "ZENOH_CONFIG", must_exist=True)
-        prefix = env_str(env, "LAB_PREFIX", "lab")
+        mode = env_choice(env, "ZENOH_MODE", MODES, "client", doc="how the process joins the bus (the router always runs as `router`)")
+        connect = env_endpoints(env, "ZENOH_CONNECT", doc="the routers to connect to (`tcp/host:port`, …; default `tcp/127.0.0.1:7447` for a client)")
+        listen = env_endpoints(env, "ZENOH_LISTEN", doc="endpoints to listen on")
+        config_file = env_path(env, "ZENOH_CONFIG", must_exist=True, doc="a zenoh JSON5 config file, applied first; the variables go on top")
+        prefix = env_str(env, "LAB_PREFIX", "lab", doc="key prefix: key chunks of letters, digits, `_`, `-`, no wildcards")
         if not _PREFIX.match(prefix):
             raise SettingsError(
                 f"LAB_PREFIX={prefix!r}: use key chunks of letters, digits, '_' or '-' separated by '/', no wildcards"
@@ -144,7 +144,9 @@ def _note(env: Mapping[str, str], name: str, kind: str, default: object, allowed
 
 
 def _number(x: float) -> str:
-    return f"{int(x):,}" if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+    if float(x).is_integer() and abs(x) < 1e15:
+        return f"{int(x):,}" if abs(x) >= 100_000 else str(int(x))
+    return f"{x:g}"
 
 
 def _span(lo: float | None, hi: float | None) -> str:

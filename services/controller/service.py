@@ -44,7 +44,7 @@ class ControllerConfig:
     @classmethod
     def from_env(cls, env) -> "ControllerConfig":
         overrides: dict = {}
-        raw = env_str(env, "CONTROL_PARAMS")
+        raw = env_str(env, "CONTROL_PARAMS", doc="JSON object of any other parameters (`lab params` lists them); the variables above win over it")
         if raw is not None:
             try:
                 overrides = json.loads(raw)
@@ -53,18 +53,23 @@ class ControllerConfig:
             if not isinstance(overrides, dict):
                 raise SettingsError("CONTROL_PARAMS: expected a JSON object of parameter name -> value")
         # the common ones have their own variables (they win over CONTROL_PARAMS)
-        if env_str(env, "CONTROL_LAW") is not None:
-            overrides["law"] = env_choice(env, "CONTROL_LAW", LAWS, "best")
-        for var, name in (("CONTROL_FORMATION_R_M", "formation_r_m"), ("CONTROL_FORMATION_D_M", "formation_d_m"),
-                          ("CONTROL_FORCE_LIMIT_N", "force_limit_n"), ("CONTROL_V_FWD_M_S", "v_fwd_m_s")):
-            if env_str(env, var) is not None:
-                overrides[name] = env_float(env, var, 0.0)
+        if env_str(env, "CONTROL_LAW", doc="the control law, `thesis` or `best` (unset: the `lab params` default)") is not None:
+            overrides["law"] = env_choice(env, "CONTROL_LAW", LAWS, "best", doc="the control law (unset: `best`)")
+        for var, name, doc in (
+            ("CONTROL_FORMATION_R_M", "formation_r_m", "box centre → cluster centre, behind the box, m"),
+            ("CONTROL_FORMATION_D_M", "formation_d_m", "half the robots' separation, m"),
+            ("CONTROL_FORCE_LIMIT_N", "force_limit_n", "a plate above this stops the controller, N"),
+            ("CONTROL_V_FWD_M_S", "v_fwd_m_s", "V_fwd,cmd, the pushing speed, m/s"),
+        ):
+            value = env_float(env, var, None, doc=f"{doc} (unset: the `lab params` default)")  # type: ignore[arg-type]
+            if value is not None:
+                overrides[name] = value
         try:
             params = ControllerParams().replace(overrides)
         except ParamError as exc:
             raise SettingsError(f"CONTROL_PARAMS / CONTROL_*: {exc}") from None
         path = None
-        raw_path = env_str(env, "CONTROL_PATH")
+        raw_path = env_str(env, "CONTROL_PATH", doc="a path to follow from the start, JSON like a `Path` message without `t`, so a restarted controller resumes by itself")
         if raw_path is not None:
             try:
                 path = codec.decode(Path, json.dumps({"t": 0.0, **json.loads(raw_path)}))
@@ -72,8 +77,8 @@ class ControllerConfig:
             except (ValueError, TypeError) as exc:  # MessageError and PathError are ValueErrors
                 raise SettingsError(f"CONTROL_PATH: {exc}") from None
         return cls(
-            rate_hz=env_float(env, "CONTROL_RATE_HZ", 10.0, lo=1.0, hi=200.0),
-            ttl_s=env_float(env, "CONTROL_TTL_S", COMMAND_TTL_S, lo=0.05, hi=10.0),
+            rate_hz=env_float(env, "CONTROL_RATE_HZ", 10.0, lo=1.0, hi=200.0, doc="floor of the command rate; box poses also step at once"),
+            ttl_s=env_float(env, "CONTROL_TTL_S", COMMAND_TTL_S, lo=0.05, hi=10.0, doc="`ttl_s` on each command"),
             params=params,
             path=path,
         )

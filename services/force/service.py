@@ -44,40 +44,40 @@ class ForceConfig:
 
     @classmethod
     def from_env(cls, env) -> "ForceConfig":
-        url = check_url("FORCE_SERIAL_URL", env_str(env, "FORCE_SERIAL_URL", DEFAULT_SERIAL_URL))
-        tags = env_json(env, "FORCE_TAGS", dict(protocol.DEFAULT_TAGS), _check_tags)
-        decimals_raw = env_str(env, "FORCE_DECIMALS", "2")
+        url = check_url("FORCE_SERIAL_URL", env_str(env, "FORCE_SERIAL_URL", DEFAULT_SERIAL_URL, doc="the base modem: a pyserial URL or device, e.g. `/dev/ttyUSB0` (default: the simulator's, `socket://127.0.0.1:5118`)"))
+        tags = env_json(env, "FORCE_TAGS", dict(protocol.DEFAULT_TAGS), _check_tags, doc="tag character → robot")
+        decimals_raw = env_str(env, "FORCE_DECIMALS", "2", doc="exact decimals the firmware prints (0–6); `any` to relax")
         if decimals_raw == "any":
             decimals = None
         else:
-            decimals = env_int(env, "FORCE_DECIMALS", 2, lo=0, hi=6)
-        gain = env_float(env, "FORCE_CAL_GAIN", protocol.CAL_GAIN_N_PER_COUNT, lo=1e-6, hi=1e6)
-        offset = env_float(env, "FORCE_CAL_OFFSET_N", protocol.CAL_OFFSET_N, lo=-1e6, hi=1e6)
-        counts_max = env_float(env, "FORCE_COUNTS_MAX", protocol.COUNTS_MAX, lo=1e-6, hi=1e9)
-        mode = env_choice(env, "FORCE_MODE", protocol.MODES, "newtons")
+            decimals = env_int(env, "FORCE_DECIMALS", 2, lo=0, hi=6, doc="exact decimals the firmware prints (0–6); `any` to relax")
+        gain = env_float(env, "FORCE_CAL_GAIN", protocol.CAL_GAIN_N_PER_COUNT, lo=1e-6, hi=1e6, doc="counts mode: N per count")
+        offset = env_float(env, "FORCE_CAL_OFFSET_N", protocol.CAL_OFFSET_N, lo=-1e6, hi=1e6, doc="counts mode: offset")
+        counts_max = env_float(env, "FORCE_COUNTS_MAX", protocol.COUNTS_MAX, lo=1e-6, hi=1e9, doc="counts mode: the largest valid count")
+        mode = env_choice(env, "FORCE_MODE", protocol.MODES, "newtons", doc="what the plates send: `newtons`, or raw `counts` calibrated here")
         fmt = protocol.LineFormat(tags=tags, mode=mode, decimals=decimals, gain_n_per_count=gain,
                                   offset_n=offset, counts_max=counts_max)
-        min_n = env_float(env, "FORCE_MIN_N", -200.0, lo=-1e5, hi=1e5)
-        max_n = env_float(env, "FORCE_MAX_N", 850.0, lo=-1e5, hi=1e5)
+        min_n = env_float(env, "FORCE_MIN_N", -200.0, lo=-1e5, hi=1e5, doc="a reading below this is refused, N (the plate's range)")
+        max_n = env_float(env, "FORCE_MAX_N", 850.0, lo=-1e5, hi=1e5, doc="a reading above this is refused, N (the plate's range)")
         if not min_n < max_n:
             raise SettingsError(f"FORCE_MAX_N={max_n}: must be above FORCE_MIN_N={min_n}")
         filt = FilterConfig(
             min_n=min_n,
             max_n=max_n,
-            stale_s=env_float(env, "FORCE_STALE_S", 1.5, lo=0.05, hi=60.0),
-            outlier_sigma=env_float(env, "FORCE_OUTLIER_SIGMA", 3.0, lo=0.5, hi=100.0),
-            outlier_floor_n=env_float(env, "FORCE_OUTLIER_FLOOR_N", 100.0, lo=0.1, hi=1e5),
-            window=env_int(env, "FORCE_OUTLIER_WINDOW", 8, lo=3, hi=100),
+            stale_s=env_float(env, "FORCE_STALE_S", 1.5, lo=0.05, hi=60.0, doc="stale after this long without an accepted reading"),
+            outlier_sigma=env_float(env, "FORCE_OUTLIER_SIGMA", 3.0, lo=0.5, hi=100.0, doc="outlier bound k·σ̂"),
+            outlier_floor_n=env_float(env, "FORCE_OUTLIER_FLOOR_N", 100.0, lo=0.1, hi=1e5, doc="outlier bound's floor"),
+            window=env_int(env, "FORCE_OUTLIER_WINDOW", 8, lo=3, hi=100, doc="accepted readings the median is taken over"),
         )
         return cls(
             serial_url=url,
-            baudrate=env_int(env, "FORCE_BAUD", protocol.BAUDRATE, lo=300, hi=4_000_000),
+            baudrate=env_int(env, "FORCE_BAUD", protocol.BAUDRATE, lo=300, hi=4_000_000, doc="the base modem's baud rate"),
             line_format=fmt,
             filter=filt,
-            state_file=env_path(env, "FORCE_STATE_FILE", _default_state_file(env)),
+            state_file=env_path(env, "FORCE_STATE_FILE", _default_state_file(env), doc="the plates' tares, kept across restarts"),
             # the raw line goes into ForceReading.line, which the schema caps at 128 characters
-            max_line_bytes=env_int(env, "FORCE_MAX_LINE_BYTES", protocol.MAX_LINE_BYTES, lo=8, hi=128),
-            reconnect_max_s=env_float(env, "FORCE_RECONNECT_MAX_S", 2.0, lo=0.1, hi=60.0),
+            max_line_bytes=env_int(env, "FORCE_MAX_LINE_BYTES", protocol.MAX_LINE_BYTES, lo=8, hi=128, doc="longer lines are dropped"),
+            reconnect_max_s=env_float(env, "FORCE_RECONNECT_MAX_S", 2.0, lo=0.1, hi=60.0, doc="reopen backoff cap, 0.1 s doubling"),
         )
 
 

@@ -57,11 +57,12 @@ class SimConfig:
 
     @classmethod
     def from_env(cls, env: Mapping[str, str]) -> "SimConfig":
-        def port(name: str, default: int) -> int:
-            return env_int(env, name, default, lo=0, hi=65535)
+        def port(name: str, default: int, doc: str) -> int:
+            return env_int(env, name, default, lo=0, hi=65535, doc=doc)
 
-        def optional(name: str, lo: float, hi: float = math.inf) -> float | None:
-            return env_float(env, name, 0.0, lo=lo, hi=hi) if env_str(env, name) is not None else None
+        def optional(name: str, lo: float, hi: float, doc: str) -> float | None:
+            """Unset: the scenario's own value."""
+            return env_float(env, name, None, lo=lo, hi=hi, doc=doc)  # type: ignore[arg-type]
 
         def check_addrs(value: object) -> None:
             if not isinstance(value, dict) or set(value) != set(ROBOTS):
@@ -70,41 +71,41 @@ class SimConfig:
                 raise ValueError("BasicX addresses are integers 1..99")
 
         start = None
-        raw_start = env_str(env, "SIM_START")
+        raw_start = env_str(env, "SIM_START", doc="box start pose `X,Y,THETA` (m, m, rad); the robots start behind it")
         if raw_start is not None:
             try:
                 start = parse_start(raw_start)
             except ValueError as exc:
                 raise SettingsError(f"SIM_START={exc}") from None
-        scenario = env_str(env, "SIM_SCENARIO", "line")
+        scenario = env_str(env, "SIM_SCENARIO", "line", doc="`line`, `circle` or a scenario `.toml` file")
         try:
             resolve(scenario)
         except ScenarioError as exc:
             raise SettingsError(f"SIM_SCENARIO: {exc}") from None
-        replay = env_path(env, "SIM_REPLAY", must_exist=True)
-        addrs = env_json(env, "SIM_RADIO_ADDRS", {"robot1": 1, "robot2": 2}, check_addrs)
-        seed = env_str(env, "SIM_SEED")
+        replay = env_path(env, "SIM_REPLAY", must_exist=True, doc="replay this recording instead of simulating (the file must exist)")
+        addrs = env_json(env, "SIM_RADIO_ADDRS", {"robot1": 1, "robot2": 2}, check_addrs, doc="the boards' BasicX addresses")
+        seed = env_str(env, "SIM_SEED", doc="random seed (sensor noise, device timing)")
         config = cls(
             scenario=scenario,
-            seed=env_int(env, "SIM_SEED", 0, lo=0) if seed is not None else None,
-            rate=env_float(env, "SIM_RATE", 1.0, lo=0.01, hi=100.0),
-            host=env_str(env, "SIM_HOST", "127.0.0.1"),
-            uwb_port=port("SIM_UWB_PORT", 5117),
-            force_port=port("SIM_FORCE_PORT", 5118),
-            radio_port=port("SIM_RADIO_PORT", 5119),
-            radio2_port=port("SIM_RADIO2_PORT", 5120),
-            radio_protocol=env_choice(env, "SIM_RADIO_PROTOCOL", RADIO_PROTOCOLS, "basicx"),
+            seed=env_int(env, "SIM_SEED", 0, lo=0, doc="random seed (sensor noise, device timing)") if seed is not None else None,
+            rate=env_float(env, "SIM_RATE", 1.0, lo=0.01, hi=100.0, doc="simulated seconds per wall second"),
+            host=env_str(env, "SIM_HOST", "127.0.0.1", doc="address the device ports listen on (`0.0.0.0` in a container)"),
+            uwb_port=port("SIM_UWB_PORT", 5117, "the UWB hub's port (0: a free one)"),
+            force_port=port("SIM_FORCE_PORT", 5118, "the force modem's port"),
+            radio_port=port("SIM_RADIO_PORT", 5119, "the radio modem's port (aria: robot 1's)"),
+            radio2_port=port("SIM_RADIO2_PORT", 5120, "aria: robot 2's port"),
+            radio_protocol=env_choice(env, "SIM_RADIO_PROTOCOL", RADIO_PROTOCOLS, "basicx", doc="the radio link the simulator emulates: `basicx` or `aria`"),
             radio_addrs=tuple(sorted(addrs.items())),  # type: ignore[union-attr]
-            radio_baud=env_int(env, "SIM_RADIO_BAUD", 9600, lo=300, hi=4_000_000),
-            d_m=env_float(env, "SIM_D_M", 1.0, lo=0.3, hi=1.9),
-            truth_hz=env_float(env, "SIM_TRUTH_HZ", 12.0, lo=0.1, hi=120.0),  # at most one a physics step
-            noise_m=optional("SIM_NOISE", 0.0, 10.0),
-            outliers=optional("SIM_OUTLIERS", 0.0, 1.0),
-            mass_kg=optional("SIM_MASS", 0.1, 1000.0),
-            friction=optional("SIM_FRICTION", 0.0, 5.0),
+            radio_baud=env_int(env, "SIM_RADIO_BAUD", 9600, lo=300, hi=4_000_000, doc="the radio link's wire, as the radio's `RADIO_BAUD`"),
+            d_m=env_float(env, "SIM_D_M", 1.0, lo=0.3, hi=1.9, doc="the robots' start half-separation, metres"),
+            truth_hz=env_float(env, "SIM_TRUTH_HZ", 12.0, lo=0.1, hi=120.0, doc="truth rate"),  # at most one a physics step
+            noise_m=optional("SIM_NOISE", 0.0, 10.0, "UWB σ per axis, metres (unset: the scenario's)"),
+            outliers=optional("SIM_OUTLIERS", 0.0, 1.0, "UWB outlier fraction (unset: the scenario's)"),
+            mass_kg=optional("SIM_MASS", 0.1, 1000.0, "box mass, kg (unset: the scenario's)"),
+            friction=optional("SIM_FRICTION", 0.0, 5.0, "box floor friction μ (unset: the scenario's)"),
             start=start,
             replay=str(replay) if replay is not None else None,
-            replay_loop=env_bool(env, "SIM_REPLAY_LOOP", False),
+            replay_loop=env_bool(env, "SIM_REPLAY_LOOP", False, doc="start the replay over at the end"),
         )
         if config.replay is None:  # a replay has no world to place
             try:

@@ -48,40 +48,40 @@ class UwbConfig:
 
     @classmethod
     def from_env(cls, env: Mapping[str, str]) -> "UwbConfig":
-        url = check_url("UWB_SERIAL_URL", env_str(env, "UWB_SERIAL_URL", DEFAULT_SERIAL_URL))
-        axes = env_str(env, "UWB_AXES", "x,y")
+        url = check_url("UWB_SERIAL_URL", env_str(env, "UWB_SERIAL_URL", DEFAULT_SERIAL_URL, doc="the DART hub: a pyserial URL or device (default: the simulator's, `socket://127.0.0.1:5117`)"))
+        axes = env_str(env, "UWB_AXES", "x,y", doc="hub axes → global, before rotation: `y,x`, `-y,x`, …")
         try:
             parse_axes(axes)
         except ValueError as exc:
             raise SettingsError(f"UWB_AXES: {exc}") from None
         try:
-            offset = parse_offset(env_str(env, "UWB_OFFSET_M", "0,0,0"))
+            offset = parse_offset(env_str(env, "UWB_OFFSET_M", "0,0,0", doc="global position of the hub's origin, `x,y[,z]` metres"))
         except ValueError as exc:
             raise SettingsError(f"UWB_OFFSET_M: {exc}") from None
         frame = FrameTransform(
-            units=env_choice(env, "UWB_UNITS", ("m", "ft"), "m"),
+            units=env_choice(env, "UWB_UNITS", ("m", "ft"), "m", doc="what the hub is set to report: `m` or `ft`"),
             axes=axes,
-            rotation_deg=env_float(env, "UWB_ROTATION_DEG", 0.0, lo=-360.0, hi=360.0),
+            rotation_deg=env_float(env, "UWB_ROTATION_DEG", 0.0, lo=-360.0, hi=360.0, doc="counter-clockwise, after the axes"),
             offset_m=offset,
         )
-        bounds = _bounds(env_str(env, "UWB_BOUNDS_M", "-11.5,11.5,-14.5,14.5"))
-        bodies_json = env_json(env, "UWB_BODIES", None, _check_body_map)
+        bounds = _bounds(env_str(env, "UWB_BOUNDS_M", "-11.5,11.5,-14.5,14.5", doc="fixes outside x_min,x_max,y_min,y_max are rejected"))
+        bodies_json = env_json(env, "UWB_BODIES", None, _check_body_map, doc="body map, JSON: the tags of each body and the references")
         bodies = DEFAULT_BODY_MAP if bodies_json is None else parse_body_map(bodies_json)
-        overrides = env_json(env, "UWB_TRACKER", {}, _check_tracker_overrides)
+        overrides = env_json(env, "UWB_TRACKER", {}, _check_tracker_overrides, doc="other filter settings by name (`tracker.TrackerConfig`), e.g. `{\"robot_tau_s\": 0.4}`")
         tracker = TrackerConfig(
             **{
                 **overrides,  # type: ignore[dict-item]
-                "sigma_m": env_float(env, "UWB_SIGMA_M", 0.15, lo=0.005, hi=5.0),
-                "gate_sigma": env_float(env, "UWB_GATE_SIGMA", 4.0, lo=1.0, hi=100.0),
-                "coast_s": env_float(env, "UWB_COAST_S", 1.0, lo=0.05, hi=60.0),
+                "sigma_m": env_float(env, "UWB_SIGMA_M", 0.15, lo=0.005, hi=5.0, doc="fix noise, 1σ per axis"),
+                "gate_sigma": env_float(env, "UWB_GATE_SIGMA", 4.0, lo=1.0, hi=100.0, doc="Mahalanobis gate"),
+                "coast_s": env_float(env, "UWB_COAST_S", 1.0, lo=0.05, hi=60.0, doc="coasting limit, then stale"),
             }
         )
         return cls(
             serial_url=url,
-            baudrate=env_int(env, "UWB_BAUD", 115200, lo=300, hi=4_000_000),
-            hub_format=env_choice(env, "UWB_FORMAT", tuple(PARSERS), "dart"),
-            max_line_bytes=env_int(env, "UWB_MAX_LINE_BYTES", 512, lo=64, hi=512),  # TagFix.line ≤ 512
-            reconnect_max_s=env_float(env, "UWB_RECONNECT_MAX_S", 2.0, lo=0.1, hi=60.0),
+            baudrate=env_int(env, "UWB_BAUD", 115200, lo=300, hi=4_000_000, doc="the hub's baud rate, for a serial adapter"),
+            hub_format=env_choice(env, "UWB_FORMAT", tuple(PARSERS), "dart", doc="hub line format (`hub.PARSERS`)"),
+            max_line_bytes=env_int(env, "UWB_MAX_LINE_BYTES", 512, lo=64, hi=512, doc="longer lines are dropped"),  # TagFix.line ≤ 512
+            reconnect_max_s=env_float(env, "UWB_RECONNECT_MAX_S", 2.0, lo=0.1, hi=60.0, doc="reopen backoff cap"),
             frame=frame,
             bounds=bounds,
             bodies=bodies,
