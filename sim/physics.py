@@ -50,7 +50,7 @@ class BoxParams:
     length_m: float = 4.0
     depth_m: float = 0.21
     mass_kg: float = 13.6
-    # 0.41 · 13.6 kg · 9.81 m/s² ≈ 54.7 N to slide it (the issue asks for 50–60 N).
+    # 0.41 · 13.6 kg · 9.81 m/s² ≈ 54.7 N to slide it.
     mu_floor: float = 0.41
     n_friction_points: int = 8
 
@@ -88,7 +88,7 @@ class PlateParams:
 
 @dataclass(frozen=True)
 class RobotParams:
-    """Pioneer 3-AT with equipment (manual and ARIA p3at.p, facts.md)."""
+    """Pioneer 3-AT with equipment (its manual and ARIA's p3at.p)."""
 
     length_m: float = 0.508
     width_m: float = 0.497

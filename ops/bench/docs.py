@@ -36,16 +36,36 @@ def render(results: dict[str, dict], descriptions: dict[str, str], *, long: bool
         "| bench | what it measures | targets met |", "|---|---|---|",
     ]
     for name, result in results.items():
-        met = result.get("targets_met")
-        out.append(f"| [{name}](#{name}) | {descriptions[name]} | {'—' if met is None else ('yes' if met else '**no**')} |")
+        out.append(f"| [{name}](#{name}) | {descriptions[name]} | {_met(result.get('targets_met'))} |")
     for name, result in results.items():
         out += ["", f"## {name}", "", f"`lab bench {name}{' --long' if long else ''}`: {descriptions[name]}.", "",
                 "| figure | value |", "|---|---|"]
-        out += [f"| `{key}` | {_cell(value)} |" for key, value in result.items()]
+        tables = {k: v for k, v in result.items() if _is_rows(v)}
+        out += [f"| `{key}` | {_cell(value)} |" for key, value in result.items() if key not in tables]
+        for key, rows in tables.items():
+            columns = list(dict.fromkeys(c for row in rows for c in row))
+            out += ["", f"`{key}`:", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+            out += ["| " + " | ".join(_cell(row.get(c)) for c in columns) + " |" for row in rows]
     return "\n".join(out) + "\n"
 
 
+def _is_rows(value: object) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
+
+
+def _met(met: object) -> str:
+    """A bench's verdict: one boolean, or one per target."""
+    if met is None:
+        return "—"
+    if isinstance(met, dict):
+        missed = [k for k, ok in met.items() if not ok]
+        return f"**no**: {', '.join(missed)}" if missed else "yes"
+    return "yes" if met else "**no**"
+
+
 def _cell(value: object) -> str:
+    if value is None:
+        return "—"
     if isinstance(value, bool):
         return "yes" if value else "**no**"
     if isinstance(value, dict):

@@ -3,7 +3,7 @@ derived again here because the printed equations contradict each other. Pure mat
 no I/O, no state, and never a NaN — a cluster whose robots coincide raises
 `DegenerateClusterError` instead.
 
-Conventions (the same as TEAM.md; the simulator places robots with `inverse_position`):
+Conventions (the simulator places robots with `inverse_position`):
 
 * Global frame: origin at the workspace centre, x right, y up, z up. Every angle is measured
   counter-clockwise about +z from the global +x axis, in radians, and wrapped into (−π, π].

@@ -1,4 +1,4 @@
-"""Recordings written by the recorder core and read back: the MCAP layout the issue asks for
+"""Recordings written by the recorder core and read back: the MCAP layout docs/services/recorder.md promises
 (chunked zstd, CRCs, JSON + jsonschema channels with the schema unchanged, times, sequence,
 metadata), rotation, Foxglove copies against the official schemas, and every kind of bad file
 the reader must turn into a clear error or a partial read."""

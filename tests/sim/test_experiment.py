@@ -137,8 +137,8 @@ def test_the_benchmark_s_noise_free_runs_see_the_truth_and_the_default_ones_do_n
 
 
 def test_formation_breaks_and_reforming_time_are_counted_from_the_modes():
-    """On the circle the cluster slides along the turning box and re-forms now and then (the
-    README says why); the runner counts each break and the time spent re-forming."""
+    """On the circle the cluster slides along the turning box and re-forms now and then
+    (docs/control.md says why); the runner counts each break and the time spent re-forming."""
     result = run_experiment(builtin("circle").with_overrides(seed=1, duration_s=30.0))
     modes = result.series.mode
     first_push = modes.index("pushing")
