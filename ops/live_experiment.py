@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import math
 import os
+import re
 import socket
 import tempfile
 import threading
@@ -33,7 +33,8 @@ from ops import CommandError
 from ops.launcher import Stack, _stop_on_signals
 from ops.registry import LAB_UP
 from ops.scenario_flags import build_scenario, check_scenario
-from schemas.messages import ControlStatus, Force, Path as PathMessage, Pose2D
+from schemas.messages import ControlStatus, Force, Pose2D
+from schemas.messages import Path as PathMessage
 from services.bus import BusSettings, Node
 from services.bus.settings import env_path
 
@@ -207,8 +208,8 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
 
 
 def _experiment(stack: Stack, scenario, args: argparse.Namespace, stop: threading.Event) -> dict | None:
-    from services.controller.paths import path_from_message
     from analysis.metrics import run_metrics
+    from services.controller.paths import path_from_message
 
     path = path_from_message(scenario.path)
     watch = LiveWatch(path)

@@ -28,13 +28,13 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
+from analysis.metrics import SETTLE_BAND_M, run_metrics
 from ops import CommandError
 from schemas import codec, topic_for_key
 from schemas.messages import Path
 from services.controller.paths import PathError, PathTracker, path_from_message
 from services.recorder.gaps import SequenceGaps
 from services.recordings import Recording, RecordingError, open_recording
-from analysis.metrics import SETTLE_BAND_M, run_metrics
 
 BODIES = ("box", "robot1", "robot2")
 

@@ -3,9 +3,25 @@
 from __future__ import annotations
 
 from schemas.messages import (
-    ClusterPose, ClusterState, Contact, ControlParams, ControlStatus, EStop, Force, ForceReading,
-    ForceTare, History, Path, Pose2D, RadioFrame, RecorderControl, RecorderSessions, ServiceStatus, TagEstimate,
-    TagFix, VelocityCommand,
+    ClusterPose,
+    ClusterState,
+    Contact,
+    ControlParams,
+    ControlStatus,
+    EStop,
+    Force,
+    ForceReading,
+    ForceTare,
+    History,
+    Path,
+    Pose2D,
+    RadioFrame,
+    RecorderControl,
+    RecorderSessions,
+    ServiceStatus,
+    TagEstimate,
+    TagFix,
+    VelocityCommand,
 )
 
 EXAMPLES = [

@@ -98,8 +98,10 @@ def test_the_latch_survives_in_its_state_file(tmp_path):
     "{ not json",
     '{"kind": "estop", "version": 2}',
     '{"kind": "estop", "version": 1, "estop": {"t": 1.0, "engaged": false, "reason": "", "source": ""}}',
-    '{"kind": "estop", "version": 2, "estop": {"active": [{"key": "k", "id": null, "reason": "r", "source": "s", "t": Infinity}], "cleared": []}}',
-    '{"kind": "estop", "version": 2, "estop": {"active": [{"key": "k", "id": null, "reason": "r", "source": "s", "t": "1"}], "cleared": []}}',
+    '{"kind": "estop", "version": 2, "estop": {"active": [{"key": "k", "id": null, "reason": "r", "source": "s", '
+    '"t": Infinity}], "cleared": []}}',
+    '{"kind": "estop", "version": 2, "estop": {"active": [{"key": "k", "id": null, "reason": "r", "source": "s", '
+    '"t": "1"}], "cleared": []}}',
     '{"kind": "estop", "version": 2, "estop": {"active": [], "cleared": [1]}}',
     '{"kind": "estop", "version": 2, "estop": {"active": [{"key": ""}], "cleared": []}}',
 ])

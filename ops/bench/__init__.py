@@ -13,13 +13,13 @@ import time
 
 BENCHMARKS = {
     "bus": ("ops.bench.bus", "typed JSON bus layer vs bare zenoh: latency at 100 Hz, flat-out rate"),
-    "experiments": ("ops.bench.experiments", "thesis experiments 1 and 2 headless over seeds, thesis vs best law, real-time factor"),
+    "experiments": ("ops.bench.experiments", "experiments 1 and 2 headless over seeds, thesis vs best law, real-time factor"),
     "sim_live": ("ops.bench.sim_live", "an experiment live through the bus vs headless in-process"),
-    "pipeline": ("ops.bench.pipeline", "hub line -> uwb -> controller -> radio -> radio frame, end to end, vs bare zenoh over 3 relay hops"),
+    "pipeline": ("ops.bench.pipeline", "hub line -> uwb -> controller -> radio -> frame, end to end, vs bare zenoh over 3 hops"),
     "tracker": ("ops.bench.tracker", "uwb filters vs raw tag midpoints on simulated runs: pose/heading RMS, update cost"),
-    "control": ("ops.bench.control", "controller tick cost (best, thesis, numpy J⁻¹ baseline) and closed loop on sim physics: thesis vs best law"),
-    "estop": ("ops.bench.estop", "e-stop put -> each robot's e-stop frame off a 9600-baud wire under the lab's command load and 2x, vs the frame's wire time"),
-    "recorder": ("ops.bench.recorder", "recorder: 200-byte UWB fixes at rising rates, highest lossless rate and peak RSS, vs a bare zenoh subscriber"),
+    "control": ("ops.bench.control", "controller tick cost (vs a numpy J⁻¹) and closed loop on sim physics: thesis vs best law"),
+    "estop": ("ops.bench.estop", "e-stop put -> each robot's stop off a 9600-baud wire, lab load and 2x, vs the frame's wire time"),
+    "recorder": ("ops.bench.recorder", "200-byte fixes at rising rates: highest lossless rate, peak RSS, vs a bare zenoh subscriber"),
 }
 
 

@@ -23,11 +23,11 @@ import time
 
 import numpy as np
 
+from analysis.metrics import run_metrics
 from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput
 from services.controller.kinematics import ClusterVars, RobotPair, forward_jacobian, forward_position, inverse_velocity
 from services.controller.params import ControllerParams
 from services.controller.paths import Circle, PathTracker, Polyline, circle, polyline
-from analysis.metrics import run_metrics
 from sim.physics import BodyPose, LabPhysics, PhysicsParams, formation_poses
 
 CONTROL_HZ = 12.0  # a box pose per UWB cycle

@@ -6,8 +6,9 @@ the same fixes.
 The runs are generated here, pure and seeded (no simulator, no bus): two robots driven by
 piecewise-constant commands at 0.1–0.3 m/s with turns, following them imperfectly (a first-
 order lag, per-segment speed and turn-rate scale errors and a turn-rate bias — see the
-constants below — so the filter's motion model is not the truth's); a box gliding at 0.1–0.3 m/s along a gently turning course (the same model, turns 0.3x); every tag fixed
-at 12 Hz with σ = 0.15 m Gaussian noise per axis and 2 % outliers displaced 1–5 m. Errors are
+constants below — so the filter's motion model is not the truth's); a box gliding at 0.1–0.3
+m/s along a gently turning course (the same model, turns 0.3x); every tag fixed at 12 Hz
+with σ = 0.15 m Gaussian noise per axis and 2 % outliers displaced 1–5 m. Errors are
 taken at every fix after a 5 s warm-up: position error is the distance of the body's estimated
 centre from the true one; heading errors are wrapped. The update cost is the wall time of one
 `Tracker.on_fix` call (tag filter + body filter), p50 over every fix.

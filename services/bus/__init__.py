@@ -5,4 +5,5 @@ from services.bus.node import BusUnavailable, Node, Publisher, QueryError, Reque
 from services.bus.ratekeeper import Ratekeeper
 from services.bus.settings import BusSettings, SettingsError, exit_on_bad_settings
 
-__all__ = ["BusSettings", "BusUnavailable", "Node", "Publisher", "QueryError", "Ratekeeper", "Request", "SettingsError", "run_service", "exit_on_bad_settings"]
+__all__ = ["BusSettings", "BusUnavailable", "Node", "Publisher", "QueryError", "Ratekeeper", "Request", "SettingsError",
+           "run_service", "exit_on_bad_settings"]

@@ -51,9 +51,11 @@ class BusSettings:
     def from_env(cls, env: Mapping[str, str] | None = None) -> "BusSettings":
         env = os.environ if env is None else env
         mode = env_choice(env, "ZENOH_MODE", MODES, "client", doc="how the process joins the bus (the router always runs as `router`)")
-        connect = env_endpoints(env, "ZENOH_CONNECT", doc="the routers to connect to (`tcp/host:port`, …; default `tcp/127.0.0.1:7447` for a client)")
+        connect = env_endpoints(env, "ZENOH_CONNECT",
+            doc="the routers to connect to (`tcp/host:port`, …; default `tcp/127.0.0.1:7447` for a client)")
         listen = env_endpoints(env, "ZENOH_LISTEN", doc="endpoints to listen on")
-        config_file = env_path(env, "ZENOH_CONFIG", must_exist=True, doc="a zenoh JSON5 config file, applied first; the variables go on top")
+        config_file = env_path(env, "ZENOH_CONFIG", must_exist=True,
+            doc="a zenoh JSON5 config file, applied first; the variables go on top")
         prefix = env_str(env, "LAB_PREFIX", "lab", doc="key prefix: key chunks of letters, digits, `_`, `-`, no wildcards")
         if not _PREFIX.match(prefix):
             raise SettingsError(

@@ -40,7 +40,12 @@ from typing import Any
 from schemas.messages import Path as PathMessage
 from services.controller import laws
 from services.controller.kinematics import (
-    ClusterVars, DegenerateClusterError, RobotPair, forward_position, forward_velocity, inverse_position,
+    ClusterVars,
+    DegenerateClusterError,
+    RobotPair,
+    forward_position,
+    forward_velocity,
+    inverse_position,
 )
 from services.controller.params import ControllerParams
 from services.controller.paths import Circle, PathPoint, PathTracker, Polyline, path_from_message
@@ -213,7 +218,8 @@ class Controller:
                 problem = problem or str(exc)
 
         if inputs.estop_engaged:
-            return self._halt(now_s, "stopped", f"e-stop engaged: {inputs.estop_reason or 'no reason given'}", measured, measured_rates, f_meas)
+            reason = f"e-stop engaged: {inputs.estop_reason or 'no reason given'}"
+            return self._halt(now_s, "stopped", reason, measured, measured_rates, f_meas)
         if self._tracker is None:
             return self._halt(now_s, "idle", "no path", measured, measured_rates, f_meas)
         if self._tracker.done:
@@ -421,7 +427,8 @@ class Controller:
         # the formation moves with the box: centre velocity V·n̂ + ω × (c − b) = V·n̂ − r·ω·â
         v_push = max(v_ref, p.v_fwd_m_s)
         ff = ClusterVars(v_push * c + p.formation_r_m * w_ff * s, v_push * s - p.formation_r_m * w_ff * c, w_ff, 0.0, 0.0, 0.0)
-        cmd = laws.cluster_velocity_command(desired, measured, ff, p.k_cluster_xy, p.k_cluster_theta, p.k_cluster_d, (-s, c), p.slot_deadband_m)
+        cmd = laws.cluster_velocity_command(desired, measured, ff, p.k_cluster_xy, p.k_cluster_theta, p.k_cluster_d, (-s, c),
+                                            p.slot_deadband_m)
         vx1, vy1, vx2, vy2 = laws.robot_velocities(measured, cmd)
         motions = [
             laws.drive_velocity(

@@ -44,7 +44,8 @@ class ControllerConfig:
     @classmethod
     def from_env(cls, env) -> "ControllerConfig":
         overrides: dict = {}
-        raw = env_str(env, "CONTROL_PARAMS", doc="JSON object of any other parameters (`lab params` lists them); the variables above win over it")
+        raw = env_str(env, "CONTROL_PARAMS",
+            doc="JSON object of any other parameters (`lab params` lists them); the variables above win over it")
         if raw is not None:
             try:
                 overrides = json.loads(raw)
@@ -69,7 +70,8 @@ class ControllerConfig:
         except ParamError as exc:
             raise SettingsError(f"CONTROL_PARAMS / CONTROL_*: {exc}") from None
         path = None
-        raw_path = env_str(env, "CONTROL_PATH", doc="a path to follow from the start, JSON like a `Path` message without `t`, so a restarted controller resumes by itself")
+        raw_path = env_str(env, "CONTROL_PATH",
+            doc="a path to follow from the start, JSON like a `Path` message without `t`, so a restarted controller resumes by itself")
         if raw_path is not None:
             try:
                 path = codec.decode(Path, json.dumps({"t": 0.0, **json.loads(raw_path)}))
@@ -252,7 +254,8 @@ class ControllerService:
 
 def _describe_path(p: Path) -> str:
     if p.kind == "circle":
-        return f"circle centre ({p.center[0]:g}, {p.center[1]:g}) radius {p.radius_m:g} m {'clockwise' if p.clockwise else 'counter-clockwise'}"
+        turn = "clockwise" if p.clockwise else "counter-clockwise"
+        return f"circle centre ({p.center[0]:g}, {p.center[1]:g}) radius {p.radius_m:g} m {turn}"
     return "polyline " + " → ".join(f"({x:g}, {y:g})" for x, y in p.points)
 
 

@@ -21,8 +21,8 @@ from services.force import protocol
 from services.force.filter import FilterConfig
 from services.force.plates import Plates
 from services.force.tare_store import StateFileError, load_tares, save_tares
-from services.state_file import default_state_dir
 from services.serial_link import Backoff, SerialLink, check_url
+from services.state_file import default_state_dir
 
 DEFAULT_SERIAL_URL = "socket://127.0.0.1:5118"  # the simulator's force modem; /dev/ttyUSB1 on the lab PC
 TICK_S = 0.1  # the plate tick: stale plates are reported at 10 Hz
@@ -44,7 +44,8 @@ class ForceConfig:
 
     @classmethod
     def from_env(cls, env) -> "ForceConfig":
-        url = check_url("FORCE_SERIAL_URL", env_str(env, "FORCE_SERIAL_URL", DEFAULT_SERIAL_URL, doc="the base modem: a pyserial URL or device, e.g. `/dev/ttyUSB0` (default: the simulator's, `socket://127.0.0.1:5118`)"))
+        url = check_url("FORCE_SERIAL_URL", env_str(env, "FORCE_SERIAL_URL", DEFAULT_SERIAL_URL,
+            doc="the base modem: a pyserial URL or device, e.g. `/dev/ttyUSB0` (default: the simulator's, `socket://127.0.0.1:5118`)"))
         tags = env_json(env, "FORCE_TAGS", dict(protocol.DEFAULT_TAGS), _check_tags, doc="tag character → robot")
         decimals_raw = env_str(env, "FORCE_DECIMALS", "2", doc="exact decimals the firmware prints (0–6); `any` to relax")
         if decimals_raw == "any":
@@ -54,7 +55,8 @@ class ForceConfig:
         gain = env_float(env, "FORCE_CAL_GAIN", protocol.CAL_GAIN_N_PER_COUNT, lo=1e-6, hi=1e6, doc="counts mode: N per count")
         offset = env_float(env, "FORCE_CAL_OFFSET_N", protocol.CAL_OFFSET_N, lo=-1e6, hi=1e6, doc="counts mode: offset")
         counts_max = env_float(env, "FORCE_COUNTS_MAX", protocol.COUNTS_MAX, lo=1e-6, hi=1e9, doc="counts mode: the largest valid count")
-        mode = env_choice(env, "FORCE_MODE", protocol.MODES, "newtons", doc="what the plates send: `newtons`, or raw `counts` calibrated here")
+        mode = env_choice(env, "FORCE_MODE", protocol.MODES, "newtons",
+            doc="what the plates send: `newtons`, or raw `counts` calibrated here")
         fmt = protocol.LineFormat(tags=tags, mode=mode, decimals=decimals, gain_n_per_count=gain,
                                   offset_n=offset, counts_max=counts_max)
         min_n = env_float(env, "FORCE_MIN_N", -200.0, lo=-1e5, hi=1e5, doc="a reading below this is refused, N (the plate's range)")

@@ -19,7 +19,6 @@ is shared with the simulator: keep it stable.
 from __future__ import annotations
 
 import binascii
-
 import math
 import re
 from dataclasses import dataclass

@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from schemas.messages import EStop, RadioFrame, VelocityCommand
+from schemas.messages import RadioFrame, VelocityCommand
 from services.bus import Node, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_int, env_json, env_path, env_str
 from services.estop import EStopHolder
@@ -75,8 +75,10 @@ class RadioConfig:
 
     @classmethod
     def from_env(cls, env) -> "RadioConfig":
-        protocol = env_choice(env, "RADIO_PROTOCOL", PROTOCOLS, "basicx", doc="the robots' link: `basicx` boards through one modem, or `aria` to each Pioneer")
-        robots = tuple(r.strip() for r in env_str(env, "RADIO_ROBOTS", ",".join(DEFAULT_ROBOTS), doc="robots this radio drives").split(",") if r.strip())
+        protocol = env_choice(env, "RADIO_PROTOCOL", PROTOCOLS, "basicx",
+            doc="the robots' link: `basicx` boards through one modem, or `aria` to each Pioneer")
+        robots = tuple(r.strip() for r in env_str(env, "RADIO_ROBOTS", ",".join(DEFAULT_ROBOTS),
+            doc="robots this radio drives").split(",") if r.strip())
         for r in robots:
             if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", r):
                 raise SettingsError(f"RADIO_ROBOTS: {r!r} is not a robot name (letters, digits, '_', '-')")
@@ -99,12 +101,15 @@ class RadioConfig:
                     raise SettingsError(f"{url_variable(r)}: {r} and {seen[url]} share {url}; ARIA links cannot be shared")
                 seen[url] = r
         default_addr = {r: i + 1 for i, r in enumerate(robots)}
-        addr = env_json(env, "RADIO_BASICX_ADDRESSES", default_addr, lambda v: _check_addresses(v, robots), doc="board addresses (1–99), a JSON object with one per robot")
+        addr = env_json(env, "RADIO_BASICX_ADDRESSES", default_addr, lambda v: _check_addresses(v, robots),
+            doc="board addresses (1–99), a JSON object with one per robot")
         limits = Limits(
             v_max_m_s=env_float(env, "RADIO_V_MAX_M_S", 0.7, lo=0.001, hi=1.2, doc="speed limit (ceiling 1.2 m/s)"),  # p3at.p MaxVelocity
-            omega_max_rad_s=math.radians(env_float(env, "RADIO_OMEGA_MAX_DEG_S", 140.0, lo=0.1, hi=300.0, doc="turn-rate limit (ceiling 300°/s)")),
+            omega_max_rad_s=math.radians(env_float(env, "RADIO_OMEGA_MAX_DEG_S", 140.0, lo=0.1, hi=300.0,
+                doc="turn-rate limit (ceiling 300°/s)")),
             accel_max_m_s2=env_float(env, "RADIO_ACCEL_MAX_M_S2", 0.5, lo=0.001, hi=10.0, doc="acceleration limit"),
-            alpha_max_rad_s2=math.radians(env_float(env, "RADIO_ALPHA_MAX_DEG_S2", 180.0, lo=0.1, hi=3000.0, doc="angular acceleration limit")),
+            alpha_max_rad_s2=math.radians(env_float(env, "RADIO_ALPHA_MAX_DEG_S2", 180.0, lo=0.1, hi=3000.0,
+                doc="angular acceleration limit")),
             ttl_max_s=env_float(env, "RADIO_TTL_MAX_S", 1.0, lo=0.01, hi=10.0, doc="cap on a command's TTL"),
         )
         cfg = cls(
@@ -112,11 +117,13 @@ class RadioConfig:
             robots=robots,
             links=tuple(links),
             addresses=tuple((r, int(addr[r])) for r in robots),  # type: ignore[index]
-            baudrate=env_int(env, "RADIO_BAUD", 9600, lo=300, hi=4_000_000, doc="the robot link's baud rate: what the link carries, and the pace of every frame"),
+            baudrate=env_int(env, "RADIO_BAUD", 9600, lo=300, hi=4_000_000,
+                doc="the robot link's baud rate: what the link carries, and the pace of every frame"),
             rate_hz=env_float(env, "RADIO_RATE_HZ", 10.0, lo=1.0, hi=100.0, doc="keep-alive rate"),
             limits=limits,
             reconnect_max_s=env_float(env, "RADIO_RECONNECT_MAX_S", 2.0, lo=0.1, hi=60.0, doc="reopen backoff cap"),
-            state_file=env_path(env, "RADIO_STATE_FILE", default_state_dir(env) / "radio-estop.json", doc="the e-stop latch, kept across restarts (unreadable or unwritable: the radio starts engaged)"),
+            state_file=env_path(env, "RADIO_STATE_FILE", default_state_dir(env) / "radio-estop.json",
+                doc="the e-stop latch, kept across restarts (unreadable or unwritable: the radio starts engaged)"),
         )
         cfg.check_link_budget()
         return cfg

@@ -67,13 +67,15 @@ class RecorderConfig:
 
     @classmethod
     def from_env(cls, env: Mapping[str, str]) -> "RecorderConfig":
-        raw_keys = env_str(env, "RECORDER_KEYS", doc="comma-separated key expressions (relative to the prefix) to record and keep history of")
+        raw_keys = env_str(env, "RECORDER_KEYS",
+            doc="comma-separated key expressions (relative to the prefix) to record and keep history of")
         keys = default_keys() if raw_keys is None else tuple(
             _check_key_expr("RECORDER_KEYS", k.strip()) for k in raw_keys.split(",") if k.strip()
         )
         if not keys:
             raise SettingsError("RECORDER_KEYS: no key expressions given")
-        autostart = env_str(env, "RECORDER_AUTOSTART", doc="a session name to start recording at once (compose sets `LAB_SESSION`, default `lab`)")
+        autostart = env_str(env, "RECORDER_AUTOSTART",
+            doc="a session name to start recording at once (compose sets `LAB_SESSION`, default `lab`)")
         if autostart is not None:
             try:
                 check_name(autostart)
@@ -82,15 +84,18 @@ class RecorderConfig:
         return cls(
             recordings_dir=env_path(env, "RECORDINGS_DIR", Path("recordings"), doc="where session files go"),
             keys=keys,
-            rotate_bytes=int(env_float(env, "RECORDER_ROTATE_MB", 1024.0, lo=0.0, hi=1e7, doc="start a new part at this size, MB (10⁶ bytes); 0 off") * 1e6),
+            rotate_bytes=int(env_float(env, "RECORDER_ROTATE_MB", 1024.0, lo=0.0, hi=1e7,
+                doc="start a new part at this size, MB (10⁶ bytes); 0 off") * 1e6),
             rotate_s=env_float(env, "RECORDER_ROTATE_S", 0.0, lo=0.0, hi=1e7, doc="start a new part at this age"),
             flush_s=env_float(env, "RECORDER_FLUSH_S", 0.5, lo=0.05, hi=1.0, doc="flush period (what survives a kill -9)"),
             chunk_bytes=env_int(env, "RECORDER_CHUNK_BYTES", 1 << 20, lo=4096, hi=64 << 20, doc="MCAP chunk size"),
             history_s=env_float(env, "RECORDER_HISTORY_S", 300.0, lo=1.0, hi=86400.0, doc="history ring length per key, seconds"),
-            history_key_bytes=int(env_float(env, "RECORDER_HISTORY_KEY_MB", 2.0, lo=0.01, hi=1024.0, doc="history ring size per key, MB (10⁶ bytes)") * 1e6),
+            history_key_bytes=int(env_float(env, "RECORDER_HISTORY_KEY_MB", 2.0, lo=0.01, hi=1024.0,
+                doc="history ring size per key, MB (10⁶ bytes)") * 1e6),
             autostart=autostart,
             foxglove=env_bool(env, "RECORDER_FOXGLOVE", True, doc="write the Foxglove pose copies"),
-            foxglove_hz=env_float(env, "RECORDER_FOXGLOVE_HZ", 50.0, lo=0.0, hi=1e6, doc="Foxglove copies per pose key at most this often (0: every pose)"),
+            foxglove_hz=env_float(env, "RECORDER_FOXGLOVE_HZ", 50.0, lo=0.0, hi=1e6,
+                doc="Foxglove copies per pose key at most this often (0: every pose)"),
         )
 
 

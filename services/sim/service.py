@@ -15,8 +15,6 @@ machine cannot keep up, the lag is reported in the status, not hidden.
 
 from __future__ import annotations
 
-
-import math
 import time
 from dataclasses import dataclass, replace
 from typing import Mapping
@@ -94,7 +92,8 @@ class SimConfig:
             force_port=port("SIM_FORCE_PORT", 5118, "the force modem's port"),
             radio_port=port("SIM_RADIO_PORT", 5119, "the radio modem's port (aria: robot 1's)"),
             radio2_port=port("SIM_RADIO2_PORT", 5120, "aria: robot 2's port"),
-            radio_protocol=env_choice(env, "SIM_RADIO_PROTOCOL", RADIO_PROTOCOLS, "basicx", doc="the radio link the simulator emulates: `basicx` or `aria`"),
+            radio_protocol=env_choice(env, "SIM_RADIO_PROTOCOL", RADIO_PROTOCOLS, "basicx",
+                doc="the radio link the simulator emulates: `basicx` or `aria`"),
             radio_addrs=tuple(sorted(addrs.items())),  # type: ignore[union-attr]
             radio_baud=env_int(env, "SIM_RADIO_BAUD", 9600, lo=300, hi=4_000_000, doc="the radio link's wire, as the radio's `RADIO_BAUD`"),
             d_m=env_float(env, "SIM_D_M", 1.0, lo=0.3, hi=1.9, doc="the robots' start half-separation, metres"),

@@ -48,7 +48,8 @@ class UwbConfig:
 
     @classmethod
     def from_env(cls, env: Mapping[str, str]) -> "UwbConfig":
-        url = check_url("UWB_SERIAL_URL", env_str(env, "UWB_SERIAL_URL", DEFAULT_SERIAL_URL, doc="the DART hub: a pyserial URL or device (default: the simulator's, `socket://127.0.0.1:5117`)"))
+        url = check_url("UWB_SERIAL_URL", env_str(env, "UWB_SERIAL_URL", DEFAULT_SERIAL_URL,
+            doc="the DART hub: a pyserial URL or device (default: the simulator's, `socket://127.0.0.1:5117`)"))
         axes = env_str(env, "UWB_AXES", "x,y", doc="hub axes → global, before rotation: `y,x`, `-y,x`, …")
         try:
             parse_axes(axes)
@@ -67,7 +68,8 @@ class UwbConfig:
         bounds = _bounds(env_str(env, "UWB_BOUNDS_M", "-11.5,11.5,-14.5,14.5", doc="fixes outside x_min,x_max,y_min,y_max are rejected"))
         bodies_json = env_json(env, "UWB_BODIES", None, _check_body_map, doc="body map, JSON: the tags of each body and the references")
         bodies = DEFAULT_BODY_MAP if bodies_json is None else parse_body_map(bodies_json)
-        overrides = env_json(env, "UWB_TRACKER", {}, _check_tracker_overrides, doc="other filter settings by name (`tracker.TrackerConfig`), e.g. `{\"robot_tau_s\": 0.4}`")
+        overrides = env_json(env, "UWB_TRACKER", {}, _check_tracker_overrides,
+            doc="other filter settings by name (`tracker.TrackerConfig`), e.g. `{\"robot_tau_s\": 0.4}`")
         tracker = TrackerConfig(
             **{
                 **overrides,  # type: ignore[dict-item]

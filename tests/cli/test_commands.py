@@ -11,8 +11,8 @@ import time
 import pytest
 import zenoh
 
-from ops.topics import RateMeter, classify, relative_key
 from ops import CommandError
+from ops.topics import RateMeter, classify, relative_key
 from schemas import codec
 from schemas.messages import ControlParams, Path, Pose2D, ServiceStatus
 from services.recordings import open_recording

@@ -13,7 +13,8 @@ import pytest
 
 from ops.cli import main
 from schemas import codec
-from schemas.messages import Path as PathMsg, Pose2D
+from schemas.messages import Path as PathMsg
+from schemas.messages import Pose2D
 from services.recorder.core import Recorder, RecorderConfig
 from tests.recorder import golden
 

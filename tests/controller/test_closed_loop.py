@@ -12,9 +12,9 @@ import math
 import numpy as np
 import pytest
 
+from analysis.metrics import rms, settle_time
 from ops.bench.control import EXPERIMENT_1, EXPERIMENT_2, closed_loop
 from sim.physics import BodyPose
-from analysis.metrics import rms, settle_time
 
 CONTROL_HZ = 12.0
 

@@ -11,8 +11,15 @@ import numpy as np
 import pytest
 
 from services.controller.kinematics import (
-    ClusterVars, DegenerateClusterError, RobotPair, forward_jacobian, forward_position, forward_velocity,
-    inverse_jacobian, inverse_position, inverse_velocity,
+    ClusterVars,
+    DegenerateClusterError,
+    RobotPair,
+    forward_jacobian,
+    forward_position,
+    forward_velocity,
+    inverse_jacobian,
+    inverse_position,
+    inverse_velocity,
 )
 from services.scalar import wrap_angle
 

@@ -84,7 +84,8 @@ def test_circle_crosstrack_equals_distance_from_circle_on_random_points():
         pt = tracker.update(x, y, 0.5)
         assert abs(pt.crosstrack_m) == pytest.approx(abs(math.hypot(x - 1.0, y + 2.0) - 2.5), abs=1e-12)
         # the tangent is perpendicular to the radius
-        assert math.cos(pt.bearing_rad) * (pt.closest_xy[0] - 1.0) + math.sin(pt.bearing_rad) * (pt.closest_xy[1] + 2.0) == pytest.approx(0.0, abs=1e-9)
+        along = math.cos(pt.bearing_rad) * (pt.closest_xy[0] - 1.0) + math.sin(pt.bearing_rad) * (pt.closest_xy[1] + 2.0)
+        assert along == pytest.approx(0.0, abs=1e-9)
 
 
 @pytest.mark.parametrize("msg, reason", [

@@ -188,7 +188,8 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         # one-shot `recordings` that it does not start.)
         with ThreadPoolExecutor(3) as pool:
             ups = [pool.submit(p, "up", "-d", timeout=420) for p in projects.values()]
-            routers = {n: wait_for(lambda n=n: projects[n].containers("router"), 120, f"computer {n}'s router container", 0.2)[0] for n in COMPUTERS}
+            routers = {n: wait_for(lambda n=n: projects[n].containers("router"), 120, f"computer {n}'s router container", 0.2)[0]
+                       for n in COMPUTERS}
             for n, router in routers.items():
                 docker.run(["docker", "network", "connect", "--alias", f"computer{n}", lan, router], timeout=60)
             router2_name = projects[2].inspect("router")[0]["Name"].lstrip("/")

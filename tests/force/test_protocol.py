@@ -6,7 +6,13 @@ from __future__ import annotations
 import pytest
 
 from services.force.protocol import (
-    LineFormat, LineRejected, counts_to_newtons, encode_reading, encode_value, newtons_to_counts, parse_line,
+    LineFormat,
+    LineRejected,
+    counts_to_newtons,
+    encode_reading,
+    encode_value,
+    newtons_to_counts,
+    parse_line,
 )
 
 

@@ -7,9 +7,9 @@ import math
 
 import pytest
 
+from services.radio import aria, basicx
 from services.radio.encoders import AriaEncoder, BasicxEncoder
 from services.radio.safety import Limits, SafetyCore, slew
-from services.radio import aria, basicx
 
 LIM = Limits(v_max_m_s=0.7, omega_max_rad_s=math.radians(140), accel_max_m_s2=0.5,
              alpha_max_rad_s2=math.radians(180), ttl_max_s=1.0)

@@ -16,7 +16,8 @@ import os
 from pathlib import Path
 
 from schemas import codec
-from schemas.messages import ClusterPose, ControlStatus, Force, Path as PathMsg, Pose2D
+from schemas.messages import ClusterPose, ControlStatus, Force, Pose2D
+from schemas.messages import Path as PathMsg
 from services.recorder.core import Recorder, RecorderConfig
 from services.recordings import open_recording
 

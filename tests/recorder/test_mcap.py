@@ -18,7 +18,8 @@ from mcap.writer import Writer
 
 import schemas
 from schemas import codec
-from schemas.messages import EStop, Path as PathMsg, Pose2D, TagFix
+from schemas.messages import EStop, Pose2D, TagFix
+from schemas.messages import Path as PathMsg
 from services.recorder.core import Recorder, RecorderConfig, SessionError
 from services.recorder.history import Window
 from services.recordings import RecordingError, open_recording

@@ -16,7 +16,12 @@ from schemas.messages import History
 from services.recorder import foxglove
 from services.recorder.gaps import SequenceGaps
 from services.recorder.history import (
-    SAMPLE_OVERHEAD_BYTES, HistoryBuffer, Window, WindowError, history_reply, parse_window,
+    SAMPLE_OVERHEAD_BYTES,
+    HistoryBuffer,
+    Window,
+    WindowError,
+    history_reply,
+    parse_window,
 )
 from services.recorder.naming import Rotation, check_name, part_file, unique_name
 

@@ -26,7 +26,7 @@ def test_lab_up_sim_runs_the_experiment_and_prints_metrics(tmp_path):
     )
     # 12 s is not the whole path: exit status 3 says "ran, did not complete"
     assert proc.returncode == 3, proc.stdout[-3000:] + proc.stderr[-2000:]
-    metrics = [json.loads(l) for l in proc.stdout.splitlines() if l.startswith("{")]
+    metrics = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
     assert len(metrics) == 1
     m = metrics[0]
     assert m["live"] is True and m["completed"] is False and m["duration_s"] == pytest.approx(12.0, abs=0.5)

@@ -9,7 +9,7 @@ import math
 import pymunk
 import pytest
 
-from sim.physics import G, BodyPose, BoxParams, LabPhysics, PhysicsParams, _body_state, formation_poses
+from sim.physics import BodyPose, BoxParams, G, LabPhysics, PhysicsParams, _body_state, formation_poses
 
 COMMAND_EVERY = round(0.1 / PhysicsParams().dt_s)  # steps between 10 Hz commands
 FAR = {"robot1": BodyPose(-5.0, 6.0, 0.0), "robot2": BodyPose(5.0, 6.0, 0.0)}

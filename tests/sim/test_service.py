@@ -38,7 +38,7 @@ def read_lines(sock: socket.socket, seconds: float, send=None) -> list[bytes]:
             buf += sock.recv(65536)
         except socket.timeout:
             pass
-    return [l for l in buf.split(b"\n") if l]
+    return [line for line in buf.split(b"\n") if line]
 
 
 def test_devices_truth_and_radio_drive(lab):
@@ -63,11 +63,11 @@ def test_devices_truth_and_radio_drive(lab):
 
     hub_lines = read_lines(uwb, 4.0, send)
     parser = DartParser()
-    fixes = [parser.parse(l) for l in hub_lines]
+    fixes = [parser.parse(line) for line in hub_lines]
     assert len(fixes) > 4 * 12 * 8 * 0.8  # eight tags at 12 Hz
     assert all(isinstance(f, HubFix) for f in fixes)
     assert abs(fixes[-1].hub_time_s - time.time()) < 1.0  # hub time is Unix time at rate 1
-    plate = [parse_line(l.rstrip(b"\r")) for l in read_lines(force, 1.2, send)]
+    plate = [parse_line(line.rstrip(b"\r")) for line in read_lines(force, 1.2, send)]
     assert {p.robot for p in plate} == {"robot1", "robot2"} and all(p.force_n > 5 for p in plate[-2:])
     assert len(truth) > 30
     assert truth[-1].x_m > truth[0].x_m + 0.5  # the robots are pushing the box
@@ -139,10 +139,10 @@ def test_replay_feeds_the_recorded_lines_into_the_device_ports(lab, tmp_path):
     hub = read_lines(uwb, 2.5)  # the replay starts once both ports have a client: nothing is missed
     plate = read_lines(force, 0.5)
     assert hub, "no hub lines replayed"
-    assert all(l.startswith(b"R,0021B001,") for l in hub)
-    xs = [float(l.split(b",")[2]) for l in hub]
+    assert all(line.startswith(b"R,0021B001,") for line in hub)
+    xs = [float(line.split(b",")[2]) for line in hub]
     assert xs == [round(1.0 + 0.01 * i, 2) for i in range(24)]
-    assert [l.rstrip(b"\r") for l in plate] == [b"!20.00", b"!21.00", b"!22.00", b"!23.00"]
+    assert [line.rstrip(b"\r") for line in plate] == [b"!20.00", b"!21.00", b"!22.00", b"!23.00"]
     status = lab.client().get("service/sim/status", ServiceStatus)[0][1]
     assert status.detail["mode"] == "replay" and status.detail["lines"] == {"uwb": 24, "force": 4}
     uwb.close()

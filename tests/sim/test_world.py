@@ -52,19 +52,19 @@ def test_pushing_through_the_radio_link_gives_hub_and_plate_lines():
     box = world.truth("box")
     assert box.x_m > -4.5 + 2.0  # the robots pushed the box
     parser = DartParser()
-    fixes = [parser.parse(l.data.rstrip(b"\n")) for l in lines if l.device == "uwb"]
+    fixes = [parser.parse(line.data.rstrip(b"\n")) for line in lines if line.device == "uwb"]
     assert all(isinstance(f, HubFix) for f in fixes)
     tags = {f.tag for f in fixes}
     assert tags == set(DEFAULT_BODY_MAP.tags)
     assert len(fixes) == pytest.approx(20 * 12 * len(tags) * 0.97, rel=0.06)
     assert all(1.7e9 <= f.hub_time_s <= 1.7e9 + 20 for f in fixes)
-    readings = [parse_line(l.data.rstrip(b"\r\n")) for l in lines if l.device == "force"]
-    late = [r for r, l in zip(readings, [l for l in lines if l.device == "force"]) if l.t_s > 10]
+    readings = [parse_line(line.data.rstrip(b"\r\n")) for line in lines if line.device == "force"]
+    late = [r for r, line in zip(readings, [line for line in lines if line.device == "force"]) if line.t_s > 10]
     assert {r.robot for r in readings} == {"robot1", "robot2"}
     assert len(readings) == pytest.approx(2 * 20 / 0.51, rel=0.1)
     total = sum(r.force_n for r in late) / (len(late) / 2)
     assert total == pytest.approx(world.scenario.physics.box.slide_force_n(), rel=0.1)
-    times = [l.t_s for l in lines]
+    times = [line.t_s for line in lines]
     assert times == sorted(times)
 
 
@@ -96,7 +96,7 @@ def test_garbage_on_the_modem_is_counted_and_ignored():
 
 
 def test_same_seed_same_device_bytes():
-    a = [(l.t_s, l.data) for l in drive(SimWorld(builtin("line")), 3.0, 0.2)]
-    b = [(l.t_s, l.data) for l in drive(SimWorld(builtin("line")), 3.0, 0.2)]
+    a = [(line.t_s, line.data) for line in drive(SimWorld(builtin("line")), 3.0, 0.2)]
+    b = [(line.t_s, line.data) for line in drive(SimWorld(builtin("line")), 3.0, 0.2)]
     assert a == b
     assert math.isfinite(a[-1][0])

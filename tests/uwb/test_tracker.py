@@ -14,7 +14,15 @@ import pytest
 from services.scalar import wrap_angle
 from services.uwb.bodies import DEFAULT_BODY_MAP as BODIES
 from services.uwb.tracker import (
-    ACCEPTED, GATED, REINIT, SEEDED, Command, TagTrack, Tracker, TrackerConfig, rigid_fit,
+    ACCEPTED,
+    GATED,
+    REINIT,
+    SEEDED,
+    Command,
+    TagTrack,
+    Tracker,
+    TrackerConfig,
+    rigid_fit,
 )
 
 DT = 1 / 12  # 12 Hz per tag

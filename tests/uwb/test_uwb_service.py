@@ -20,8 +20,8 @@ import zenoh
 from schemas.messages import Pose2D, ServiceStatus, TagEstimate, TagFix, VelocityCommand
 from services.bus import SettingsError
 from services.uwb.bodies import DEFAULT_BODY_MAP
-from services.uwb.service import UwbConfig
 from services.uwb.dart import encode_line
+from services.uwb.service import UwbConfig
 from tests.support.device import DeviceStandIn
 from tests.support.memory import growth_per_round_kb
 
