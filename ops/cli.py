@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "path": ("ops.pathcmd", "set the path (line X1,Y1 X2,Y2 ... | circle R) or show it"),
     "params": ("ops.params", "show the controller's parameters, or `params set k=v ...`"),
     "estop": ("ops.estop", "engage the emergency stop (or --release it); confirms with every latch holder"),
+    "certs": ("ops.certs", "the lab's certificate authority and identities"),
     "report": ("ops.report", "metrics and thesis-style figures of a recorded run (PNG + one HTML page)"),
 }
 
