@@ -181,7 +181,7 @@ def issue(directory: Path, name: str, role: str, *, hosts: Iterable[str] = (), d
     key = ec.generate_private_key(ec.SECP256R1())
     start = valid_from or _now(now) - dt.timedelta(minutes=5)
     end = min(start + dt.timedelta(days=days), ca_cert.not_valid_after_utc)
-    dns, ips = _split_hosts(hosts)
+    dns, ips = _split_hosts([name, *hosts])  # its own name too: the web PKI profile wants a SAN on every certificate
     builder = (x509.CertificateBuilder()
                .subject_name(x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, ORGANIZATION),
                                         x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, role),
@@ -196,9 +196,8 @@ def issue(directory: Path, name: str, role: str, *, hosts: Iterable[str] = (), d
                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
                .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
                .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False))
-    if dns or ips:
-        builder = builder.add_extension(
-            x509.SubjectAlternativeName([x509.DNSName(d) for d in dns] + [x509.IPAddress(i) for i in ips]), critical=False)
+    builder = builder.add_extension(
+        x509.SubjectAlternativeName([x509.DNSName(d) for d in dns] + [x509.IPAddress(i) for i in ips]), critical=False)
     cert = builder.sign(ca_key, hashes.SHA256())
     _write_private(key_file, _key_pem(key))  # the key first: a certificate on disk means a whole identity
     _write_public(cert_file, cert.public_bytes(serialization.Encoding.PEM))
