@@ -126,6 +126,11 @@ def _fields(payload: bytes) -> tuple[float | None, int | None]:
 # --- lab topics --------------------------------------------------------------------------------
 
 
+def writers_text(writers: list[str]) -> str:
+    """Who may put a key, as `lab topics` prints it ("every identity" for `*`)."""
+    return ", ".join("every identity" if w == "*" else w for w in writers) or "-"
+
+
 def topic_rows(meters: dict[str, RateMeter], now_s: float) -> list[dict]:
     rows = []
     for key in sorted(meters):
@@ -139,6 +144,7 @@ def topic_rows(meters: dict[str, RateMeter], now_s: float) -> list[dict]:
             "messages": meters[key].total,
             "lost": stats["lost"],
             "schema": topic.schema if topic else None,
+            "writers": list(topic.writers) if topic else [],
             "state": classify(stats["rate_hz"], expected, topic is not None),
         })
     return rows
@@ -175,11 +181,11 @@ def cmd_topics(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"seconds": args.seconds, "keys": rows, "silent": silent}, indent=2))
     else:
-        table = [("key", "rate Hz", "expected", "msgs", "lost", "state")]
+        table = [("key", "rate Hz", "expected", "msgs", "lost", "state", "writers")]
         for r in rows:
             table.append((f"{prefix}/{r['key']}", "-" if r["rate_hz"] is None else f"{r['rate_hz']:.2f}",
                           "-" if not r["expected_hz"] else f"{r['expected_hz']:g}", str(r["messages"]),
-                          str(r["lost"]), r["state"]))
+                          str(r["lost"]), r["state"], writers_text(r["writers"])))
         widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
         for row in table:
             print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())

@@ -1,8 +1,9 @@
 """The bus contract as data: JSON Schemas (one file per message type) and the topic list.
 
 `load_schema(name)` returns a schema exactly as stored (the recorder registers it unchanged in
-MCAP); `topics()` returns the parsed `topics.toml`, the only list of key expressions. This module
-reads files shipped with the package and nothing else; it never touches the bus.
+MCAP); `topics()` returns the parsed `topics.toml`, the only list of key expressions, with who
+may write and who may answer each (`services()` names the services those lists may hold). This
+module reads files shipped with the package and nothing else; it never touches the bus.
 """
 
 from __future__ import annotations
@@ -14,11 +15,16 @@ from dataclasses import dataclass
 from importlib import resources
 
 TOPIC_KINDS = ("stream", "put", "queryable", "liveliness")
+OPERATOR = "operator"  # a person at the CLI: paths, params, tares, recordings, e-stop release
+EVERYONE = "*"  # every lab identity, viewers included (the e-stop engage)
+SELF = "self"  # the service the key's `*` names (service/<name>/status, alive/<name>)
 
 
 @dataclass(frozen=True)
 class Topic:
-    """One entry of topics.toml. `key` is relative to the prefix and may hold `*` chunks."""
+    """One entry of topics.toml. `key` is relative to the prefix and may hold `*` chunks.
+    `writers` may put/delete it (for a liveliness key: declare the token); `answered_by` may
+    answer gets on it. Each holds service names, OPERATOR, EVERYONE or SELF."""
 
     key: str
     kind: str
@@ -26,6 +32,8 @@ class Topic:
     record: bool
     description: str
     schema: str | None = None
+    writers: tuple[str, ...] = ()
+    answered_by: tuple[str, ...] = ()
 
 
 def _files():
@@ -55,19 +63,54 @@ def load_schema(name: str) -> dict:
 
 
 @functools.cache
+def _topic_file() -> dict:
+    return tomllib.loads((_files() / "topics.toml").read_text(encoding="utf-8"))
+
+
+def services() -> tuple[str, ...]:
+    """Every service's name (its identity on the bus), as topics.toml lists them."""
+    return tuple(_topic_file().get("services", ()))
+
+
+@functools.cache
 def topics() -> tuple[Topic, ...]:
     """Every key expression of the bus, in file order."""
-    data = tomllib.loads((_files() / "topics.toml").read_text(encoding="utf-8"))
+    return parse_topics(_topic_file())
+
+
+def parse_topics(data: dict) -> tuple[Topic, ...]:
+    """The topics of a parsed topics.toml; ValueError naming the entry on anything wrong."""
+    known = (*data.get("services", ()), OPERATOR, EVERYONE, SELF)
     out = []
     for i, entry in enumerate(data.get("topic", [])):
+        where = f"topics.toml entry {i} ({entry.get('key', '?')})"
+        if "writers" not in entry:
+            raise ValueError(f"{where}: no writers (who may put it: a service, {OPERATOR!r}, {EVERYONE!r}, "
+                             f"or [] for a key only answered)")
+        lists = {f: entry.get(f, []) for f in ("writers", "answered_by")}
+        for field, names in lists.items():
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+                raise ValueError(f"{where}: {field} must be a list of names")
+            unknown = [n for n in names if n not in known]
+            if unknown:
+                raise ValueError(f"{where}: unknown {field[:-1] if field == 'writers' else field} "
+                                 f"{', '.join(map(repr, unknown))}; known: {', '.join(known)}")
         try:
-            topic = Topic(**entry)
+            topic = Topic(**{**entry, **{f: tuple(v) for f, v in lists.items()}})
         except TypeError as exc:
-            raise ValueError(f"topics.toml entry {i}: {exc}") from None
+            raise ValueError(f"{where}: {exc}") from None
         if topic.kind not in TOPIC_KINDS:
-            raise ValueError(f"topics.toml entry {i} ({topic.key}): kind {topic.kind!r} not in {TOPIC_KINDS}")
+            raise ValueError(f"{where}: kind {topic.kind!r} not in {TOPIC_KINDS}")
         if (topic.schema is None) != (topic.kind == "liveliness"):
-            raise ValueError(f"topics.toml entry {i} ({topic.key}): only liveliness keys have no schema")
+            raise ValueError(f"{where}: only liveliness keys have no schema")
+        if topic.kind in ("stream", "put", "liveliness") and not topic.writers:
+            raise ValueError(f"{where}: a {topic.kind} key needs writers")
+        if topic.kind == "queryable" and (topic.writers or not topic.answered_by):
+            raise ValueError(f"{where}: a queryable has no writers and needs answered_by")
+        if topic.kind == "liveliness" and topic.answered_by:
+            raise ValueError(f"{where}: a liveliness key is not answered")
+        if SELF in topic.writers + topic.answered_by and topic.key.count("*") != 1:
+            raise ValueError(f"{where}: {SELF!r} needs exactly one `*` in the key (the service's name)")
         out.append(topic)
     return tuple(out)
 

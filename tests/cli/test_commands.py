@@ -135,9 +135,12 @@ def test_topics_echo_and_hz_on_live_traffic(lab, cli):
         box = rows["pose/box"]
         assert box["rate_hz"] == pytest.approx(25.0, rel=0.25) and box["expected_hz"] == 12.0
         assert box["state"] == "fast" and box["schema"] == "clusterbus.Pose2D.v1" and box["lost"] == 0
+        assert box["writers"] == ["uwb"]
         assert "uwb/tag/*/raw" in json.loads(topics.stdout)["silent"]
         table = cli("topics", "--seconds", "1")
         assert "lab/pose/box" in table.stdout and "silent" in table.stdout
+        header, box_line = table.stdout.splitlines()[0], next(line for line in table.stdout.splitlines() if "lab/pose/box" in line)
+        assert header.split()[-1] == "writers" and box_line.split()[-1] == "uwb"
 
         echo = cli("echo", "pose/box", "-n", "3", "--timeout", "5")
         assert echo.returncode == 0
