@@ -2,7 +2,7 @@
 
 An engage is a `clusterbus.EStop.v1` put on `lab/estop` with a fresh id, three times 50 ms apart
 so that a single lost sample cannot swallow it. A release first asks every latch holder (radio,
-controller) which engages are in force and puts one release naming each. Either way the command
+controller) which engages are in force and puts one release naming each on `lab/estop/release`. Either way the command
 then asks every holder until each says the state took, and exits 1 naming any that did not (or
 when no holder is alive at all). It never sends motion commands itself.
 """
@@ -59,7 +59,7 @@ def _put_repeated(node, msgs: list[EStop]) -> None:
         if i:
             time.sleep(REPEAT_GAP_S)
         for msg in msgs:
-            node.put("estop", msg)
+            node.put("estop" if msg.engaged else "estop/release", msg)
 
 
 def _ask(node) -> dict[str, EStop]:

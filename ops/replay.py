@@ -25,7 +25,7 @@ from schemas import codec, key_matches, topics
 from services.recordings import Channel, RecordedMessage, RecordingError, open_recording
 
 REORDER_WINDOW_NS = 2_000_000_000  # a message may sit up to 2 s of log time out of file order
-COMMAND_KEYS = ("cmd/*", "estop", "force/*/tare", "recorder/control")  # never replayed by default
+COMMAND_KEYS = ("cmd/*", "estop", "estop/release", "force/*/tare", "recorder/control")  # never replayed by default
 PROGRESS_EVERY_S = 0.2
 
 

@@ -4,8 +4,9 @@ wiring to the bus. No clock orders anything here:
 - Every engage put takes effect at once, whatever its ``t``. Each put becomes one *engage in
   force*, named by a key every holder agrees on: the timestamp the router stamped on the sample
   (unique to the put and the same on every receiver; a holder names it itself without one).
-- A release names the key of the engage it clears (``clears``); the latch is released when no
-  engage is left in force. A release naming nothing in force is ignored, so a release cannot
+- A release is put on its own key, ``estop/release`` (so access control can let anyone engage and
+  only operators release), and names the key of the engage it clears (``clears``); the latch is
+  released when no engage is left in force. A release put on ``estop`` is ignored and counted. A release naming nothing in force is ignored, so a release cannot
   clear an engage its sender had not seen. A release whose ``t`` is far ahead of the holder's
   clock is refused: its sender's clock is wrong, and it says so.
 - Holders answer a get on ``estop`` with their latch and ask each other every RESYNC_S: an
@@ -213,6 +214,7 @@ class EStopHolder:
         with self.node.lock:
             self._restore()
         self.node.subscribe("estop", EStop, self._on_put, stamped=True)
+        self.node.subscribe("estop/release", EStop, self._on_put, stamped=True)
         # answering before adopting is harmless (an empty latch engages and clears nothing
         # anywhere) and lets two holders that start together find each other at once
         self.node.queryable("estop", lambda _req: self.latch.answer(time.time()))
@@ -227,8 +229,13 @@ class EStopHolder:
 
     # --- inputs ------------------------------------------------------------------------------------
 
-    def _on_put(self, msg: EStop, _key: str, stamp: str | None) -> None:
+    def _on_put(self, msg: EStop, key: str, stamp: str | None) -> None:
         now = time.time()
+        if key == "estop" and not msg.engaged:
+            self.node.count("estop_release_on_engage_key")
+            self.node.throttled.warning("estop-release-key", f"release from {msg.source} on estop ignored: "
+                                        "releases go to estop/release")
+            return
         if msg.engaged and msg.t > now + MAX_AHEAD_S:
             self.node.count("estop_clock_ahead")
             self.node.throttled.warning("estop-ahead", f"e-stop from {msg.source} stamped {msg.t - now:.1f} s ahead "

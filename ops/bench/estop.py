@@ -82,7 +82,8 @@ def _trial(node: Node, wire: Wire) -> list[float]:
         {f.addr: t for t, f in frames if t > t_put and f.kind == "E"}))
     for _k, answer in node.get("estop", EStop, timeout=1.0, every_answer=True):
         for e in answer.active or ():
-            node.put("estop", EStop(t=time.time(), engaged=False, reason="benchmark", source="lab-bench", clears=e["key"]))
+            node.put("estop/release", EStop(t=time.time(), engaged=False, reason="benchmark", source="lab-bench",
+                                            clears=e["key"]))
     t_release = time.monotonic()
     wire.wait_for(lambda frames: any(t > t_release and f.kind == "V" and f.v_mm_s for t, f in frames))
     return [t - t_put for t in done.values()]

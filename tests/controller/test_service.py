@@ -265,11 +265,12 @@ def test_a_controller_started_after_an_estop_adopts_it_from_the_latch_holders(la
         assert mine and mine[0].engaged and mine[0].active[0]["key"] == key
         cmd = watch.last_cmd("robot1")
         assert cmd.v_m_s == 0.0 and cmd.omega_rad_s == 0.0
-        client.put("estop", EStop(t=time.time(), engaged=False, reason="names nothing", source="test"))
-        client.put("estop", EStop(t=time.time(), engaged=False, reason="names another", source="test", clears="k"))
+        client.put("estop", EStop(t=time.time(), engaged=False, reason="on the engage key", source="test", clears=key))
+        client.put("estop/release", EStop(t=time.time(), engaged=False, reason="names nothing", source="test"))
+        client.put("estop/release", EStop(t=time.time(), engaged=False, reason="names another", source="test", clears="k"))
         time.sleep(1.5)  # and a re-sync with the stand-in, which still holds the engage
         assert watch.wait_for(lambda s: True).mode == "stopped"
-        client.put("estop", EStop(t=time.time(), engaged=False, reason="clear", source="test", clears=key))
+        client.put("estop/release", EStop(t=time.time(), engaged=False, reason="clear", source="test", clears=key))
         watch.wait_for(lambda s: s.mode != "stopped", what="resumption after the release")
     finally:
         feeder.close()

@@ -129,7 +129,7 @@ def test_a_release_from_a_fast_clock_cannot_outlive_the_next_engage(lab, modem, 
 
     keys = [e["key"] for e in answers["radio"].active]
     for key in keys:
-        client.put("estop", EStop(t=time.time() + 300, engaged=False, reason="fast", source="laptop", clears=key))
+        client.put("estop/release", EStop(t=time.time() + 300, engaged=False, reason="fast", source="laptop", clears=key))
     time.sleep(0.5)
     assert all(a.engaged for a in holders(client).values())
     assert radio_status(client).counters["estop_clock_ahead"] >= 1

@@ -16,6 +16,6 @@ def release_all(client, reason: str = "clear", t: float | None = None) -> list[s
     """Release every engage in force; returns the keys released."""
     keys = list(dict.fromkeys(e["key"] for _k, a in client.get("estop", EStop, timeout=1.0, every_answer=True) for e in a.active or ()))
     for key in keys:
-        client.put("estop", EStop(t=time.time() if t is None else t, engaged=False, reason=reason, source="test",
-                                  clears=key))
+        client.put("estop/release", EStop(t=time.time() if t is None else t, engaged=False, reason=reason,
+                                          source="test", clears=key))
     return keys
