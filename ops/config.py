@@ -28,6 +28,7 @@ def settings_of(service: str) -> list[Setting]:
     """What ``service``'s config class reads (EVERY_SERVICE: the bus and logging settings)."""
     recorder = SettingsRecorder(STATE_HOME)
     if service == EVERY_SERVICE:
+        recorder = SettingsRecorder({**STATE_HOME, "LAB_TRANSPORT": "tls"})  # so the tls settings show too
         BusSettings.from_env(recorder)
         env_log_level(recorder)
     else:

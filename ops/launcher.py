@@ -10,6 +10,7 @@ the same class.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import signal
 import socket
@@ -121,9 +122,15 @@ class Stack:
         with self._print_lock:
             print(f"{name:<10}| {text}", file=self.out, flush=True)
 
+    def client_settings(self) -> BusSettings:
+        """How the launcher itself joins its lab: as its children do (LAB_TRANSPORT and the
+        certificates from its environment), presenting the operator's certificate under tls."""
+        bus = BusSettings.from_env(self.child_env())
+        return dataclasses.replace(bus, identity=bus.identity or "operator") if bus.secure else bus
+
     def wait_alive(self, names: list[str], timeout_s: float = 20.0) -> None:
         """Block until every named service has declared its liveliness token."""
-        bus = BusSettings(mode="client", connect=(self.endpoint,), prefix=self.prefix)
+        bus = self.client_settings()
         deadline = time.monotonic() + timeout_s
         with Node("launcher", bus, announce=False, handle_signals=False, connect_timeout_s=5) as node:
             while True:

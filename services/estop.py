@@ -6,9 +6,10 @@ wiring to the bus. No clock orders anything here:
   (unique to the put and the same on every receiver; a holder names it itself without one).
 - A release is put on its own key, ``estop/release`` (so access control can let anyone engage and
   only operators release), and names the key of the engage it clears (``clears``); the latch is
-  released when no engage is left in force. A release put on ``estop`` is ignored and counted. A release naming nothing in force is ignored, so a release cannot
-  clear an engage its sender had not seen. A release whose ``t`` is far ahead of the holder's
-  clock is refused: its sender's clock is wrong, and it says so.
+  released when no engage is left in force. A release put on ``estop`` is ignored and counted;
+  so is one naming nothing in force, so a release cannot clear an engage its sender had not
+  seen. A release whose ``t`` is far ahead of the holder's clock is refused: its sender's clock
+  is wrong, and it says so.
 - Holders answer a get on ``estop`` with their latch and ask each other every RESYNC_S: an
   engage a peer holds that this holder never saw released is adopted; an engage a peer saw
   released is released here too. A holder that missed a put converges within a period.

@@ -190,7 +190,7 @@ class Node:
     def _open(self) -> zenoh.Session:
         """zenoh.open in a thread: with connect/timeout_ms -1 it blocks until a router answers,
         and a signal must still be able to stop us while we wait."""
-        conf = self.settings.zenoh_config(self._connect_timeout_ms)
+        conf = self.settings.zenoh_config(self._connect_timeout_ms, self.name)
         result: dict[str, Any] = {}
 
         def target() -> None:
@@ -563,6 +563,7 @@ def run_service(
     _die_with_launcher(env)
     with exit_on_bad_settings(name):
         bus = bus if bus is not None else BusSettings.from_env(env)
+        bus.check_identity(name)
         config = load_config(env) if load_config is not None else None
     with Node(name, bus, config=config) as node:
         serve(node, config)  # type: ignore[arg-type]

@@ -23,6 +23,7 @@ from typing import Iterator
 import zenoh
 
 MODES = ("client", "peer", "router")
+TRANSPORTS = ("tcp", "tls")
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 _ENDPOINT = re.compile(
     r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):\d{1,5}(#.*)?$|^unixsock-stream/.+$"
@@ -46,6 +47,9 @@ class BusSettings:
     listen: tuple[str, ...] = ()
     config_file: Path | None = None
     prefix: str = "lab"
+    transport: str = "tcp"  # tls: mutual TLS with the lab's certificates
+    certs_dir: Path | None = None  # with tls
+    identity: str | None = None  # the certificate presented; None: the process's own name
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "BusSettings":
@@ -68,19 +72,46 @@ class BusSettings:
                 raise SettingsError(f"ZENOH_CONFIG={config_file}: not a valid zenoh config: {exc}") from None
         if mode == "client" and not connect and config_file is None:
             connect = (DEFAULT_ROUTER,)
-        return cls(mode=mode, connect=connect, listen=listen, config_file=config_file, prefix=prefix)
+        transport = env_choice(env, "LAB_TRANSPORT", TRANSPORTS, "tcp",
+                               doc="`tls`: mutual TLS with the lab's certificates, every tcp/ endpoint carried over TLS; `tcp`: plain")
+        identity = env_str(env, "LAB_IDENTITY", doc="with tls, the certificate to present (unset: the service's own name)")
+        certs = None
+        if transport == "tls":
+            from services.identity import certs_dir
 
-    def zenoh_config(self, connect_timeout_ms: int = -1) -> zenoh.Config:
+            certs = certs_dir(env)
+        return cls(mode=mode, connect=connect, listen=listen, config_file=config_file, prefix=prefix,
+                   transport=transport, certs_dir=certs, identity=identity)
+
+    def check_identity(self, name: str) -> None:
+        """With tls, the certificate ``name`` (or LAB_IDENTITY) presents is usable: raises
+        SettingsError with one line naming the file and the problem. A bad certificate would
+        otherwise only show as a router that never answers."""
+        if self.transport != "tls":
+            return
+        from services.identity import IdentityError, check_identity
+
+        try:
+            check_identity(self.certs_dir, self.identity or name)
+        except IdentityError as exc:
+            raise SettingsError(f"LAB_TRANSPORT=tls: {exc}") from None
+
+    def zenoh_config(self, connect_timeout_ms: int = -1, name: str | None = None) -> zenoh.Config:
         """The zenoh Config: the optional file first, then what the variables say on top.
+        ``name`` is whose certificate a tls session presents, unless LAB_IDENTITY says.
 
         Services wait for their router forever (-1); command-line tools pass a few seconds so
         a missing router is an error, not a hang."""
         conf = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         if self.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+            conf.insert_json5("connect/endpoints", json.dumps([self._endpoint(e) for e in self.connect]))
         if self.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+            conf.insert_json5("listen/endpoints", json.dumps([self._endpoint(e) for e in self.listen]))
+        elif self.transport == "tls" and self.mode == "router":  # the file's listen endpoints, over TLS
+            conf.insert_json5("listen/endpoints", json.dumps([self._endpoint(e) for e in _endpoints_of(conf, "listen")]))
+        if self.transport == "tls":
+            conf.insert_json5("transport/link/tls", json.dumps(self._tls(self.identity or name or "")))
         if self.config_file is None:
             # Multicast does not cross Docker bridges and finds strangers on lab LANs: explicit
             # endpoints only. A user config file decides for itself.
@@ -90,14 +121,40 @@ class BusSettings:
         conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         return conf
 
+    def _endpoint(self, endpoint: str) -> str:
+        return "tls/" + endpoint[4:] if self.transport == "tls" and endpoint.startswith("tcp/") else endpoint
+
+    def _tls(self, name: str) -> dict:
+        """zenoh's transport/link/tls block: the lab CA, and ``name``'s certificate both to
+        connect and (a router) to listen; mutual, so both sides must show one."""
+        from services.identity import cert_path, key_path
+
+        assert self.certs_dir is not None
+        cert, key = str(cert_path(self.certs_dir, name)), str(key_path(self.certs_dir, name))
+        return {"root_ca_certificate": str(cert_path(self.certs_dir, "ca")), "enable_mtls": True,
+                "connect_certificate": cert, "connect_private_key": key,
+                "listen_certificate": cert, "listen_private_key": key}
+
+    @property
+    def secure(self) -> bool:
+        return self.transport == "tls"
+
     def describe(self) -> dict:
         return {
             "mode": self.mode,
-            "connect": list(self.connect),
-            "listen": list(self.listen),
+            "connect": [self._endpoint(e) for e in self.connect],
+            "listen": [self._endpoint(e) for e in self.listen],
             "config_file": str(self.config_file) if self.config_file else None,
             "prefix": self.prefix,
+            "secure": self.secure,
         }
+
+
+def _endpoints_of(conf: zenoh.Config, what: str) -> list[str]:
+    endpoints = json.loads(conf.get_json(f"{what}/endpoints"))
+    if isinstance(endpoints, dict):  # per-mode form: {router: [...], peer: [...]}
+        endpoints = endpoints.get("router", [])
+    return list(endpoints)
 
 
 # --- typed readers for any service's variables --------------------------------------------

@@ -31,6 +31,20 @@ def router_settings(env) -> BusSettings:
     return bus
 
 
+def lab_access_control(bus: BusSettings) -> dict:
+    """Deny by default, the rest from topics.toml (services/router/acl.py), for the services and
+    for the people whose valid certificates are in the lab's directory when the router starts
+    (a person issued later is let in by a router restart)."""
+    from schemas import services, topics
+    from services.identity import list_identities
+    from services.router.acl import access_control
+
+    people = [p for p in list_identities(bus.certs_dir) if p.problem is None]
+    return access_control(topics(), services=services(), prefix=bus.prefix,
+                          operators=[p.name for p in people if p.role == "operator"],
+                          viewers=[p.name for p in people if p.role == "viewer"])
+
+
 def loopback_endpoint(conf: zenoh.Config) -> str:
     """Where a local client reaches this router: its first TCP listen endpoint, with a wildcard
     address replaced by loopback."""
@@ -38,18 +52,21 @@ def loopback_endpoint(conf: zenoh.Config) -> str:
     if isinstance(endpoints, dict):  # per-mode form: {router: [...], peer: [...]}
         endpoints = endpoints.get("router", [])
     for e in endpoints:
-        if e.startswith("tcp/"):
+        if e.startswith(("tcp/", "tls/")):
             host, port = e[4:].split("#")[0].rsplit(":", 1)
             host = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}.get(host, host)
-            return f"tcp/{host}:{port}"
-    raise SettingsError("ZENOH_LISTEN: the router needs at least one tcp/ listen endpoint")
+            return f"{e[:3]}/{host}:{port}"
+    raise SettingsError("ZENOH_LISTEN: the router needs at least one tcp/ (or, with LAB_TRANSPORT=tls, tls/) listen endpoint")
 
 
 def main(env=None) -> int:
     env = os.environ if env is None else env
     with exit_on_bad_settings("router"):
         router_bus = router_settings(env)
-        conf = router_bus.zenoh_config()
+        router_bus.check_identity("router")
+        conf = router_bus.zenoh_config(name="router")
+        if router_bus.secure:
+            conf.insert_json5("access_control", json.dumps(lab_access_control(router_bus)))
         local = loopback_endpoint(conf)
     router = zenoh.open(conf)
     try:
@@ -62,7 +79,7 @@ def main(env=None) -> int:
 
             node.spin(1.0, tick)
 
-        announcer = BusSettings(mode="client", connect=(local,), prefix=router_bus.prefix)
+        announcer = dataclasses.replace(router_bus, mode="client", connect=(local,), listen=(), config_file=None)
         return run_service("router", None, serve, env, bus=announcer)
     finally:
         router.close()
