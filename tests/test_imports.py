@@ -5,7 +5,8 @@
 - no service but services/sim imports from sim/ or analysis/, the simulator and the analysis
   of runs;
 - the shared modules and the bus import no service, nor sim/ or analysis/; the bus imports
-  nothing of services/ but itself and the package's version.
+  nothing of services/ but itself, the package's version and the lab's identities (the
+  certificate a session presents, services/identity.py).
 
 Every import counts, including those inside functions; relative imports are resolved.
 """
@@ -100,7 +101,7 @@ def test_the_bus_imports_nothing_of_services_but_itself():
     wrong = {f"{p.relative_to(ROOT)}:{line} imports {name}"
              for p in sources(SERVICES_DIR / "bus") for line, name in imports_in(p)
              if name.split(".")[0] == "services" and name not in ("services", "services.__version__")
-             and not name.startswith("services.bus")}
+             and not name.startswith(("services.bus", "services.identity"))}
     assert not wrong, "\n".join(sorted(wrong))
 
 

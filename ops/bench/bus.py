@@ -13,11 +13,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -35,6 +38,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=100.0, help="latency phase rate per variant, Hz (default 100)")
     p.add_argument("--seconds", type=float, default=None, help="latency phase length (default 8, --long 60)")
     p.add_argument("--flood", type=int, default=None, help="messages per variant flat out (default 60000, --long 300000)")
+    p.add_argument("--secure", action="store_true",
+                   help="also over mutual TLS with the lab's access control, against the plain run")
+
+
+def key(variant: str, phase: str) -> str:
+    """A pose key (relative): with LAB_TRANSPORT=tls the bench runs under the lab's own access
+    control, presenting uwb's certificate, which may publish poses and nothing else."""
+    return f"pose/bench-{variant}-{phase}"
 
 
 def probe(t: float) -> Pose2D:
@@ -57,17 +68,17 @@ class Endpoints:
             def on_sample(sample):
                 t, seq = struct.unpack_from("<dq", sample.payload.to_bytes())
                 fn(t, seq)
-            self.bare.declare_subscriber(f"lab/bench/bare/{phase}", on_sample)
+            self.bare.declare_subscriber(f"lab/{key('bare', phase)}", on_sample)
         else:
-            self.node.subscribe(f"bench/bus/{phase}", Pose2D, lambda msg, _key: fn(msg.t, msg.seq))
+            self.node.subscribe(key("bus", phase), Pose2D, lambda msg, _key: fn(msg.t, msg.seq))
 
     def publisher(self, variant: str, phase: str):
         """put(t_sent) sending one message."""
         if variant == "bare":
-            zpub = self.bare.declare_publisher(f"lab/bench/bare/{phase}", congestion_control=zenoh.CongestionControl.BLOCK)
+            zpub = self.bare.declare_publisher(f"lab/{key('bare', phase)}", congestion_control=zenoh.CongestionControl.BLOCK)
             counter = iter(range(1 << 62))
             return lambda t: zpub.put(struct.pack("<dq", t, next(counter)) + self.pad)
-        pub = self.node.publisher(f"bench/bus/{phase}", Pose2D)
+        pub = self.node.publisher(key("bus", phase), Pose2D)
         msg = probe(0.0)
 
         def put(t: float) -> None:
@@ -149,20 +160,7 @@ def run(args: argparse.Namespace) -> dict:
     seconds = args.seconds or (60.0 if args.long else 8.0)
     count_lat = int(seconds * args.rate)
     count_flood = args.flood or (300_000 if args.long else 60_000)
-    stack = Stack(port=free_port(), out=open(os.devnull, "w"))
-    try:
-        stack.start_router()
-        env = {**os.environ, "ZENOH_CONNECT": stack.endpoint, "ZENOH_MODE": "client", "LAB_PREFIX": "lab"}
-        argv = [sys.executable, "-m", "ops.bench.bus", str(args.rate), str(count_lat), str(count_flood)]
-        sub = subprocess.Popen([*argv, "sub"], env=env, stdout=subprocess.PIPE, text=True)
-        assert sub.stdout is not None
-        if sub.stdout.readline().strip() != "ready":
-            raise RuntimeError("the benchmark subscriber did not start")
-        pub = subprocess.run([*argv, "pub"], env=env, stdout=subprocess.PIPE, text=True, check=True)
-        received = json.loads(sub.communicate(timeout=120)[0].strip().splitlines()[-1])
-        sent = json.loads(pub.stdout.strip().splitlines()[-1])
-    finally:
-        stack.stop()
+    received, sent = _measure(args.rate, count_lat, count_flood, {})
     bare, bus = received["bare"], received["bus"]
     result = {
         "rate_hz": args.rate,
@@ -182,7 +180,54 @@ def run(args: argparse.Namespace) -> dict:
         "bus_payload_bytes": len(codec.encode(probe(time.time()), 123456)),
     }
     result["targets_met"] = bool(result["p99_ratio"] <= 1.5 and result["bus_rate_hz"] >= 30_000 and result["bus_lost"] == 0)
+    if args.secure:
+        result.update(_secure(args.rate, count_lat, count_flood, bus))
     return result
+
+
+def _measure(rate: float, count_lat: int, count_flood: int, extra_env: dict, identity: str | None = None) -> tuple[dict, dict]:
+    """One run of both variants through a router of its own: what the subscriber received and
+    what the publisher sent (presenting ``identity``'s certificate under tls)."""
+    stack = Stack(port=free_port(), env={**os.environ, **extra_env}, out=open(os.devnull, "w"))
+    try:
+        stack.start_router()
+        env = {**os.environ, **extra_env, "ZENOH_CONNECT": stack.endpoint, "ZENOH_MODE": "client", "LAB_PREFIX": "lab"}
+        if identity:
+            env["LAB_IDENTITY"] = identity
+        argv = [sys.executable, "-m", "ops.bench.bus", str(rate), str(count_lat), str(count_flood)]
+        sub = subprocess.Popen([*argv, "sub"], env=env, stdout=subprocess.PIPE, text=True)
+        assert sub.stdout is not None
+        if sub.stdout.readline().strip() != "ready":
+            raise RuntimeError("the benchmark subscriber did not start")
+        pub = subprocess.run([*argv, "pub"], env=env, stdout=subprocess.PIPE, text=True, check=True)
+        received = json.loads(sub.communicate(timeout=120)[0].strip().splitlines()[-1])
+        sent = json.loads(pub.stdout.strip().splitlines()[-1])
+    finally:
+        stack.stop()
+    return received, sent
+
+
+def _secure(rate: float, count_lat: int, count_flood: int, plain_bus: dict) -> dict:
+    """The bus layer again over mutual TLS with the lab's access control, certificates made for
+    the run; the plain run just before is the baseline."""
+    from ops.registry import SERVICES
+    from services import identity
+
+    with tempfile.TemporaryDirectory(prefix="clusterbus-bench-certs-") as certs:
+        identity.init(Path(certs), SERVICES, hostname=socket.gethostname())
+        received, _sent = _measure(rate, count_lat, count_flood, {"LAB_TRANSPORT": "tls", "LAB_CERTS_DIR": certs}, "uwb")
+    bus = received["bus"]
+    out = {
+        "secure_bus_p50_ms": round(bus["p50_ms"], 3),
+        "secure_bus_p99_ms": round(bus["p99_ms"], 3),
+        "secure_p99_to_plain": round(bus["p99_ms"] / plain_bus["p99_ms"], 2),
+        "secure_bus_rate_hz": round(bus["rate_hz"]),
+        "secure_rate_to_plain": round(bus["rate_hz"] / plain_bus["rate_hz"], 2),
+        "secure_bus_lost": bus["lost"],
+    }
+    out["secure_targets_met"] = bool(out["secure_p99_to_plain"] <= 1.3 and out["secure_rate_to_plain"] >= 0.8
+                                     and out["secure_bus_lost"] == 0)
+    return out
 
 
 if __name__ == "__main__":

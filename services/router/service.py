@@ -24,8 +24,10 @@ DEFAULT_CONFIG = Path(str(resources.files("services.router") / "router.json5"))
 
 def router_settings(env) -> BusSettings:
     """Bus settings for the router: mode router whatever ZENOH_MODE says (it is meant for the
-    services), and the lab's router config unless ZENOH_CONFIG names another."""
+    services), the router's own certificate whatever LAB_IDENTITY says, and the lab's router
+    config unless ZENOH_CONFIG names another."""
     bus = BusSettings.from_env({**env, "ZENOH_MODE": "router"})
+    bus = dataclasses.replace(bus, identity="router")  # its certificate names the addresses clients dial
     if bus.config_file is None:
         bus = dataclasses.replace(bus, config_file=DEFAULT_CONFIG)
     return bus
