@@ -4,8 +4,8 @@ Ed25519; P-256 is the one every TLS client, zenoh-cli and browsers included, als
 
 An identity's certificate has CN = its name (what the router's access control matches) and
 OU = its role (`service`, `operator` or `viewer`). Everything lives in one directory:
-``ca.pem``/``ca.key`` and ``NAME.pem``/``NAME.key``. Keys are created 0600 by ``os.open`` (never
-chmod afterwards, so no other user ever sees a readable key), and this module never prints,
+``ca.pem``/``ca.key`` and ``NAME.pem``/``NAME.key``. Keys are created 0600 (``write_atomically``;
+never widened afterwards, so no other user ever sees a readable key), and this module never prints,
 logs or returns a key's bytes. The CA is never overwritten. ``check_identity`` is what a
 service runs before it starts: it returns the identity or raises IdentityError with one line
 naming the file and the problem. No bus, no settings beyond ``certs_dir``.
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +25,8 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from services.state_file import default_state_dir, write_atomically
 
 ROLES = ("service", "operator", "viewer")
 PERSON_ROLES = ("operator", "viewer")
@@ -59,7 +60,6 @@ class Identity:
 def certs_dir(env: Mapping[str, str]) -> Path:
     """LAB_CERTS_DIR, default ``<state dir>/certs``."""
     from services.bus.settings import env_path
-    from services.state_file import default_state_dir
 
     return env_path(env, "LAB_CERTS_DIR", default_state_dir(env) / "certs",
                     doc="the lab CA's certificate and each identity's certificate and key (`lab certs init` makes them)")
@@ -87,35 +87,6 @@ def lab_identities(services: Iterable[str]) -> dict[str, str]:
 
 def _now(now: dt.datetime | None) -> dt.datetime:
     return now or dt.datetime.now(dt.timezone.utc)
-
-
-def _write_private(path: Path, data: bytes) -> None:
-    """Write ``data`` to a new file made 0600 at creation, then rename it over ``path``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _write_public(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
@@ -154,8 +125,8 @@ def make_ca(directory: Path, *, days: int = CA_DAYS, now: dt.datetime | None = N
             .add_extension(ski, critical=False)
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ski), critical=False)
             .sign(key, hashes.SHA256()))
-    _write_private(key_file, _key_pem(key))  # the key first: a certificate on disk means a whole CA
-    _write_public(cert_file, cert.public_bytes(serialization.Encoding.PEM))
+    write_atomically(key_file, _key_pem(key))  # the key first: a certificate on disk means a whole CA
+    write_atomically(cert_file, cert.public_bytes(serialization.Encoding.PEM), 0o644)
     return True
 
 
@@ -199,8 +170,8 @@ def issue(directory: Path, name: str, role: str, *, hosts: Iterable[str] = (), d
     builder = builder.add_extension(
         x509.SubjectAlternativeName([x509.DNSName(d) for d in dns] + [x509.IPAddress(i) for i in ips]), critical=False)
     cert = builder.sign(ca_key, hashes.SHA256())
-    _write_private(key_file, _key_pem(key))  # the key first: a certificate on disk means a whole identity
-    _write_public(cert_file, cert.public_bytes(serialization.Encoding.PEM))
+    write_atomically(key_file, _key_pem(key))  # the key first: a certificate on disk means a whole identity
+    write_atomically(cert_file, cert.public_bytes(serialization.Encoding.PEM), 0o644)
     return _identity(cert, cert_file, key_file)
 
 

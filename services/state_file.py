@@ -52,10 +52,19 @@ def save_state(path: Path, kind: str, version: int, doc: dict) -> None:
     """Replace the state file atomically. Raises OSError when the disk says no."""
     path.parent.mkdir(parents=True, exist_ok=True)
     body = json.dumps({**doc, "kind": kind, "version": version, "saved_t": time.time()}, indent=1, allow_nan=False)
+    write_atomically(path, (body + "\n").encode("utf-8"))
+
+
+def write_atomically(path: Path, data: bytes, mode: int = 0o600) -> None:
+    """Replace ``path`` with ``data``: a temporary file in the same directory, made 0600 at
+    creation (``mode`` after, if wider), fsync, rename, fsync of the directory — a crash leaves
+    the old file or the new one. Raises OSError when the disk says no."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(body + "\n")
+        if mode != 0o600:
+            os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
