@@ -45,24 +45,31 @@ def _engage(node, reason: str, source: str) -> int:
 
 def _release(node, reason: str, source: str) -> int:
     expected = set(node.alive(timeout=1.0)) & set(HOLDERS)
-    answers = _ask(node)
-    keys = list(dict.fromkeys(e["key"] for a in answers.values() for e in a.active or ()))
-    releases = [EStop(t=time.time(), engaged=False, reason=reason, source=source, clears=k) for k in keys]
-    if releases:
-        _put_repeated(node, releases)
-    answers = _confirm(node, expected | set(answers), lambda a: not a.engaged)
+    answered = set(release_all(node, reason, source, repeats=REPEATS))
+    answers = _confirm(node, expected | answered, lambda a: not a.engaged)
     return _report(node, "e-stop released", reason, expected | set(answers), answers, lambda a: not a.engaged)
 
 
-def _put_repeated(node, msgs: list[EStop]) -> None:
-    for i in range(REPEATS):
+def release_all(node, reason: str, source: str, *, t: float | None = None, repeats: int = 1) -> dict[str, EStop]:
+    """Put one release on `estop/release` for every engage any holder says is in force
+    (``repeats`` times, REPEAT_GAP_S apart); returns the holders' answers it went by."""
+    answers = holders(node)
+    keys = dict.fromkeys(e["key"] for a in answers.values() for e in a.active or ())
+    t = time.time() if t is None else t
+    _put_repeated(node, [EStop(t=t, engaged=False, reason=reason, source=source, clears=k) for k in keys], repeats)
+    return answers
+
+
+def _put_repeated(node, msgs: list[EStop], repeats: int = REPEATS) -> None:
+    for i in range(repeats if msgs else 0):
         if i:
             time.sleep(REPEAT_GAP_S)
         for msg in msgs:
             node.put("estop" if msg.engaged else "estop/release", msg)
 
 
-def _ask(node) -> dict[str, EStop]:
+def holders(node) -> dict[str, EStop]:
+    """Every latch holder's answer to a get on `estop`, by holder."""
     return {m.holder: m for _k, m in node.get("estop", EStop, timeout=ASK_TIMEOUT_S, every_answer=True) if m.holder}
 
 
@@ -72,7 +79,7 @@ def _confirm(node, expected: set[str], took) -> dict[str, EStop]:
     deadline = time.monotonic() + CONFIRM_S
     answers: dict[str, EStop] = {}
     while True:
-        answers.update(_ask(node))
+        answers.update(holders(node))
         if all(h in answers and took(answers[h]) for h in expected | set(answers)) or time.monotonic() >= deadline:
             return answers
         time.sleep(0.1)

@@ -25,3 +25,27 @@ class SerialWire:
         self.max_wait_s = max(self.max_wait_s, start - now_s)
         self.free_s = start + nbytes * self.byte_s
         return start
+
+
+class BasicxWireReader:
+    """BasicX frames as they come off a ``baud`` wire: the chunks a modem received, each at its
+    arrival time, become frames each timed when its last byte (the LF) is off the wire."""
+
+    def __init__(self, baud: int) -> None:
+        from services.radio import basicx
+        from services.serial_link import LineFramer
+
+        self.wire = SerialWire(baud)
+        self._decode = basicx.decode_line
+        self._framer = LineFramer(basicx.MAX_LINE_BYTES)
+
+    def feed(self, t_s: float, chunk: bytes) -> list:
+        """(done_s, BasicxFrame) for every frame that ``chunk`` completes."""
+        out = []
+        start, offset = self.wire.carry(t_s, len(chunk)), 0
+        while (end := chunk.find(b"\n", offset)) >= 0:
+            out += [(start + (end + 1) * self.wire.byte_s, self._decode(line))
+                    for line in self._framer.feed(chunk[offset:end + 1])]
+            offset = end + 1
+        self._framer.feed(chunk[offset:])
+        return out

@@ -16,6 +16,7 @@ import time
 
 import pytest
 
+from ops.estop import holders, release_all
 from ops.launcher import Stack, free_port
 from ops.registry import SERVICES
 from schemas.messages import EStop, ServiceStatus, VelocityCommand
@@ -60,7 +61,7 @@ def modem_bytes(modem) -> bytes:
 
 
 def holders_engaged(node) -> dict[str, bool]:
-    return {m.holder: m.engaged for _k, m in node.get("estop", EStop, timeout=1.0, every_answer=True) if m.holder}
+    return {name: answer.engaged for name, answer in holders(node).items()}
 
 
 def wait_for(predicate, timeout: float = 5.0):
@@ -87,9 +88,7 @@ def test_a_viewer_may_stop_but_not_release_or_drive_and_an_operator_may_release(
         assert heard and 0.3 not in heard  # the controller's commands arrive; none of the viewer's 1,000
         frames = [line for line in modem_bytes(modem).split(b"\r\n") if line.startswith(b"$")]
         assert frames and not any(basicx.decode_line(f).v_mm_s for f in frames)  # nothing ever drove
-        keys = [e["key"] for _k, m in viewer.get("estop", EStop, every_answer=True) for e in m.active or ()]
-        for key in set(keys):
-            viewer.put("estop/release", EStop(t=time.time(), engaged=False, reason="viewer", source="viewer", clears=key))
+        assert release_all(viewer, "viewer", "viewer")
         time.sleep(1.5)
         assert holders_engaged(viewer) == {"radio": True, "controller": True}  # refused, silently
         env = dict(os.environ, PYTHONPATH=ROOT, LAB_TRANSPORT="tls", LAB_CERTS_DIR=str(certs),

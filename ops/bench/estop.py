@@ -20,15 +20,15 @@ import time
 
 import numpy as np
 
+from ops.estop import release_all
 from ops.launcher import Stack, free_port
 from schemas.messages import EStop, VelocityCommand
 from services.bus import BusSettings, Node
 from services.radio import basicx
 from services.radio.encoders import make_encoder
 from services.radio.pacer import wire_time_s
-from services.serial_link import LineFramer
 from services.sim.tcp import DeviceServer
-from sim.wire import SerialWire
+from sim.wire import BasicxWireReader
 
 BAUD = 9600
 LAB_CMD_HZ = 24.0
@@ -43,17 +43,12 @@ class Wire:
     """The modem's received bytes as frames, each timed when its last byte is off the wire."""
 
     def __init__(self, modem: DeviceServer) -> None:
-        self.modem, self.wire, self.framer = modem, SerialWire(BAUD), LineFramer(basicx.MAX_LINE_BYTES)
+        self.modem, self.reader = modem, BasicxWireReader(BAUD)
         self.frames: list[tuple[float, basicx.BasicxFrame]] = []
 
     def poll(self) -> list[tuple[float, basicx.BasicxFrame]]:
         for t, chunk in self.modem.take_received_timed():
-            start, offset = self.wire.carry(t, len(chunk)), 0
-            while (end := chunk.find(b"\n", offset)) >= 0:  # a frame is off the wire with its LF
-                for line in self.framer.feed(chunk[offset:end + 1]):
-                    self.frames.append((start + (end + 1) * self.wire.byte_s, basicx.decode_line(line)))
-                offset = end + 1
-            self.framer.feed(chunk[offset:])
+            self.frames += self.reader.feed(t, chunk)
         return self.frames
 
     def wait_for(self, predicate, timeout: float = 5.0):
@@ -80,10 +75,7 @@ def _trial(node: Node, wire: Wire) -> list[float]:
     node.put("estop", EStop(t=time.time(), engaged=True, reason="benchmark", source="lab-bench"))
     done = wire.wait_for(lambda frames: (lambda d: d if len(d) == 2 else None)(
         {f.addr: t for t, f in frames if t > t_put and f.kind == "E"}))
-    for _k, answer in node.get("estop", EStop, timeout=1.0, every_answer=True):
-        for e in answer.active or ():
-            node.put("estop/release", EStop(t=time.time(), engaged=False, reason="benchmark", source="lab-bench",
-                                            clears=e["key"]))
+    release_all(node, "benchmark", "lab-bench")
     t_release = time.monotonic()
     wire.wait_for(lambda frames: any(t > t_release and f.kind == "V" and f.v_mm_s for t, f in frames))
     return [t - t_put for t in done.values()]
@@ -140,6 +132,6 @@ def run(args: argparse.Namespace) -> dict:
         offered = 2 * hz * drive_bytes
         result[f"{name}_commands_offered_B_s"] = f"{offered:.0f} of {BAUD // 10} the link carries"
         result.update({f"{name}_{k}": v for k, v in loads[name].items()})
-    result["wire_queue_max_ms"] = round(wire.wire.max_wait_s * 1000, 1)
+    result["wire_queue_max_ms"] = round(wire.reader.wire.max_wait_s * 1000, 1)
     result["targets_met"] = all(loads[n]["every_p99_ms"] <= target_s * 1000 for n in loads)
     return result

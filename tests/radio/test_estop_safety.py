@@ -13,10 +13,11 @@ import time
 
 import pytest
 
+from ops.estop import holders
 from schemas.messages import EStop, ServiceStatus, VelocityCommand
 from services.radio import basicx
 from services.radio.pacer import wire_time_s
-from sim.wire import SerialWire
+from sim.wire import BasicxWireReader, SerialWire
 from tests.support.device import DeviceStandIn
 from tests.support.estop import engage, release_all
 
@@ -26,15 +27,8 @@ LAB_CMD_HZ = 24.0  # the controller steps on every box pose: 12 Hz a tag, two ta
 
 def frames_on_wire(received, baud: int = BAUD) -> list[tuple[float, basicx.BasicxFrame]]:
     """Each BasicX frame with the time its last byte is off a ``baud`` wire."""
-    wire, out, line, = SerialWire(baud), [], bytearray()
-    for t, chunk in received:
-        start = wire.carry(t, len(chunk))
-        for i, byte in enumerate(chunk):
-            line.append(byte)
-            if byte == 0x0A:
-                out.append((start + (i + 1) * wire.byte_s, basicx.decode_line(bytes(line[:-2]))))
-                line.clear()
-    return out
+    reader = BasicxWireReader(baud)
+    return [frame for t, chunk in received for frame in reader.feed(t, chunk)]
 
 
 def moving(frame: basicx.BasicxFrame) -> bool:
@@ -77,10 +71,6 @@ def commands(lab):
     yield make
     for c in made:
         c.close()
-
-
-def holders(client) -> dict[str, EStop]:
-    return {m.holder: m for _k, m in client.get("estop", EStop, timeout=1.0, every_answer=True) if m.holder}
 
 
 def radio_status(client) -> ServiceStatus:
@@ -127,9 +117,7 @@ def test_a_release_from_a_fast_clock_cannot_outlive_the_next_engage(lab, modem, 
     answers = holders(client)
     assert set(answers) == {"radio", "controller"} and all(a.engaged for a in answers.values())
 
-    keys = [e["key"] for e in answers["radio"].active]
-    for key in keys:
-        client.put("estop/release", EStop(t=time.time() + 300, engaged=False, reason="fast", source="laptop", clears=key))
+    assert release_all(client, "fast", t=time.time() + 300)  # a laptop five minutes fast
     time.sleep(0.5)
     assert all(a.engaged for a in holders(client).values())
     assert radio_status(client).counters["estop_clock_ahead"] >= 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 
+from ops import estop
 from schemas.messages import EStop
 
 
@@ -13,9 +14,6 @@ def engage(client, reason: str = "test", t: float | None = None) -> None:
 
 
 def release_all(client, reason: str = "clear", t: float | None = None) -> list[str]:
-    """Release every engage in force; returns the keys released."""
-    keys = list(dict.fromkeys(e["key"] for _k, a in client.get("estop", EStop, timeout=1.0, every_answer=True) for e in a.active or ()))
-    for key in keys:
-        client.put("estop/release", EStop(t=time.time() if t is None else t, engaged=False, reason=reason,
-                                          source="test", clears=key))
-    return keys
+    """Release every engage in force (as `lab estop --release` does, once); returns the keys released."""
+    answers = estop.release_all(client, reason, "test", t=t)
+    return list(dict.fromkeys(e["key"] for a in answers.values() for e in a.active or ()))
