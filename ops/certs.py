@@ -1,7 +1,9 @@
 """`lab certs init [--dir D] [--host NAME ...]`, `lab certs issue NAME --role operator|viewer`,
-`lab certs list [--json]`, `lab certs check NAME`: the lab's certificate authority and the
-identities it signs (services.identity does the work). The directory is LAB_CERTS_DIR (default
-`<state dir>/certs`). It prints names, roles, dates and paths — never a key.
+`lab certs list [--json]`, `lab certs check NAME`, `lab certs bundle WHAT... --out DIR`: the
+lab's certificate authority and the identities it signs (services.identity does the work). The
+directory is LAB_CERTS_DIR (default `<state dir>/certs`). It prints names, roles, dates and
+paths — never a key. A bundle is what one lab computer (ops/deploy/computerN.yaml) or container
+needs: the CA's certificate, never its key, and the identities it runs.
 """
 
 from __future__ import annotations
@@ -9,13 +11,56 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import socket
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 from ops import CommandError
 from ops.registry import SERVICES
 from services import identity
 from services.identity import IdentityError
+
+DEPLOY = Path(__file__).resolve().parent / "deploy"
+COMPUTER = re.compile(r"^computer[0-9]+$")
+PEOPLE = ("operator", "viewer")  # in every computer's bundle: its router admits only the people it holds
+EVERY = "all"  # every usable identity of the CA's directory (the one machine in compose.yaml)
+# a service a lab computer runs: `extends: {file: services.yaml, service: NAME}` in its file
+_EXTENDS = re.compile(r"extends:\s*\{\s*file:\s*services\.yaml\s*,\s*service:\s*([a-z][a-z0-9_-]*)\s*\}")
+
+
+def computer_services(compose_text: str, services: Iterable[str]) -> list[str]:
+    """The services a lab computer's compose file runs, in the file's order: the ones it extends
+    from services.yaml that have an identity (one-shots such as `recordings` have none)."""
+    known = set(services)
+    return list(dict.fromkeys(n for n in _EXTENDS.findall(compose_text) if n in known))
+
+
+def lab_computers(deploy: Path = DEPLOY) -> dict[str, list[str]]:
+    """computerN -> the services ops/deploy/computerN.yaml runs."""
+    return {f.stem: computer_services(f.read_text(), SERVICES) for f in sorted(deploy.glob("computer*.yaml"))
+            if COMPUTER.match(f.stem)}
+
+
+def bundle_names(what: Sequence[str], computers: Mapping[str, Sequence[str]],
+                 every: Sequence[str] = ()) -> tuple[list[str], str | None]:
+    """The identities a bundle of ``what`` holds, and the computer it is for (None: names only).
+    A computer stands for its services and the shared people (operator, viewer); `all` for
+    ``every`` (the usable identities of the CA's directory); any other word is an identity's
+    name. One computer per bundle, since its router's certificate names that computer."""
+    named = [w for w in what if COMPUTER.match(w)]
+    unknown = [w for w in named if w not in computers]
+    if unknown:
+        raise CommandError(f"{unknown[0]}: no such lab computer (ops/deploy has {', '.join(sorted(computers)) or 'none'})")
+    if len(set(named)) > 1:
+        raise CommandError(f"one computer per bundle, not {', '.join(dict.fromkeys(named))}: "
+                           "each router's certificate names its own computer")
+    names: list[str] = []
+    for w in what:
+        names += [*computers[w], *PEOPLE] if w in computers else list(every) if w == EVERY else [w]
+    if not names:
+        raise CommandError("nothing to bundle: name a computer, identities, or all")
+    return list(dict.fromkeys(names)), (named[0] if named else None)
 
 
 def _dir(args: argparse.Namespace) -> Path:
@@ -80,6 +125,29 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bundle(args: argparse.Namespace) -> int:
+    directory = _dir(args)
+    every = [i.name for i in identity.list_identities(directory) if i.problem is None] if EVERY in args.what else []
+    names, computer = bundle_names(args.what, lab_computers(), every)
+    hosts = args.host or []
+    if computer and "router" in names and not hosts:
+        raise CommandError(f"{computer}'s router is dialled by its host name: give it with --host "
+                           f"(the {computer.upper()}_HOST of the env files)")
+    if hosts and "router" not in names:
+        raise CommandError("--host names the router's host, but the bundle has no router")
+    out = Path(args.out).expanduser()
+    try:
+        identity.bundle(directory, out, names, hosts=hosts)
+    except IdentityError as exc:
+        raise CommandError(str(exc)) from None
+    print(f"bundled {', '.join(names)} and the lab CA's certificate (not its key) in {out}")
+    if hosts:
+        print(f"router: a certificate of its own for this bundle, naming {', '.join(hosts)}")
+    print(f"copy {out} to {computer or 'the machine that runs them'} over a channel others cannot read; "
+          "there it belongs to the user the services run as (uid 1000 in the image), keys 0600")
+    return 0
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("certs", help="the lab's certificate authority and identities")
     verbs = p.add_subparsers(dest="verb", metavar="VERB", required=True)
@@ -96,9 +164,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     listing.add_argument("--json", action="store_true", help="print the list as JSON")
     check = verbs.add_parser("check", help="the check a service makes of its identity at start")
     check.add_argument("name", help="the identity to check")
-    for q in (init, issue, listing, check):
+    bundled = verbs.add_parser("bundle", help="copy what a lab computer needs (the CA's certificate, its identities) to a directory")
+    bundled.add_argument("what", nargs="+", metavar="WHAT",
+                         help="a lab computer (computer1: the services of ops/deploy/computer1.yaml, and operator, "
+                              "viewer), identity names, or all")
+    bundled.add_argument("--out", required=True, metavar="DIR", help="the bundle's directory (made 0700 if absent)")
+    bundled.add_argument("--host", action="append", metavar="NAME",
+                         help="the computer's host name or address, for its router's certificate (repeatable)")
+    for q in (init, issue, listing, check, bundled):
         q.add_argument("--dir", help="the certificates directory (default LAB_CERTS_DIR, or <state dir>/certs)")
     init.set_defaults(func=cmd_init)
     issue.set_defaults(func=cmd_issue)
     listing.set_defaults(func=cmd_list)
     check.set_defaults(func=cmd_check)
+    bundled.set_defaults(func=cmd_bundle)

@@ -329,3 +329,57 @@ def list_identities(directory: Path, *, now: dt.datetime | None = None) -> list[
                 role, not_after = "", None
             out.append(Listed(name, role, not_after, str(exc)))
     return out
+
+
+def bundle(ca_dir: Path, out: Path, names: Iterable[str], *, hosts: Iterable[str] | None = None,
+           now: dt.datetime | None = None) -> list[Identity]:
+    """Copy into ``out`` what another machine (or container) needs to join the bus as ``names``:
+    the CA's certificate — never its key — and each identity's certificate and key, each checked
+    in ``ca_dir`` first. With ``hosts`` (that machine's names and addresses), `router` is
+    issued anew into the bundle, CN router as ever, naming those hosts beside loopback and
+    `router`: each lab computer's router is dialled by its own host name. ``ca_dir``'s own
+    router identity is left as it is. Files already in ``out`` under those names are replaced;
+    ``out`` also gets a ``.gitignore`` of everything, since it holds keys. Returns the
+    identities as checked in ``out``."""
+    import shutil
+    import tempfile
+
+    ca_dir, out = Path(ca_dir), Path(out)
+    names = list(dict.fromkeys(names))
+    for name in names:
+        check_name(name)
+    if out.exists() and out.resolve() == ca_dir.resolve():
+        raise IdentityError(f"{out}: the CA's own directory; a bundle goes to a directory of its own")
+    if key_path(out, CA_NAME).exists():
+        raise IdentityError(f"{key_path(out, CA_NAME)}: a CA key is there; a bundle goes to a directory without one")
+    hosts = [h for h in hosts or () if h]
+    fresh_router = bool(hosts) and "router" in names
+    for name in names:
+        if not (fresh_router and name == "router"):
+            check_identity(ca_dir, name, now=now)
+    load_ca(ca_dir, with_key=fresh_router)  # a CA that can sign, before anything is written
+    _ensure_dir(out)
+    write_atomically(cert_path(out, CA_NAME), cert_path(ca_dir, CA_NAME).read_bytes(), 0o644)
+    for name in names:
+        if not (fresh_router and name == "router"):
+            _copy_identity(ca_dir, out, name)
+    if fresh_router:
+        # issue() signs in the directory holding the CA: a private scratch directory beside it,
+        # with links to the CA's files, keeps the CA's router identity and its key where they are
+        scratch = Path(tempfile.mkdtemp(prefix=".bundle-", dir=ca_dir))
+        try:
+            for path in (cert_path(ca_dir, CA_NAME), key_path(ca_dir, CA_NAME)):
+                (scratch / path.name).symlink_to(path.resolve())
+            issue(scratch, "router", "service", hosts=router_hosts(hosts[0], hosts[1:]), now=now)
+            _copy_identity(scratch, out, "router")
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+    ignore = out / ".gitignore"
+    if not ignore.exists():
+        write_atomically(ignore, b"# a bundle of the lab's keys: never committed\n*\n", 0o644)
+    return [check_identity(out, name, now=now) for name in names]
+
+
+def _copy_identity(src: Path, out: Path, name: str) -> None:
+    write_atomically(key_path(out, name), key_path(src, name).read_bytes())  # 0600 from creation
+    write_atomically(cert_path(out, name), cert_path(src, name).read_bytes(), 0o644)
