@@ -34,6 +34,7 @@ import services
 from schemas import codec
 from schemas.messages import ServiceStatus
 from services.bus.alarm import Alarm
+from services.bus.qos import Qos, key_qos
 from services.bus.ratekeeper import Ratekeeper
 from services.bus.settings import BusSettings, env_log_level, exit_on_bad_settings
 
@@ -47,6 +48,9 @@ STATUS_LOCK_WAIT_S = 0.5
 # shared host it would take the core that the message's delivery downstream needs (a hop and a
 # service's reaction take ~1-2 ms here). Anything the service takes in first runs it before.
 DEFER_S = 0.003
+# batches per priority of a client's link to its router (services/router/router.json5 says why)
+CLIENT_QUEUE_SIZE = ('{control: 2, real_time: 4, interactive_high: 16, interactive_low: 4, data_high: 16, data: 16, '
+                     'data_low: 16, background: 4}')
 
 
 class BusUnavailable(RuntimeError):
@@ -191,6 +195,9 @@ class Node:
         """zenoh.open in a thread: with connect/timeout_ms -1 it blocks until a router answers,
         and a signal must still be able to stop us while we wait."""
         conf = self.settings.zenoh_config(self._connect_timeout_ms, self.name)
+        # Room for a burst of express samples (two commands, three poses at once) while the
+        # router is a few milliseconds late reading: zenoh's 2 batches per priority shed them.
+        conf.insert_json5("transport/link/tx/queue/size", CLIENT_QUEUE_SIZE)
         result: dict[str, Any] = {}
 
         def target() -> None:
@@ -344,13 +351,14 @@ class Node:
 
     # --- declarations ------------------------------------------------------------------------
 
-    def publisher(self, rel_key: str, msg_cls: type[M], *, express: bool = False) -> Publisher[M]:
-        zpub = self._session().declare_publisher(
-            self.key(rel_key),
-            encoding=JSON,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            express=express,
-        )
+    def publisher(self, rel_key: str, msg_cls: type[M], *, express: bool | None = None,
+                  qos: Qos | None = None) -> Publisher[M]:
+        """A publisher on ``rel_key`` with the key's quality of service from topics.toml
+        (services/bus/qos.py); ``qos`` replaces it, ``express`` overrides its express flag."""
+        qos = qos or key_qos(rel_key)
+        if express is not None:
+            qos = dataclasses.replace(qos, express=express)
+        zpub = self._session().declare_publisher(self.key(rel_key), encoding=JSON, **qos.zenoh_options())
         self._declared.append(zpub)
         return Publisher(self, rel_key, msg_cls, zpub)
 
@@ -439,7 +447,7 @@ class Node:
                 else:
                     result = handler(request)
                 pairs = [(rel_key, result)] if codec.is_message(result) else list(result)
-                for k, msg in pairs:
+                for k, msg in pairs:  # a reply travels with its get's QoS (zenoh 1.10 ignores a reply's own)
                     query.reply(self.key(k), codec.encode(msg), encoding=JSON)
             except QueryError as exc:
                 query.reply_err(codec.error_payload(str(exc)), encoding=JSON)
@@ -453,11 +461,10 @@ class Node:
         self._declared.append(self._session().declare_queryable(self.key(rel_key), on_query))
 
     def put(self, rel_key: str, msg: Any) -> None:
-        """One-off put (an e-stop, a path): no declared publisher, no sequence numbering.
-        BLOCK, not zenoh's default DROP for session puts: an e-stop must not be shed under load."""
-        self._session().put(
-            self.key(rel_key), codec.encode(msg), encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK
-        )
+        """One-off put (an e-stop, a path): no declared publisher, no sequence numbering. The
+        key's quality of service from topics.toml, not zenoh's default DROP for session puts:
+        an e-stop must not be shed under load (an unlisted key is not shed either)."""
+        self._session().put(self.key(rel_key), codec.encode(msg), encoding=JSON, **key_qos(rel_key).zenoh_options())
         self.count("published")
 
     def get(self, selector: str, msg_cls: type[M], *, timeout: float = 2.0, payload: Any = None,
@@ -470,7 +477,9 @@ class Node:
         out: list[tuple[str, M]] = []
         errors = []
         consolidation = zenoh.ConsolidationMode.NONE if every_answer else None
-        for reply in self._session().get(self.key(selector), payload=body, timeout=timeout, consolidation=consolidation):
+        qos = key_qos(selector.split("?", 1)[0]).zenoh_options()  # the answers come back with it
+        for reply in self._session().get(self.key(selector), payload=body, timeout=timeout, consolidation=consolidation,
+                                         **qos):
             if reply.ok is None:
                 errors.append(codec.error_text(reply.err.payload.to_bytes()))
                 continue
