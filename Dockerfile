@@ -25,10 +25,12 @@ RUN set -eu; cd /tmp/deps; \
 FROM ${BASE_IMAGE}
 ARG LAB_UID=1000
 ARG LAB_GID=1000
-# A non-root user; recordings and state go to volumes it owns (compose.yaml).
+# A non-root user; recordings and state go to volumes it owns (compose.yaml). /certs is where
+# the lab's certificates are mounted read-only at run time (a volume or a computer's bundle):
+# the image holds no key and no certificate.
 RUN groupadd --gid "$LAB_GID" lab \
  && useradd --uid "$LAB_UID" --gid "$LAB_GID" --create-home --home-dir /home/lab --shell /bin/sh lab \
- && mkdir -p /recordings /state && chown lab:lab /recordings /state
+ && mkdir -p /recordings /state /certs && chown lab:lab /recordings /state
 COPY --from=deps /opt/clusterbus /opt/clusterbus
 COPY schemas /app/schemas
 COPY services /app/services
@@ -41,7 +43,8 @@ COPY pyproject.toml /app/
 RUN /opt/clusterbus/bin/python /app/ops/docker/install_app.py && /opt/clusterbus/bin/lab --help > /dev/null
 ENV PATH=/opt/clusterbus/bin:$PATH \
     PYTHONUNBUFFERED=1 \
-    RECORDINGS_DIR=/recordings
+    RECORDINGS_DIR=/recordings \
+    LAB_CERTS_DIR=/certs
 USER lab
 WORKDIR /home/lab
 # `lab health` ($LAB_SERVICE answers its status queryable with health ok), run as its module so a

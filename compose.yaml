@@ -10,9 +10,21 @@
 # LAB_ROUTER_PORT), so `lab status` and the zenoh CLI on the host see every service.
 # `docker compose down` stops the services in reverse order with SIGTERM; the recorder
 # finalizes its file. The three lab computers: ops/deploy/computerN.yaml (docs/deploy.md).
+#
+# Secure by default: first the one-shot `certs` makes the lab's CA and identities in a volume
+# (on the first start; kept after) and the services mount their certificates read-only; the
+# people's (operator, viewer) land in ./certs (LAB_HOST_CERTS) for the host:
+# `LAB_CERTS_DIR=certs lab status`. LAB_TRANSPORT=tcp: plain TCP, for development.
 services:
+  certs:
+    extends: {file: ops/deploy/services.yaml, service: certs}
+    volumes:
+      - ${LAB_HOST_CERTS:-./certs}:/people
+
   router:
     extends: {file: ops/deploy/services.yaml, service: router}
+    depends_on:   # and so every service, each of which waits for the router
+      certs: {condition: service_completed_successfully}
 
   recordings:
     extends: {file: ops/deploy/services.yaml, service: recordings}
@@ -67,5 +79,7 @@ services:
       controller: {condition: service_healthy}
 
 volumes:
+  certs:
+  lab-ca:
   force-state:
   radio-state:

@@ -6,7 +6,10 @@ ZENOH_CONNECT (as every service does) and exits 0 when the service answers with 
 that line in `docker inspect`'s health log. SERVICE defaults to `$LAB_SERVICE`, which the image's
 containers set. Beside a router (ZENOH_LISTEN set, as in the router's container) it asks that
 router on loopback rather than listening itself or asking the routers it links to; with several
-answers (every lab computer runs a "router") the one from this host (container) wins. It only
+answers (every lab computer runs a "router") the one from this host (container) wins. Over TLS
+it presents the certificate of `$LAB_SERVICE` (the container's own service, whose certificate is
+the one the container holds) unless LAB_IDENTITY names another; without LAB_SERVICE, a person's
+(the operator's), like every `lab` command. Reading a status is open to every identity. It only
 reads: it never puts, declares or changes anything on the bus, and it gives up within its
 timeout instead of waiting for a router, so a hung bus cannot hang Docker.
 """
@@ -49,8 +52,11 @@ def check(node, service: str, timeout_s: float, degraded_ok: bool) -> tuple[bool
 
 def probe_env(env, connect: str | None = None) -> dict[str, str]:
     """The bus settings of the probe: a client that never listens, connected to ``connect``, or
-    beside a router (ZENOH_LISTEN set) to that router's first TCP listener on loopback."""
+    beside a router (ZENOH_LISTEN set) to that router's first TCP listener on loopback; in a
+    service's container, presenting that service's certificate."""
     probe = {k: v for k, v in env.items() if k not in ("ZENOH_LISTEN", "ZENOH_MODE")}
+    if not env.get("LAB_IDENTITY", "").strip() and env.get("LAB_SERVICE", "").strip():
+        probe["LAB_IDENTITY"] = env["LAB_SERVICE"].strip()
     listen = env.get("ZENOH_LISTEN", "").split(",")[0].strip()
     if connect:
         probe["ZENOH_CONNECT"] = connect

@@ -6,14 +6,21 @@
 # Service definitions come from services.yaml (extends). The base modem FORCE_MODEM_DEVICE on the
 # host appears as /dev/force-modem in the force container, readable by the dialout group
 # (DIALOUT_GID, 20 on Debian and Ubuntu). A missing value stops `up` naming the variable.
+#
+# Every service mounts this computer's certificate bundle LAB_CERTS read-only at /certs
+# (`lab certs bundle computer2 --host ...`, made on the machine that holds the lab's CA).
+x-certs: &certs "${LAB_CERTS:?set LAB_CERTS to this computer's certificates, made by lab certs bundle (docs/deploy.md)}:/certs:ro"
+
 services:
   router:
     extends: {file: services.yaml, service: router}
+    volumes: [*certs]
     environment:
       ZENOH_CONNECT: "tcp/${COMPUTER1_HOST:?set COMPUTER1_HOST to computer 1's host name}:7447,tcp/${COMPUTER3_HOST:?set COMPUTER3_HOST to computer 3's host name}:7447"
 
   force:
     extends: {file: services.yaml, service: force}
+    volumes: [*certs]
     environment:
       FORCE_SERIAL_URL: "${FORCE_SERIAL_URL:-/dev/force-modem}"
     devices:
@@ -24,6 +31,7 @@ services:
 
   controller:
     extends: {file: services.yaml, service: controller}
+    volumes: [*certs]
     environment:
       # Optional: a path to follow from the start, so a restarted controller resumes by itself,
       # e.g. {"kind": "polyline", "points": [[-6, -5], [6, -5]]}. Unset: put one with `lab path`.
@@ -40,6 +48,7 @@ services:
   recorder:
     extends: {file: services.yaml, service: recorder}
     volumes:
+      - *certs
       - ${LAB_RECORDINGS:-../../recordings}:/recordings
     depends_on:
       router: {condition: service_healthy}

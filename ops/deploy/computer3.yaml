@@ -6,14 +6,21 @@
 # Service definitions come from services.yaml (extends). The modem RADIO_MODEM_DEVICE on the host
 # appears as /dev/radio-modem in the radio container, writable by the dialout group
 # (DIALOUT_GID, 20 on Debian and Ubuntu). A missing value stops `up` naming the variable.
+#
+# Every service mounts this computer's certificate bundle LAB_CERTS read-only at /certs
+# (`lab certs bundle computer3 --host ...`, made on the machine that holds the lab's CA).
+x-certs: &certs "${LAB_CERTS:?set LAB_CERTS to this computer's certificates, made by lab certs bundle (docs/deploy.md)}:/certs:ro"
+
 services:
   router:
     extends: {file: services.yaml, service: router}
+    volumes: [*certs]
     environment:
       ZENOH_CONNECT: "tcp/${COMPUTER1_HOST:?set COMPUTER1_HOST to computer 1's host name}:7447,tcp/${COMPUTER2_HOST:?set COMPUTER2_HOST to computer 2's host name}:7447"
 
   radio:
     extends: {file: services.yaml, service: radio}
+    volumes: [*certs]
     environment:
       RADIO_SERIAL_URL: "${RADIO_SERIAL_URL:-/dev/radio-modem}"
       RADIO_PROTOCOL: "${RADIO_PROTOCOL:-basicx}"

@@ -3,8 +3,12 @@
 # computers) extend these definitions and add those. Not meant to be run on its own.
 #
 # Every service: `lab run $LAB_SERVICE` (the image's command), healthcheck `lab health`
-# (asks lab/service/$LAB_SERVICE/status), tini as PID 1 (init) so SIGTERM reaches the service,
-# a graceful stop (each service exits within 2 s of SIGTERM), bounded json logs.
+# (asks lab/service/$LAB_SERVICE/status, presenting $LAB_SERVICE's certificate), tini as PID 1
+# (init) so SIGTERM reaches the service, a graceful stop (each service exits within 2 s of
+# SIGTERM), bounded json logs. The bus is mutual TLS with the lab's certificates, mounted
+# read-only at /certs: the volume `certs` that the one-shot `certs` fills (compose.yaml), or a
+# lab computer's bundle (computerN.yaml). LAB_TRANSPORT=tcp asks for plain TCP (development
+# only: no access control, and every service warns).
 services:
   router:
     image: ${LAB_IMAGE:-clusterbus:latest}
@@ -24,11 +28,16 @@ services:
       ZENOH_LISTEN: tcp/0.0.0.0:7447
       LAB_PREFIX: ${LAB_PREFIX:-lab}
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
+    volumes:
+      - certs:/certs:ro
     ports:
       # 127.0.0.1 on a single machine; the lab computers' env files open it to the LAN.
       - "${LAB_ROUTER_BIND:-127.0.0.1}:${LAB_ROUTER_PORT:-7447}:7447"
 
-  # The services are clients of their computer's router (compose's DNS name `router`).
+  # The services are clients of their computer's router (compose's DNS name `router`, which
+  # the router's certificate names).
   uwb: &client
     image: ${LAB_IMAGE:-clusterbus:latest}
     build: *build
@@ -42,6 +51,10 @@ services:
       ZENOH_CONNECT: tcp/router:7447
       LAB_PREFIX: ${LAB_PREFIX:-lab}
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
+    volumes:
+      - certs:/certs:ro
 
   force:
     <<: *client
@@ -50,8 +63,11 @@ services:
       ZENOH_CONNECT: tcp/router:7447
       LAB_PREFIX: ${LAB_PREFIX:-lab}
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
       FORCE_STATE_FILE: /state/force-tare.json   # the tare survives restarts (named volume)
     volumes:
+      - certs:/certs:ro
       - force-state:/state
 
   radio:
@@ -61,8 +77,11 @@ services:
       ZENOH_CONNECT: tcp/router:7447
       LAB_PREFIX: ${LAB_PREFIX:-lab}
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
       RADIO_STATE_FILE: /state/radio-estop.json   # an engaged e-stop survives restarts (named volume)
     volumes:
+      - certs:/certs:ro
       - radio-state:/state
 
   controller:
@@ -72,11 +91,14 @@ services:
       ZENOH_CONNECT: tcp/router:7447
       LAB_PREFIX: ${LAB_PREFIX:-lab}
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
 
   recorder:
     <<: *client
     # Writes the bind-mounted recordings directory as LAB_UID:LAB_GID (the image's user, 1000,
-    # unless set); the `recordings` one-shot hands the directory to that user first.
+    # unless set); the `recordings` one-shot hands the directory to that user first, and the
+    # `certs` one-shot the recorder's key.
     user: "${LAB_UID:-1000}:${LAB_GID:-1000}"
     stop_grace_period: 20s    # SIGTERM finalizes the MCAP file (summary, index) before exit
     environment:
@@ -84,6 +106,8 @@ services:
       ZENOH_CONNECT: tcp/router:7447
       LAB_PREFIX: ${LAB_PREFIX:-lab}
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
       RECORDINGS_DIR: /recordings
       RECORDER_AUTOSTART: ${LAB_SESSION:-lab}
 
@@ -94,9 +118,38 @@ services:
     command: ["sh", "-c", "chown ${LAB_UID:-1000}:${LAB_GID:-1000} /recordings"]
     healthcheck: {disable: true}
     environment: {}
+    volumes: []
+
+  # One-shot (compose.yaml): the lab's certificates, made on the first start and kept after.
+  # The CA and every identity live in the volume `lab-ca`, which only this one-shot mounts (the
+  # CA's key never leaves it); the services get a bundle without the CA's key in `certs`, owned
+  # by the image's user `lab` (the recorder's key by LAB_UID), keys 0600; the people (operator,
+  # viewer) a bundle in /people, which compose.yaml binds to the host for the host's `lab`.
+  # The router's certificate names `router`, the name the services dial. Never overwrites a CA
+  # or an identity; a later run copies the same files again.
+  certs:
+    <<: *client
+    user: "0:0"
+    restart: "no"
+    healthcheck: {disable: true}
+    environment: {LAB_CERTS_DIR: /lab-ca}
+    command:
+      - sh
+      - -ec
+      - >-
+        lab certs init --host router > /dev/null;
+        lab certs bundle all --out /certs > /dev/null;
+        lab certs bundle operator viewer --out /people > /dev/null;
+        chown -R lab:lab /certs; chmod 0755 /certs;
+        chown ${LAB_UID:-1000}:${LAB_GID:-1000} /certs/recorder.key;
+        chown -R ${LAB_UID:-1000}:${LAB_GID:-1000} /people;
+        lab certs list --dir /certs
+    volumes:
+      - lab-ca:/lab-ca
+      - certs:/certs
 
   # One-shot: puts the path (LAB_PATH, default experiment 1's line y = -5 pushed left to right,
-  # as in `lab path line ...`) once the controller is up, and exits.
+  # as in `lab path line ...`) once the controller is up, and exits. As the operator.
   path:
     <<: *client
     restart: "no"
@@ -105,6 +158,8 @@ services:
     environment:
       ZENOH_CONNECT: tcp/router:7447
       LAB_PREFIX: ${LAB_PREFIX:-lab}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
       LAB_PATH: ${LAB_PATH:-line -- -6,-5 6,-5}
 
   sim:
@@ -115,11 +170,15 @@ services:
       ZENOH_CONNECT: tcp/router:7447
       LAB_PREFIX: ${LAB_PREFIX:-lab}
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
       SIM_HOST: 0.0.0.0       # the device ports, for uwb, force and radio in their containers
       SIM_SCENARIO: ${SIM_SCENARIO:-line}
       SIM_SEED: ${SIM_SEED:-1}
       SIM_RATE: ${SIM_RATE:-1}
 
 volumes:
+  certs:
+  lab-ca:
   force-state:
   radio-state:

@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -148,3 +149,23 @@ class Project:
     def down(self) -> None:
         """Stop and remove the project's containers, networks and anonymous volumes."""
         self("down", "--volumes", "--remove-orphans", "--timeout", "15", timeout=180, check=False)
+
+
+IMAGE_UID = 1000  # the image's user `lab` (Dockerfile), who must own the keys a container reads
+
+
+def lab_certs(*args: str) -> str:
+    """`lab certs ARGS` as a person on the host runs it; its output."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("ZENOH_", "LAB_"))}
+    return run([sys.executable, "-m", "ops.cli", "certs", *args], timeout=60, env=env, cwd=ROOT).stdout
+
+
+def give_to_image_user(directory: Path) -> None:
+    """What docs/deploy.md has a person do with a computer's bundle: hand it to uid 1000
+    (`sudo chown -R 1000:1000 DIR`), modes unchanged."""
+    if os.geteuid() == IMAGE_UID:
+        return
+    if os.geteuid() != 0:
+        raise DockerError(f"the deploy tests hand certificates to uid {IMAGE_UID}: run them as root or as uid {IMAGE_UID}")
+    for path in [directory, *directory.rglob("*")]:
+        os.chown(path, IMAGE_UID, IMAGE_UID, follow_symlinks=False)

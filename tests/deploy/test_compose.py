@@ -1,7 +1,10 @@
-"""The whole lab in containers, as `docker compose up` runs it: the image built offline, every
-service healthy, the zenoh CLI on the host answered by every container, the simulated line
-experiment pushing the box onto the path, and a `down` that leaves a finalized, valid MCAP
-file in the recordings directory that shows it.
+"""The whole lab in containers, as `docker compose up` runs it: the image built offline, the
+one-shot `certs` making the lab's certificates into a volume, every service healthy over mutual
+TLS (their healthchecks too), the zenoh CLI on the host answered by every container with the
+viewer's certificate compose left in ./certs (LAB_HOST_CERTS), a client without a certificate
+and a plain-TCP client refused by the router, the simulated line experiment pushing the box onto
+the path, and a `down` that leaves a finalized, valid MCAP file in the recordings directory
+that shows it.
 
 Real engine, real image, real compose (v1 `docker-compose` or the v2 plugin); nothing mocked.
 Everything the test makes lives in a compose project with a unique name and is removed at the
@@ -15,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
 from ops.launcher import free_port
@@ -29,12 +33,19 @@ STAY_S = 5.0  # on the path this long, continuously, counts as reached
 RUN_DEADLINE_S = 180.0  # from the path put; the target settle time is 40 s
 
 
-def zenoh_cli_statuses(port: int) -> dict[str, dict]:
-    """The status of every service as the zenoh CLI on the host prints it (client mode, no multicast, JSON decoder)."""
-    zenoh = Path(os.environ.get("VIRTUAL_ENV", docker.ROOT / ".venv")) / "bin" / "zenoh"
+REFUSED_WITHIN_S = 1.0  # issue #16: a client without a certificate or over plain TCP, refused within 1 s
+
+
+def zenoh_cli_statuses(port: int, certs: Path, who: str = "viewer") -> dict[str, dict]:
+    """The status of every service as the zenoh CLI on the host prints it (client mode, no
+    multicast, JSON decoder), over mutual TLS with ``who``'s certificate."""
+    cli = Path(os.environ.get("VIRTUAL_ENV", docker.ROOT / ".venv")) / "bin" / "zenoh"
+    tls = {"root_ca_certificate": certs / "ca.pem", "enable_mtls": True,
+           "connect_certificate": certs / f"{who}.pem", "connect_private_key": certs / f"{who}.key"}
+    cfg = [a for k, v in tls.items() for a in ("--cfg", f"transport/link/tls/{k}:{json.dumps(v if v is True else str(v))}")]
     result = docker.run(
-        [str(zenoh), "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
-         "--cfg", "scouting/multicast/enabled:false", "get", "-s", "lab/service/*/status", "--decoder", "json"],
+        [str(cli), "--mode", "client", "--connect", f"tls/127.0.0.1:{port}",
+         "--cfg", "scouting/multicast/enabled:false", *cfg, "get", "-s", "lab/service/*/status", "--decoder", "json"],
         timeout=60,
     )
     statuses = {}
@@ -44,6 +55,33 @@ def zenoh_cli_statuses(port: int) -> dict[str, dict]:
             status = json.loads(line)
             statuses[status["service"]] = status
     return statuses
+
+
+def refused(port: int, certs: Path) -> dict[str, float]:
+    """Seconds until the router refuses a client over TLS that shows no certificate, and one
+    over plain TCP; fails the test if either gets a session."""
+    took = {}
+    for how, endpoint, tls in (
+        ("no_certificate", f"tls/127.0.0.1:{port}", {"root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True}),
+        ("plain_tcp", f"tcp/127.0.0.1:{port}", None),
+    ):
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        # connect/timeout_ms left at the client default (0: one try): with a timeout zenoh
+        # retries a refused handshake until it runs out (tests/test_identity.py)
+        if tls:
+            conf.insert_json5("transport/link/tls", json.dumps(tls))
+        started = time.monotonic()
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError:
+            took[how] = time.monotonic() - started
+        else:
+            session.close()
+            pytest.fail(f"the router let a client in with {how.replace('_', ' ')}")
+    return took
 
 
 def wait_on_path(node: Node, deadline_s: float) -> tuple[float, float]:
@@ -66,6 +104,26 @@ def wait_on_path(node: Node, deadline_s: float) -> tuple[float, float]:
         else:
             since = None
     pytest.fail(f"the box did not reach the path within {deadline_s:.0f} s; last truth {latest.get('box')}")
+
+
+def check_certificates(project: docker.Project, image: str, people: Path) -> None:
+    """The services' volume holds every identity, keys 0600 owned by the image's user (the
+    recorder's by LAB_UID, 1000 here too), and no CA key; the host got the people's only; the
+    image itself holds no key or certificate."""
+    volume = project.inspect("router")[0]["Mounts"]
+    source = next(m["Name"] for m in volume if m["Destination"] == "/certs")
+    listed = docker.run(["docker", "run", "--rm", "--network", "none", "-v", f"{source}:/certs:ro", "--entrypoint", "sh",
+                         image, "-c", "stat -c '%n %a %u' /certs/*"], timeout=60).stdout.split("\n")
+    files = {line.split()[0].removeprefix("/certs/"): line.split()[1:] for line in listed if line.strip()}
+    assert "ca.key" not in files and "ca.pem" in files, sorted(files)
+    for name in (*LAB_SERVICES, "operator", "viewer"):
+        assert files[f"{name}.key"] == ["600", str(docker.IMAGE_UID)], (name, files[f"{name}.key"])
+    assert sorted(p.name for p in people.glob("*.key")) == ["operator.key", "viewer.key"]
+    assert {(p.stat().st_mode & 0o777, p.stat().st_uid) for p in people.glob("*.key")} == {(0o600, docker.IMAGE_UID)}
+    ours = "/app /opt/clusterbus /home/lab /certs /state /recordings"  # what the Dockerfile makes and copies
+    baked = docker.run(["docker", "run", "--rm", "--network", "none", "--entrypoint", "sh", image, "-c",
+                        f"find {ours} \\( -name '*.key' -o -name '*.pem' \\) -print"], timeout=60).stdout
+    assert baked.strip() == "", f"the image holds keys or certificates: {baked}"
 
 
 def read_recording(directory: Path) -> dict:
@@ -92,11 +150,12 @@ def read_recording(directory: Path) -> dict:
 
 def test_docker_compose_up_runs_the_lab(compose, image, tmp_path):
     recordings = tmp_path / "recordings"  # created by the `recordings` one-shot, as on a fresh checkout
+    people = tmp_path / "certs"  # made by the `certs` one-shot: the checkout's ./certs by default
     port = free_port()
     project = docker.Project(
         compose, docker.unique_name("lab"), [docker.ROOT / "compose.yaml"],
         env={"LAB_IMAGE": image, "LAB_ROUTER_PORT": str(port), "LAB_RECORDINGS": str(recordings),
-             "LAB_SESSION": "ci"},
+             "LAB_SESSION": "ci", "LAB_HOST_CERTS": str(people)},
     )
     print(f"\n{' '.join(compose)} {docker.compose_version(compose)}; project {project.name}; router on 127.0.0.1:{port}")
     try:
@@ -105,14 +164,23 @@ def test_docker_compose_up_runs_the_lab(compose, image, tmp_path):
         healthy_s = project.wait_healthy(LAB_SERVICES, timeout_s=240)
         up_s = time.monotonic() - started
         print(f"every service healthy {up_s:.1f} s after `up` ({healthy_s:.1f} s after it returned)")
+        assert project.exit_code("certs") == 0, project.logs("certs")
+        check_certificates(project, image, people)
 
-        statuses = zenoh_cli_statuses(port)
+        statuses = zenoh_cli_statuses(port, people)
         assert set(LAB_SERVICES) <= set(statuses), f"the zenoh CLI got statuses from {sorted(statuses)}"
         assert all(statuses[s]["health"] == "ok" for s in LAB_SERVICES), {s: statuses[s]["health"] for s in LAB_SERVICES}
+        assert all(statuses[s]["config"]["bus"]["secure"] is True for s in LAB_SERVICES), \
+            {s: statuses[s]["config"]["bus"] for s in LAB_SERVICES}
         hosts = {statuses[s]["detail"]["host"] for s in LAB_SERVICES}
         assert len(hosts) == len(LAB_SERVICES), f"each service in its own container: hosts {hosts}"
+        took = refused(port, people)
+        print("refused: " + ", ".join(f"{how} in {s * 1000:.0f} ms" for how, s in took.items()))
+        assert all(s < REFUSED_WITHIN_S for s in took.values()), took
 
-        bus = BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+        # the host's `lab` as the operator, with the certificates compose left in ./certs
+        bus = BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",), transport="tls", certs_dir=people,
+                          identity="operator")
         with Node("deploy-test", bus, announce=False, handle_signals=False, connect_timeout_s=10) as node:
             reached_s, crosstrack_m = wait_on_path(node, RUN_DEADLINE_S)
         print(f"the box reached the path {reached_s:.1f} s after the lab was healthy (crosstrack {crosstrack_m:+.2f} m)")
