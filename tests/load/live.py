@@ -1,0 +1,157 @@
+"""A simulated live experiment (`lab up --sim`, the real router and services as processes on
+loopback) with a badly behaved client beside it, watched from the bus: what the radio says
+about each command's age, whether the controller ever stopped on a stale input, the run's
+metrics, the recorder's counted loss, and what the bad client itself received and lost.
+
+The run is experiment 1's line with the box started near its end (`--start`), so it completes
+in well under a minute instead of about seventy seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ops.client import person_bus
+from ops.launcher import free_port, wait_for_port
+from schemas.messages import ControlStatus, RadioFrame, ServiceStatus
+from services.bus import Node
+
+ROOT = Path(__file__).resolve().parents[2]
+SEED = 3
+START = "2.5,-5.6,0"  # the box 0.6 m below the line, 3.5 m before its end
+RUN_TIMEOUT_S = 150.0
+_RECORDER_LINE = re.compile(r"session \S+ finished: (\d+) messages, (\d+) lost")
+
+
+@dataclasses.dataclass
+class LiveRun:
+    metrics: dict
+    cmd_ages_s: list[float]
+    stale_stops: list[str]  # controller reasons naming a stale input, radio stops on a stale command
+    recorder_messages: int | None
+    recorder_lost: int | None
+    recorder_gaps: dict
+    consumer: dict | None
+    wall_s: float
+    log: str
+
+    @property
+    def cmd_age_p99_s(self) -> float:
+        return float(np.percentile(self.cmd_ages_s, 99))
+
+    def summary(self) -> str:
+        m = self.metrics
+        return (f"done {m.get('done_at_s')} s, rms {m.get('rms_crosstrack_m')} m, max force {m.get('max_force_n')} N, "
+                f"command age p99 {self.cmd_age_p99_s:.3f} s, {len(self.stale_stops)} stale stops, "
+                f"recorder {self.recorder_messages} messages {self.recorder_lost} lost, consumer {self.consumer}")
+
+
+class Watch:
+    """Radio frames and controller reasons, as any client of the lab sees them."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.cmd_ages: list[float] = []
+        self.stale: list[str] = []
+        self.status_seen = threading.Event()
+        self.done = threading.Event()  # the controller says the path is done
+        self.t0 = time.monotonic()
+
+    def on_frame(self, msg: RadioFrame, key: str) -> None:
+        with self.lock:
+            if msg.cmd_age_s is not None:  # a fresh command, or the last one repeated (keepalive) or refused
+                self.cmd_ages.append(msg.cmd_age_s)
+            if msg.reason == "stale":
+                self.stale.append(f"{time.monotonic() - self.t0:.1f} s radio: {key} stopped on a stale command")
+
+    def on_status(self, msg: ControlStatus, _key: str) -> None:
+        self.status_seen.set()
+        if msg.mode == "done":
+            self.done.set()
+        if "stale" in msg.reason:
+            with self.lock:
+                if not self.stale or not self.stale[-1].endswith(msg.reason):
+                    self.stale.append(f"{time.monotonic() - self.t0:.1f} s {msg.reason}")
+
+
+def lab_env(port: int, tmp: Path) -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                PYTHONUNBUFFERED="1", RECORDINGS_DIR=str(tmp / "recordings"), XDG_STATE_HOME=str(tmp / "state"),
+                ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", ZENOH_MODE="client", LAB_PREFIX="lab")
+
+
+def run_live(tmp: Path, consumer: list[str] | None = None, *, seed: int = SEED, start: str | None = START) -> LiveRun:
+    """One live run; ``consumer`` is the `tests.load.consumers` arguments of the client to run
+    beside it: started once the controller publishes, told to read at full speed again
+    (SIGUSR1) when the path is done, so that what it missed shows as sequence gaps in the
+    second the lab still runs, and stopped when the run is over."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    env = lab_env(port, tmp)
+    log_path = tmp / "lab.log"
+    started = time.monotonic()
+    with open(log_path, "w") as log:
+        where = ["--start", start] if start else []
+        lab = subprocess.Popen([sys.executable, "-m", "ops.cli", "up", "--sim", "--port", str(port), "--seed", str(seed),
+                                *where, "--no-figures", "--quiet"],
+                               env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        proc = None
+        gaps: dict = {}
+        watch = Watch()
+        try:
+            wait_for_port(port, 20.0, lab)
+            with Node("load-watch", person_bus(env), announce=False, handle_signals=False, connect_timeout_s=10) as node:
+                node.subscribe("radio/*/sent", RadioFrame, watch.on_frame)
+                node.subscribe("control/status", ControlStatus, watch.on_status)
+                if consumer is not None:
+                    if not watch.status_seen.wait(60.0):
+                        raise RuntimeError("the controller never published its status")
+                    proc = subprocess.Popen([sys.executable, "-m", "tests.load.consumers", *consumer], env=env, cwd=ROOT,
+                                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                    assert proc.stdout is not None
+                    if proc.stdout.readline().strip() != "ready":
+                        raise RuntimeError(f"the consumer {consumer} did not start")
+                if watch.done.wait(RUN_TIMEOUT_S) and proc is not None:
+                    proc.send_signal(signal.SIGUSR1)
+                gaps = _recorder_gaps(node) if watch.done.is_set() else {}
+                lab.wait(RUN_TIMEOUT_S)
+        finally:
+            if lab.poll() is None:
+                lab.send_signal(signal.SIGINT)
+                lab.wait(15)
+            report = None
+            if proc is not None:
+                if proc.poll() is None:
+                    os.kill(proc.pid, signal.SIGCONT)  # in case a test left it stopped
+                    proc.terminate()
+                try:
+                    out, _ = proc.communicate(timeout=20)
+                    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+                    report = json.loads(lines[-1]) if lines else None
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.communicate()
+    text = log_path.read_text()
+    metrics = [json.loads(ln) for ln in text.splitlines() if ln.startswith("{")]
+    rec = _RECORDER_LINE.search(text)
+    return LiveRun(metrics=metrics[-1] if metrics else {}, cmd_ages_s=list(watch.cmd_ages), stale_stops=list(watch.stale),
+                   recorder_messages=int(rec.group(1)) if rec else None, recorder_lost=int(rec.group(2)) if rec else None,
+                   recorder_gaps=gaps,
+                   consumer=report, wall_s=round(time.monotonic() - started, 1), log=text)
+
+
+def _recorder_gaps(node: Node) -> dict:
+    """The keys the recorder lost messages on, with how many (its status)."""
+    answers = node.get("service/recorder/status", ServiceStatus, timeout=3.0)
+    return dict(answers[0][1].detail.get("gaps", {})) if answers else {}
