@@ -2,7 +2,8 @@
 shows it, measured against the topic list (`schemas/topics.toml`, the one list of keys).
 
 `topics` listens to everything under the prefix for a few seconds and prints each key seen with
-its measured rate beside the expected one (and the stream keys that stayed silent). `echo`
+its measured rate beside the expected one, its quality of service (congestion control, priority,
+express) and who may write it (and the stream keys that stayed silent). `echo`
 prints messages as they arrive, checked against their schema. `hz` measures a key's rate from
 arrival times on this machine's monotonic clock and, separately, from the messages' own `t`
 stamps (so bunching on the way does not fake jitter — ros2cli#871), with interval statistics
@@ -25,6 +26,7 @@ import zenoh
 from ops import CommandError
 from ops.client import cli_node
 from schemas import codec, key_matches, topic_for_key, topics
+from services.bus.qos import key_qos
 from services.recorder.gaps import SequenceGaps
 
 RATE_TOLERANCE = 0.2  # within ±20 % of the topic list's rate counts as ok
@@ -145,6 +147,7 @@ def topic_rows(meters: dict[str, RateMeter], now_s: float) -> list[dict]:
             "lost": stats["lost"],
             "schema": topic.schema if topic else None,
             "writers": list(topic.writers) if topic else [],
+            "qos": key_qos(key).text(),  # how its samples travel (topics.toml [qos])
             "state": classify(stats["rate_hz"], expected, topic is not None),
         })
     return rows
@@ -181,11 +184,11 @@ def cmd_topics(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"seconds": args.seconds, "keys": rows, "silent": silent}, indent=2))
     else:
-        table = [("key", "rate Hz", "expected", "msgs", "lost", "state", "writers")]
+        table = [("key", "rate Hz", "expected", "msgs", "lost", "state", "qos", "writers")]
         for r in rows:
             table.append((f"{prefix}/{r['key']}", "-" if r["rate_hz"] is None else f"{r['rate_hz']:.2f}",
                           "-" if not r["expected_hz"] else f"{r['expected_hz']:g}", str(r["messages"]),
-                          str(r["lost"]), r["state"], writers_text(r["writers"])))
+                          str(r["lost"]), r["state"], r["qos"], writers_text(r["writers"])))
         widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
         for row in table:
             print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())

@@ -145,3 +145,11 @@ def test_publishers_puts_and_replies_carry_their_keys_qos(lab):
                    "lab/pose/bench-qos2": (C.DROP, P.DATA_HIGH, False), "lab/estop": (C.BLOCK, P.REAL_TIME, True)}
 
 
+
+
+def test_lab_topics_shows_each_keys_qos():
+    from ops.topics import RateMeter, topic_rows
+
+    meters = {"pose/box": RateMeter(), "estop": RateMeter(), "test/unlisted": RateMeter()}
+    rows = {r["key"]: r["qos"] for r in topic_rows(meters, 0.0)}
+    assert rows == {"pose/box": "drop data_high express", "estop": "block real_time express", "test/unlisted": "block data"}
