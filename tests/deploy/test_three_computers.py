@@ -1,8 +1,11 @@
 """The lab split over three computers, and what happens when parts of it fail.
 
 Each lab computer is its own compose project from ops/deploy/computerN.yaml with its env file
-(as deployed; only host names and device URLs are overridden from the shell), so its router and
-services share a private network. The three routers are also on a `lan` network with the
+(as deployed; only host names, device URLs and the certificates' directory are overridden from
+the shell), so its router and services share a private network. Secure, as deployed: the lab's
+CA is made once on the host (`lab certs init`), each computer gets its bundle (`lab certs bundle
+computerN --host computerN`, handed to uid 1000) mounted read-only, and the routers link over
+mutual TLS, each checking the others' certificates against the names it dials. The three routers are also on a `lan` network with the
 aliases computer1..3 and link to each other by those names. The simulator plays the devices: it
 sits on each computer's network as `devices` (the DART hub on the LAN for computer 1, the force
 modem on computer 2's USB, the radio modem on computer 3's) and follows the circle of
@@ -89,9 +92,29 @@ class RadioWatch:
         return first
 
 
-def client(port: int) -> Node:
-    bus = BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+def client(port: int, certs) -> Node:
+    """The test on the host as the operator, with the certificate from the lab's CA directory."""
+    bus = BusSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",), transport="tls", certs_dir=certs,
+                      identity="operator")
     return Node("fault-test", bus, announce=False, handle_signals=False, connect_timeout_s=20).__enter__()
+
+
+def lab_certificates(tmp_path) -> tuple:
+    """As docs/deploy.md says: the CA and every identity made once, here on the host; each
+    computer's bundle (its services and the people, its router naming it) and the devices'
+    (the simulator's identity), each handed to the image's user. The CA directory and the
+    bundles' paths."""
+    ca = tmp_path / "lab-ca"
+    docker.lab_certs("init", "--dir", str(ca))
+    bundles = {}
+    for n in COMPUTERS:
+        bundles[n] = tmp_path / f"computer{n}-certs"
+        docker.lab_certs("bundle", f"computer{n}", "--host", f"computer{n}", "--dir", str(ca), "--out", str(bundles[n]))
+    bundles["devices"] = tmp_path / "devices-certs"
+    docker.lab_certs("bundle", "sim", "--dir", str(ca), "--out", str(bundles["devices"]))
+    for directory in bundles.values():
+        docker.give_to_image_user(directory)
+    return ca, bundles
 
 
 def wait_mode(node: Node, mode: str, timeout_s: float) -> float:
@@ -158,6 +181,7 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
     base = docker.unique_name("c")
     lan, devices = f"{base}lan", f"{base}devices"
     ports = {n: free_port() for n in COMPUTERS}
+    ca, bundles = lab_certificates(tmp_path)
     env = {
         "LAB_IMAGE": image,
         "LAB_ROUTER_BIND": "127.0.0.1",
@@ -173,7 +197,8 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
     }
     projects = {
         n: docker.Project(compose, f"{base}{n}", [DEPLOY / f"computer{n}.yaml"],
-                          env={**env, "LAB_ROUTER_PORT": str(ports[n])}, env_file=DEPLOY / f"computer{n}.env")
+                          env={**env, "LAB_ROUTER_PORT": str(ports[n]), "LAB_CERTS": str(bundles[n])},
+                          env_file=DEPLOY / f"computer{n}.env")
         for n in COMPUTERS
     }
     nodes: list[Node] = []
@@ -192,21 +217,24 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
                        for n in COMPUTERS}
             for n, router in routers.items():
                 docker.run(["docker", "network", "connect", "--alias", f"computer{n}", lan, router], timeout=60)
-            router2_name = projects[2].inspect("router")[0]["Name"].lstrip("/")
+            # the simulator joins the bus through computer 2's router, by the LAN name its
+            # certificate carries (`router` would be ambiguous on three networks)
             docker.run(["docker", "run", "-d", "--name", devices, "--init", "--label", f"clusterbus.test={base}",
                         "--network", f"{base}2_default", "--network-alias", "devices",
+                        "-v", f"{bundles['devices']}:/certs:ro",
                         "-e", "LAB_SERVICE=sim", "-e", "SIM_HOST=0.0.0.0", "-e", "SIM_SCENARIO=circle",
-                        "-e", "SIM_SEED=1", "-e", f"ZENOH_CONNECT=tcp/{router2_name}:7447", image], timeout=60)
+                        "-e", "SIM_SEED=1", "-e", "ZENOH_CONNECT=tcp/computer2:7447", image], timeout=60)
             for n in (1, 3):
                 docker.run(["docker", "network", "connect", "--alias", "devices", f"{base}{n}_default", devices],
                            timeout=60)
+            docker.run(["docker", "network", "connect", lan, devices], timeout=60)
             for up in ups:
                 up.result()
         for n, p in projects.items():
             p.wait_healthy(COMPUTERS[n], timeout_s=240)
         print(f"\nthree computers healthy {time.monotonic() - started:.1f} s after `up`")
 
-        node1, node2, node3 = (client(ports[n]) for n in (1, 2, 3))
+        node1, node2, node3 = (client(ports[n], ca) for n in (1, 2, 3))
         nodes += [node1, node2, node3]
         router_links = wait_for(lambda: (lambda links: links if sorted(links.values()) == [2, 2, 2] else None)(
             {s.detail["host"]: s.detail.get("linked_routers") for s in statuses(node2, "service/router/status", 2.0)}), 30,
