@@ -21,6 +21,8 @@ from ops.registry import SERVICES
 from services import identity
 from services.identity import IdentityError
 
+CONNECT_TIMEOUT_S = 3.0  # a config for a person's tool: a missing router is an error within seconds
+
 DEPLOY = Path(__file__).resolve().parent / "deploy"
 COMPUTER = re.compile(r"^computer[0-9]+$")
 PEOPLE = ("operator", "viewer")  # in every computer's bundle: its router admits only the people it holds
@@ -148,6 +150,25 @@ def cmd_bundle(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_zenoh_config(args: argparse.Namespace) -> int:
+    """A zenoh config file presenting NAME's certificate, for the zenoh CLI or any zenoh program."""
+    from services.bus import BusSettings
+
+    directory = _dir(args).resolve()  # the file names the certificates wherever it is used from
+    try:
+        identity.check_identity(directory, args.name)
+    except IdentityError as exc:
+        raise CommandError(str(exc)) from None
+    bus = BusSettings.from_env({"ZENOH_CONNECT": args.connect, "LAB_CERTS_DIR": str(directory), "LAB_IDENTITY": args.name})
+    text = str(bus.zenoh_config(int(CONNECT_TIMEOUT_S * 1000), name=args.name)) + "\n"  # paths to the files, no key
+    if args.out is None:
+        print(text, end="")
+        return 0
+    Path(args.out).expanduser().write_text(text)
+    print(f"wrote {args.out}: {args.name}'s certificate to {bus.describe()['connect'][0]} (zenoh --config {args.out} ...)")
+    return 0
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("certs", help="the lab's certificate authority and identities")
     verbs = p.add_subparsers(dest="verb", metavar="VERB", required=True)
@@ -171,10 +192,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     bundled.add_argument("--out", required=True, metavar="DIR", help="the bundle's directory (made 0700 if absent)")
     bundled.add_argument("--host", action="append", metavar="NAME",
                          help="the computer's host name or address, for its router's certificate (repeatable)")
-    for q in (init, issue, listing, check, bundled):
+    zconf = verbs.add_parser("zenoh-config", help="a zenoh config file presenting an identity (for the zenoh CLI)")
+    zconf.add_argument("name", help="the identity to present, e.g. viewer")
+    zconf.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the router (default tcp/127.0.0.1:7447; carried over TLS)")
+    zconf.add_argument("--out", metavar="FILE", help="write it here (name it .json5) instead of printing it")
+    for q in (init, issue, listing, check, bundled, zconf):
         q.add_argument("--dir", help="the certificates directory (default LAB_CERTS_DIR, or <state dir>/certs)")
     init.set_defaults(func=cmd_init)
     issue.set_defaults(func=cmd_issue)
     listing.set_defaults(func=cmd_list)
     check.set_defaults(func=cmd_check)
     bundled.set_defaults(func=cmd_bundle)
+    zconf.set_defaults(func=cmd_zenoh_config)

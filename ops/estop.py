@@ -16,7 +16,7 @@ import time
 import uuid
 
 from ops import CommandError
-from ops.client import cli_node
+from ops.client import check_allowed, cli_node
 from schemas.messages import EStop
 from services.estop import MAX_AHEAD_S
 
@@ -31,6 +31,7 @@ def cmd_estop(args: argparse.Namespace) -> int:
     source = f"lab-cli@{socket.gethostname()}"[:64]
     with cli_node() as node:
         if args.release:
+            check_allowed(node, "estop/release", "release the e-stop")
             return _release(node, (args.reason or "released from the command line")[:256], source)
         return _engage(node, (args.reason or "operator e-stop from the command line")[:256], source)
 

@@ -22,7 +22,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from ops import CommandError
+from ops.client import person_bus
 from ops.registry import LAB_UP, SERVICES, service_main
+from services import identity
 from services.bus import BusSettings, Node
 
 STOP_GRACE_S = 3.0  # services promise to exit within 2 s of SIGTERM
@@ -84,6 +86,7 @@ class Stack:
         return env
 
     def start_router(self) -> Child:
+        self.make_certificates()
         env = self.child_env({"ZENOH_LISTEN": self.endpoint})
         del env["ZENOH_CONNECT"]
         child = self.start("router", env=env, raw_env=True)
@@ -122,11 +125,24 @@ class Stack:
         with self._print_lock:
             print(f"{name:<10}| {text}", file=self.out, flush=True)
 
-    def client_settings(self) -> BusSettings:
-        """How the launcher itself joins its lab: as its children do (LAB_TRANSPORT and the
-        certificates from its environment), presenting the operator's certificate under tls."""
+    def make_certificates(self) -> None:
+        """Secure (the default), the lab's CA and identities on first use, in LAB_CERTS_DIR."""
         bus = BusSettings.from_env(self.child_env())
-        return dataclasses.replace(bus, identity=bus.identity or "operator") if bus.secure else bus
+        if not bus.secure:
+            return
+        try:
+            made_ca, _issued = identity.first_use(bus.certs_dir, SERVICES, hostname=socket.gethostname())
+        except identity.IdentityError as exc:
+            raise CommandError(str(exc)) from None
+        if made_ca:
+            self.say("lab", f"made the lab's certificates in {bus.certs_dir} (first use; `lab certs list` shows them)")
+
+    def client_settings(self, who: str | None = None) -> BusSettings:
+        """How the launcher (or a test) joins its lab: as its children do, LAB_TRANSPORT and the
+        certificates from its environment, presenting ``who``'s certificate (default the
+        operator's, like every `lab` command)."""
+        bus = person_bus(self.child_env())
+        return dataclasses.replace(bus, identity=who) if who and bus.secure else bus
 
     def wait_alive(self, names: list[str], timeout_s: float = 20.0) -> None:
         """Block until every named service has declared its liveliness token."""

@@ -35,7 +35,7 @@ from ops.registry import LAB_UP
 from ops.scenario_flags import build_scenario, check_scenario
 from schemas.messages import ControlStatus, Force, Pose2D
 from schemas.messages import Path as PathMessage
-from services.bus import BusSettings, Node
+from services.bus import Node
 from services.bus.settings import env_path
 
 DEVICES = ("uwb", "force", "radio")
@@ -213,7 +213,7 @@ def _experiment(stack: Stack, scenario, args: argparse.Namespace, stop: threadin
 
     path = path_from_message(scenario.path)
     watch = LiveWatch(path)
-    bus = BusSettings(mode="client", connect=(stack.endpoint,), prefix=stack.prefix)
+    bus = stack.client_settings()
     with Node("lab-sim-run", bus, announce=False, handle_signals=False, connect_timeout_s=5) as node:
         for body in ("box", "robot1", "robot2"):
             node.subscribe(f"sim/truth/{body}", Pose2D, watch.on_truth)

@@ -12,7 +12,7 @@ import math
 import time
 
 from ops import CommandError
-from ops.client import cli_node
+from ops.client import check_allowed, cli_node
 from schemas.messages import ControlParams, ServiceStatus
 from services.bus import QueryError
 
@@ -90,6 +90,7 @@ def cmd_params(args: argparse.Namespace) -> int:
         raise CommandError("params set: give at least one NAME=VALUE")
     wanted = parse_assignments(args.assignments, "params set")
     with cli_node() as node:
+        check_allowed(node, "control/params", "change the controller's parameters")
         before = get_params(node, args.timeout)
         unknown = sorted(set(wanted) - set(before.values))
         if unknown:

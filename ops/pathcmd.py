@@ -15,7 +15,7 @@ import re
 import time
 
 from ops import CommandError
-from ops.client import cli_node
+from ops.client import check_allowed, cli_node
 from ops.params import controller_reason
 from schemas import codec
 from schemas.messages import Path
@@ -107,6 +107,7 @@ def cmd_path(args: argparse.Namespace) -> int:
         return 0
     wanted = build_path(args)
     with cli_node() as node:
+        check_allowed(node, "control/path", "set the path")
         current_path(node, args.timeout)  # somebody must be there to take it
         node.put("control/path", wanted)
         deadline = time.monotonic() + CONFIRM_S

@@ -12,7 +12,7 @@ import socket
 import time
 
 from ops import CommandError
-from ops.client import cli_node
+from ops.client import check_allowed, cli_node
 from ops.params import parse_assignments
 from schemas import codec
 from schemas.messages import RecorderControl, RecorderSessions
@@ -21,6 +21,8 @@ from services.recorder.naming import check_name
 
 
 def _ask(node, msg: RecorderControl | None, timeout: float) -> RecorderSessions:
+    if msg is not None:
+        check_allowed(node, "recorder/control", f"{msg.action} a recording", ask=True)
     try:
         answers = node.get("recorder/control", RecorderSessions, timeout=timeout, payload=msg)
     except QueryError as exc:

@@ -6,7 +6,9 @@ their recorded spacing divided by `--rate`, and a progress bar on stderr.
 readings), so the uwb, force and controller services downstream reprocess them as live data.
 A truncated recording replays what it holds and says where it broke off; a file that is not a
 clusterbus recording is refused with the reason. Safety: motion commands and e-stops are never
-replayed unless `--include-commands` is given, and with a radio service alive (real robots may
+replayed unless `--include-commands` is given; on a secure lab replay presents the `replay`
+identity, whom the access control lets put the recorded data keys only (never a command, an
+e-stop, a path or gains, whatever the flags); and with a radio service alive (real robots may
 be listening) replay refuses to start unless `--force`. Messages go out exactly as recorded
 (their own `t` and `seq`), each checked against its schema first.
 """
@@ -15,18 +17,26 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ops import CommandError
-from ops.client import cli_node
+from ops.client import cli_node, refusal
 from schemas import codec, key_matches, topics
+from services.bus.qos import Qos
 from services.recordings import Channel, RecordedMessage, RecordingError, open_recording
 
 REORDER_WINDOW_NS = 2_000_000_000  # a message may sit up to 2 s of log time out of file order
 COMMAND_KEYS = ("cmd/*", "estop", "estop/release", "force/*/tare", "recorder/control")  # never replayed by default
 PROGRESS_EVERY_S = 0.2
+# One lane for every key, lossless: a replay keeps the file's order across keys (each key's own
+# priority would let a real-time key overtake the data recorded before it) and never jumps ahead
+# of a live lab's traffic.
+REPLAY_QOS = Qos("block", "data", express=False)
+REPLAY_IDENTITY = "replay"  # may put the recorded data keys, never a command, e-stop or control (topics.toml)
 
 
 def raw_sensor_keys() -> tuple[str, ...]:
@@ -46,6 +56,7 @@ class Selection:
     prefix: str
     patterns: tuple[str, ...] | None  # relative; None = every bus key
     include_commands: bool
+    refused: Callable[[str], str | None] = lambda _key: None  # why the access control drops a put on a key
     skipped: dict[str, str] = field(default_factory=dict)  # topic -> reason
     recorded: set[str] = field(default_factory=set)  # bus keys in the file
 
@@ -63,6 +74,9 @@ class Selection:
             return None
         if not self.include_commands and any(key_matches(p, key) for p in COMMAND_KEYS):
             self.skipped[ch.topic] = "a command or e-stop (use --include-commands)"
+            return None
+        if (why := self.refused(key)) is not None:
+            self.skipped[ch.topic] = f"the access control refuses it ({why})"
             return None
         if ch.schema_name not in codec.message_types():
             self.skipped[ch.topic] = f"schema {ch.schema_name or 'none'} is not one this version knows"
@@ -165,7 +179,7 @@ def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns:
         except codec.MessageError:
             counts["invalid"] += 1
             return
-        node.put(keys[m.channel.id], msg)
+        node.put(keys[m.channel.id], msg, qos=REPLAY_QOS)
         counts["sent"] += 1
         counts["keys"].add(keys[m.channel.id])
         progress.show((m.log_time_ns - origin_ns) / 1e9, counts["sent"], loop)
@@ -210,7 +224,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     started = time.monotonic()
     loop = 0
     interrupted = False
-    with cli_node() as node:
+    with cli_node(env={"LAB_IDENTITY": REPLAY_IDENTITY, **os.environ}) as node:
+        selection.refused = lambda key: refusal(node.settings, key)
         alive = node.alive(timeout=1.0)
         if "radio" in alive and not args.force:
             raise CommandError("a radio service is alive: replayed data could drive real robots through the "

@@ -34,6 +34,7 @@ class Topic:
     schema: str | None = None
     writers: tuple[str, ...] = ()
     answered_by: tuple[str, ...] = ()
+    asked_by: tuple[str, ...] = ()  # () = everyone may ask; else a get on it acts, and only these may
 
 
 def _files():
@@ -72,6 +73,11 @@ def services() -> tuple[str, ...]:
     return tuple(_topic_file().get("services", ()))
 
 
+def tools() -> tuple[str, ...]:
+    """The identities of programs that write data keys but are not services (`lab replay`)."""
+    return tuple(_topic_file().get("tools", ()))
+
+
 @functools.cache
 def topics() -> tuple[Topic, ...]:
     """Every key expression of the bus, in file order."""
@@ -80,14 +86,14 @@ def topics() -> tuple[Topic, ...]:
 
 def parse_topics(data: dict) -> tuple[Topic, ...]:
     """The topics of a parsed topics.toml; ValueError naming the entry on anything wrong."""
-    known = (*data.get("services", ()), OPERATOR, EVERYONE, SELF)
+    known = (*data.get("services", ()), *data.get("tools", ()), OPERATOR, EVERYONE, SELF)
     out = []
     for i, entry in enumerate(data.get("topic", [])):
         where = f"topics.toml entry {i} ({entry.get('key', '?')})"
         if "writers" not in entry:
             raise ValueError(f"{where}: no writers (who may put it: a service, {OPERATOR!r}, {EVERYONE!r}, "
                              f"or [] for a key only answered)")
-        lists = {f: entry.get(f, []) for f in ("writers", "answered_by")}
+        lists = {f: entry.get(f, []) for f in ("writers", "answered_by", "asked_by")}
         for field, names in lists.items():
             if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
                 raise ValueError(f"{where}: {field} must be a list of names")
@@ -109,6 +115,8 @@ def parse_topics(data: dict) -> tuple[Topic, ...]:
             raise ValueError(f"{where}: a queryable has no writers and needs answered_by")
         if topic.kind == "liveliness" and topic.answered_by:
             raise ValueError(f"{where}: a liveliness key is not answered")
+        if topic.asked_by and ("*" in topic.key or EVERYONE in topic.asked_by or not topic.answered_by):
+            raise ValueError(f"{where}: asked_by needs a key without wildcards, answered, and not {EVERYONE!r}")
         if SELF in topic.writers + topic.answered_by and topic.key.count("*") != 1:
             raise ValueError(f"{where}: {SELF!r} needs exactly one `*` in the key (the service's name)")
         out.append(topic)

@@ -79,8 +79,11 @@ def check_name(name: str) -> None:
 
 
 def lab_identities(services: Iterable[str]) -> dict[str, str]:
-    """name -> role of every identity the lab needs: each service, then `operator` and `viewer`."""
-    out = {name: "service" for name in services}
+    """name -> role of every identity the lab needs: each service, each tool of the topic list
+    (`replay`, a program with a service's role), then `operator` and `viewer`."""
+    from schemas import tools
+
+    out = {name: "service" for name in (*services, *tools())}
     out.update(operator="operator", viewer="viewer")
     return out
 
@@ -207,6 +210,15 @@ def init(directory: Path, services: Iterable[str], *, hostname: str, hosts: Iter
     return made_ca, issued
 
 
+def first_use(directory: Path, services: Iterable[str], *, hostname: str) -> tuple[bool, list[str]]:
+    """``init`` where there is no CA yet or this machine holds the CA's key; nothing on a
+    machine given only its bundle (the CA's certificate, no key), whose identities come from
+    the machine that issues them."""
+    if cert_path(directory, CA_NAME).exists() and not key_path(directory, CA_NAME).exists():
+        return False, []
+    return init(directory, services, hostname=hostname)
+
+
 def _read(path: Path, what: str) -> bytes:
     try:
         with open(path, "rb") as f:
@@ -263,10 +275,11 @@ def _stamp(t: dt.datetime) -> str:
     return t.strftime("%Y-%m-%d %H:%M UTC")
 
 
-def check_identity(directory: Path, name: str, *, now: dt.datetime | None = None) -> Identity:
+def check_identity(directory: Path, name: str, *, now: dt.datetime | None = None, need_key: bool = True) -> Identity:
     """Everything a TLS handshake would refuse, found before the service starts: the CA and the
     identity's certificate present, readable and in their validity, the certificate signed by
-    the lab CA and issued to ``name``, and the key the certificate's. Raises IdentityError."""
+    the lab CA and issued to ``name``, and (``need_key``) the key the certificate's. Raises
+    IdentityError."""
     now = _now(now)
     directory = Path(directory)
     ca_file, cert_file, key_file = cert_path(directory, CA_NAME), cert_path(directory, name), key_path(directory, name)
@@ -283,6 +296,8 @@ def check_identity(directory: Path, name: str, *, now: dt.datetime | None = None
         raise IdentityError(f"{cert_file}: certificate is issued to {found.name!r}, not {name!r}")
     if found.role not in ROLES:
         raise IdentityError(f"{cert_file}: certificate has no lab role (OU {found.role!r}; one of {', '.join(ROLES)})")
+    if not need_key:
+        return found
     key = _load_key(key_file)
     if _public_der(key.public_key()) != _public_der(cert.public_key()):
         raise IdentityError(f"{key_file}: private key does not match the certificate {cert_file}")
@@ -311,15 +326,16 @@ class Listed:
     problem: str | None
 
 
-def list_identities(directory: Path, *, now: dt.datetime | None = None) -> list[Listed]:
-    """Every identity in ``directory`` (by its certificate file), in name order."""
+def list_identities(directory: Path, *, now: dt.datetime | None = None, need_keys: bool = True) -> list[Listed]:
+    """Every identity in ``directory`` (by its certificate file), in name order; without
+    ``need_keys`` a certificate alone is enough (what a router needs to know a person)."""
     out = []
     for cert_file in sorted(Path(directory).glob("*.pem")):
         name = cert_file.stem
         if name == CA_NAME or not NAME.match(name):
             continue
         try:
-            found = check_identity(directory, name, now=now)
+            found = check_identity(directory, name, now=now, need_key=need_keys)
             out.append(Listed(name, found.role, found.not_after, None))
         except IdentityError as exc:
             try:

@@ -1,10 +1,17 @@
 """Test harness: a real zenoh router on a free loopback port per test, real service processes
-started against it, and a client node for the test to talk through. No mocked zenoh."""
+started against it, and a client node for the test to talk through. No mocked zenoh.
+
+The lab is secure as it is by default: mutual TLS with one set of lab certificates for the whole
+run (in LAB_CERTS_DIR) and the router's access control, so a test's
+client presents an identity (``lab.client(who=...)``: the operator unless it plays a service).
+Tests marked ``plain_tcp`` get plain TCP with no access control: the bus layer's own tests,
+whose made-up services have no identity."""
 
 from __future__ import annotations
 
 import os
 import shutil
+import socket
 import sys
 import tempfile
 from pathlib import Path
@@ -12,7 +19,9 @@ from pathlib import Path
 import pytest
 
 from ops.launcher import Stack, free_port
-from services.bus import BusSettings, Node
+from ops.registry import SERVICES
+from services import identity
+from services.bus import Node
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -20,11 +29,11 @@ ROOT = Path(__file__).resolve().parent.parent
 class Lab:
     """A router plus whatever services a test starts, all stopped at teardown."""
 
-    def __init__(self) -> None:
+    def __init__(self, transport: str = "tls") -> None:
         # each test's services keep their state files (tares, the e-stop latch) to themselves
         self.state_dir = tempfile.mkdtemp(prefix="clusterbus-test-state-")
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                   XDG_STATE_HOME=self.state_dir)
+                   XDG_STATE_HOME=self.state_dir, LAB_TRANSPORT=transport)
         self.log_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"clusterbus-test-{os.getpid()}-{free_port()}.log"
         self._log = open(self.log_path, "w")
         self.stack = Stack(port=free_port(), env=env, out=self._log)
@@ -38,10 +47,11 @@ class Lab:
             self.stack.wait_alive([name])
         return child
 
-    def client(self, name: str = "test-client") -> Node:
-        """A client session for the test itself (announces nothing)."""
-        bus = BusSettings(mode="client", connect=(self.endpoint,), prefix=self.stack.prefix)
-        node = Node(name, bus, announce=False, handle_signals=False, connect_timeout_s=5).__enter__()
+    def client(self, name: str = "test-client", *, who: str | None = None, announce: bool = False) -> Node:
+        """A client session for the test itself, presenting ``who``'s certificate (default the
+        operator's); ``announce`` declares its liveliness token and status as ``name``."""
+        bus = self.stack.client_settings(who)
+        node = Node(name, bus, announce=announce, handle_signals=False, connect_timeout_s=5).__enter__()
         self._nodes.append(node)
         return node
 
@@ -58,10 +68,14 @@ class Lab:
         return statuses
 
 
+def _transport(request) -> str:
+    return "tcp" if request.node.get_closest_marker("plain_tcp") else "tls"
+
+
 @pytest.fixture
-def lab():
+def lab(request):
     """A fresh router on a free port; services stopped (SIGTERM) at the end of the test."""
-    lab = Lab()
+    lab = Lab(_transport(request))
     lab.stack.start_router()
     yield lab
     lab.close()
@@ -69,9 +83,9 @@ def lab():
 
 
 @pytest.fixture
-def lab_without_router():
+def lab_without_router(request):
     """Like ``lab`` but the test starts the router itself (to test waiting for it)."""
-    lab = Lab()
+    lab = Lab(_transport(request))
     yield lab
     lab.close()
     lab.log_path.unlink(missing_ok=True)
@@ -82,6 +96,8 @@ def pytest_configure(config):
     a directory of this run, never to the user's ~/.local/state."""
     state = tempfile.mkdtemp(prefix="clusterbus-test-state-")
     os.environ["XDG_STATE_HOME"] = state
+    certs = os.environ["LAB_CERTS_DIR"] = os.path.join(state, "certs")  # outlives each test's own state dir
+    identity.init(Path(certs), SERVICES, hostname=socket.gethostname())
     config.add_cleanup(lambda: shutil.rmtree(state, ignore_errors=True))
 
 

@@ -18,13 +18,14 @@ import zenoh
 import schemas
 from ops.launcher import free_port
 from ops.registry import SERVICES
-from services.router.acl import EVERY_IDENTITY, access_control, writers_table
+from services.router.acl import EVERY_IDENTITY, access_control, may_put, writers_of, writers_table
 
 ROOT = Path(__file__).resolve().parent.parent
 TOPICS = schemas.topics()
 SERVICE_NAMES = schemas.services()
-ACL = access_control(TOPICS, services=SERVICE_NAMES)
-IDENTITIES = (*SERVICE_NAMES, "operator", "viewer")
+TOOLS = schemas.tools()
+ACL = access_control(TOPICS, services=SERVICE_NAMES, tools=TOOLS)
+IDENTITIES = (*SERVICE_NAMES, *TOOLS, "operator", "viewer")
 
 
 def _subjects(acl: dict, cn: str) -> set[str]:
@@ -34,19 +35,20 @@ def _subjects(acl: dict, cn: str) -> set[str]:
 def allowed(acl: dict, cn: str, message: str, flow: str, key: str) -> bool:
     """Whether zenoh lets ``message`` with concrete ``key`` pass ``flow`` for a link whose
     certificate has common name ``cn``: deny by default, allow when a policy of one of the
-    subjects the CN matches has an allow rule for it (the generator writes no deny rules)."""
+    subjects the CN matches has an allow rule for it, unless one has a deny rule for it (deny wins,
+    as a real router showed)."""
     assert acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
     subjects = _subjects(acl, cn)
+    verdicts = set()
     for policy in acl["policies"]:
         if not subjects & set(policy["subjects"]):
             continue
         for rule in map(rules.__getitem__, policy["rules"]):
-            assert rule["permission"] == "allow"
             if message in rule["messages"] and flow in rule["flows"] and any(
                     schemas.key_matches(k, key) for k in rule["key_exprs"]):
-                return True
-    return False
+                verdicts.add(rule["permission"])
+    return verdicts == {"allow"}
 
 
 def concrete(key: str) -> list[str]:
@@ -85,6 +87,20 @@ def test_every_topics_writers_and_nobody_else_may_put_it():
                 assert got == {cn for cn in (*IDENTITIES, "rogue") if allowed(ACL, cn, "delete", "ingress", f"lab/{key}")}
 
 
+def test_the_tools_check_agrees_with_the_generated_access_control():
+    """may_put (what `lab` commands and replay check) against the model of the real ACL."""
+    roles = {**{n: "service" for n in (*SERVICE_NAMES, *TOOLS)}, "operator": "operator", "viewer": "viewer"}
+    for topic in TOPICS:
+        if topic.kind == "liveliness":
+            continue
+        for key in concrete(topic.key):
+            for cn, role in roles.items():
+                if cn != "router":  # the routers' own certificate passes everything on
+                    assert may_put(TOPICS, key, cn, role) == allowed(ACL, cn, "put", "ingress", f"lab/{key}"), (key, cn)
+    assert writers_of(TOPICS, "estop/release") == ["operator"]
+    assert not may_put(TOPICS, "cmd/robot1", "replay", "service") and may_put(TOPICS, "pose/box", "replay", "service")
+
+
 def test_put_rules_name_each_key_for_exactly_its_writers():
     """Structurally: the put rules that list a topic's key belong to its writers' subjects."""
     rules = {r["id"]: r for r in ACL["rules"]}
@@ -120,6 +136,13 @@ def test_viewer_may_put_only_the_estop_engage_and_operator_no_command():
     assert not allowed(ACL, "controller", "put", "ingress", "lab/estop/release")
 
 
+def test_only_an_operator_may_ask_a_get_that_acts():
+    for cn in (*IDENTITIES, "rogue"):
+        may = allowed(ACL, cn, "query", "ingress", "lab/recorder/control")
+        assert may == (cn in ("operator", "router")), cn  # a router link passes an operator's ask on
+        assert allowed(ACL, cn, "query", "ingress", "lab/recorder/sessions") == (cn != "rogue")
+
+
 def test_only_the_named_service_answers_its_keys_and_holds_its_token():
     for name in SERVICE_NAMES:
         for cn in (*IDENTITIES, "rogue"):
@@ -150,7 +173,7 @@ def test_routers_pass_everything_on_and_the_prefix_is_a_parameter():
     """Linked routers match the routers subject, else deny by default drops every message
     between them (rmw_zenoh#468). By default that is the router service's own CN."""
     assert [s["cert_common_names"] for s in ACL["subjects"] if s["id"] == "routers"] == [["router"]]
-    acl = access_control(TOPICS, services=SERVICE_NAMES, prefix="lab2", routers=("router", "router-b"))
+    acl = access_control(TOPICS, services=SERVICE_NAMES, tools=TOOLS, prefix="lab2", routers=("router", "router-b"))
     for message in ("put", "declare_queryable", "liveliness_token", "reply"):
         for flow in ("ingress", "egress"):
             assert allowed(acl, "router-b", message, flow, "lab2/cmd/robot1")
@@ -160,14 +183,14 @@ def test_routers_pass_everything_on_and_the_prefix_is_a_parameter():
 
 
 def test_output_is_deterministic_sorted_and_has_no_empty_subject():
-    again = access_control(reversed(TOPICS), services=tuple(reversed(SERVICE_NAMES)))
+    again = access_control(reversed(TOPICS), services=tuple(reversed(SERVICE_NAMES)), tools=TOOLS)
     assert json.dumps(again) == json.dumps(ACL)
     for rule in ACL["rules"]:
         assert rule["key_exprs"] == sorted(rule["key_exprs"])
     ids = [r["id"] for r in ACL["rules"]]
     assert len(ids) == len(set(ids)) and len(json.dumps(ACL)) < 8000
     # zenoh matches a subject with no attributes against every link: a role nobody holds is left out
-    nobody = access_control(TOPICS, services=SERVICE_NAMES, viewers=(), operators=())
+    nobody = access_control(TOPICS, services=SERVICE_NAMES, tools=TOOLS, viewers=(), operators=())
     assert all(s["cert_common_names"] for s in nobody["subjects"])
     assert {"viewer", "operator"}.isdisjoint(s["id"] for s in nobody["subjects"])
     assert not allowed(nobody, "operator", "put", "ingress", "lab/control/path")
@@ -177,10 +200,10 @@ def test_output_is_deterministic_sorted_and_has_no_empty_subject():
 
 def test_people_are_checked_against_services():
     with pytest.raises(ValueError, match="both service and viewer"):
-        access_control(TOPICS, services=SERVICE_NAMES, viewers=("controller",))
+        access_control(TOPICS, services=SERVICE_NAMES, tools=TOOLS, viewers=("controller",))
     with pytest.raises(ValueError, match="may not be named"):
-        access_control(TOPICS, services=(*SERVICE_NAMES, "viewer"))
-    acl = access_control(TOPICS, services=SERVICE_NAMES, operators=("operator", "alice"), viewers=("viewer", "bob"))
+        access_control(TOPICS, services=(*SERVICE_NAMES, "viewer"), tools=TOOLS)
+    acl = access_control(TOPICS, services=SERVICE_NAMES, tools=TOOLS, operators=("operator", "alice"), viewers=("viewer", "bob"))
     assert allowed(acl, "alice", "put", "ingress", "lab/control/path")
     assert allowed(acl, "bob", "put", "ingress", "lab/estop")
     assert not allowed(acl, "bob", "put", "ingress", "lab/estop/release")

@@ -1,4 +1,5 @@
-"""The bus layer through a real router with a real service process (tests/support/echo.py)."""
+"""The bus layer through a real router with a real service process (tests/support/echo.py), over
+plain TCP: its made-up services have no identity in the lab's access control."""
 
 from __future__ import annotations
 
@@ -7,12 +8,15 @@ import signal
 import threading
 import time
 
+import pytest
 import zenoh
 
 from schemas import codec
 from schemas.messages import Pose2D, ServiceStatus
 from services.bus import QueryError
 from tests.examples import EXAMPLES
+
+pytestmark = pytest.mark.plain_tcp
 
 POSE = next(e for e in EXAMPLES if isinstance(e, Pose2D))
 
@@ -148,9 +152,9 @@ def test_query_errors_come_back_as_errors(lab):
 
 
 def test_status_is_gathered_when_asked_and_still_answers_while_the_service_is_busy(lab):
-    from services.bus import BusSettings, Node
+    from services.bus import Node
 
-    bus = BusSettings(mode="client", connect=(lab.endpoint,), prefix="lab")
+    bus = lab.stack.client_settings()
     with Node("gathering", bus, handle_signals=False, connect_timeout_s=5) as node:
         asked = []
 
@@ -173,11 +177,11 @@ def test_status_is_gathered_when_asked_and_still_answers_while_the_service_is_bu
 
 
 def test_deferred_work_runs_after_a_moment_or_before_the_next_input_whichever_is_first(lab, monkeypatch):
-    from services.bus import BusSettings, Node
+    from services.bus import Node
     from services.bus import node as node_module
     from services.bus.node import DEFER_S
 
-    bus = BusSettings(mode="client", connect=(lab.endpoint,), prefix="lab")
+    bus = lab.stack.client_settings()
     client = lab.client()
     order: list[str] = []
     with Node("deferring", bus, handle_signals=False, connect_timeout_s=5) as node:

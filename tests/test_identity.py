@@ -21,6 +21,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 from cryptography.x509.verification import PolicyBuilder, Store
 
+import schemas
 from ops.launcher import free_port
 from ops.registry import SERVICES
 from services import identity
@@ -49,7 +50,7 @@ def _snapshot(directory: Path) -> dict[str, tuple[str, int]]:
 
 
 def test_init_makes_the_ca_and_every_identity_with_its_role(certs):
-    expected = {**{name: "service" for name in SERVICES}, "operator": "operator", "viewer": "viewer"}
+    expected = {**{name: "service" for name in (*SERVICES, *schemas.tools())}, "operator": "operator", "viewer": "viewer"}
     files = {p.name for p in certs.iterdir()}
     assert files == {"ca.pem", "ca.key"} | {f"{n}.pem" for n in expected} | {f"{n}.key" for n in expected}
     for name, role in expected.items():
@@ -73,7 +74,7 @@ def test_keys_are_created_0600_whatever_the_umask(tmp_path):
     finally:
         os.umask(old)
     keys = sorted((tmp_path / "certs").glob("*.key"))
-    assert len(keys) == len(SERVICES) + 3  # the services, operator, viewer and the CA
+    assert len(keys) == len(SERVICES) + len(schemas.tools()) + 3  # the services, the tools, operator, viewer and the CA
     for key in keys:
         assert stat.S_IMODE(key.stat().st_mode) == 0o600, key
         assert b"PRIVATE KEY" in key.read_bytes()
@@ -84,7 +85,7 @@ def test_keys_are_created_0600_whatever_the_umask(tmp_path):
 
 def test_every_service_in_the_registry_gets_an_identity(tmp_path, monkeypatch):
     made_ca, issued = identity.init(tmp_path, [*SERVICES, "lidar"], hostname=HOSTNAME)
-    assert made_ca and issued == [*SERVICES, "lidar", "operator", "viewer"]
+    assert made_ca and issued == [*SERVICES, "lidar", *schemas.tools(), "operator", "viewer"]
     assert check_identity(tmp_path, "lidar").role == "service"
 
 
@@ -222,9 +223,16 @@ def test_the_check_uses_the_clock_it_is_given(certs):
 def test_list_reports_each_identity_and_its_problem(certs):
     identity.cert_path(certs, "sim").write_text("garbage")
     listed = {i.name: i for i in identity.list_identities(certs)}
-    assert set(listed) == {*SERVICES, "operator", "viewer"}
+    assert set(listed) == {*SERVICES, *schemas.tools(), "operator", "viewer"}
     assert listed["uwb"].problem is None and listed["uwb"].role == "service"
     assert "certificate is corrupt" in listed["sim"].problem and listed["sim"].not_after is None
+
+
+def test_a_router_knows_a_person_by_the_certificate_alone(certs):
+    identity.key_path(certs, "viewer").unlink()  # a person's key stays with the person
+    listed = {i.name: i for i in identity.list_identities(certs, need_keys=False)}
+    assert listed["viewer"].problem is None and listed["viewer"].role == "viewer"
+    assert "key" in {i.name: i for i in identity.list_identities(certs)}["viewer"].problem
 
 
 def test_certs_dir_setting(tmp_path):

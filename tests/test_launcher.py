@@ -84,7 +84,7 @@ def test_lab_router_listens_where_zenoh_listen_says():
     try:
         wait_for_port(port, 10, router)
         rows = _wait_status(port, {"router"})
-        assert rows[0]["detail"]["listen"] == [f"tcp/127.0.0.1:{port}"]
+        assert rows[0]["detail"]["listen"] == [f"tls/127.0.0.1:{port}"]  # secure by default
         router.send_signal(signal.SIGINT)
         assert router.wait(5) == 0
     finally:

@@ -1,12 +1,13 @@
-"""The lab over mutual TLS with the access control generated from topics.toml (LAB_TRANSPORT=tls,
-not yet the default): a real router and the real radio and controller processes, each with its
-own certificate from the lab's CA (`services.identity`). A viewer may engage the e-stop but not
-release it nor drive a robot; an operator may release; a client without a certificate, or with
-a bad one, never gets in."""
+"""The lab over mutual TLS with the access control generated from topics.toml (the default): a
+real router and the real radio and controller processes, each with its own certificate from the
+lab's CA (`services.identity`). A viewer may engage the e-stop but not release it nor drive a
+robot, and every `lab` command that writes tells it so; an operator may release; a client with
+no certificate, one from another CA, an expired one or plain TCP never gets in."""
 
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import os
 import shutil
 import socket
@@ -15,13 +16,14 @@ import sys
 import time
 
 import pytest
+import zenoh
 
 from ops.estop import holders, release_all
 from ops.launcher import Stack, free_port
 from ops.registry import SERVICES
-from schemas.messages import EStop, ServiceStatus, VelocityCommand
+from schemas.messages import ControlParams, EStop, ServiceStatus, VelocityCommand
 from services import identity
-from services.bus import BusSettings, BusUnavailable, Node, SettingsError
+from services.bus import BusSettings, Node, SettingsError
 from services.radio import basicx
 from tests.support.device import DeviceStandIn
 
@@ -95,24 +97,55 @@ def test_a_viewer_may_stop_but_not_release_or_drive_and_an_operator_may_release(
                    ZENOH_CONNECT=stack.endpoint, LAB_PREFIX=stack.prefix)
         as_viewer = subprocess.run([sys.executable, "-m", "ops.cli", "estop", "--release"], capture_output=True,
                                    text=True, timeout=60, env={**env, "LAB_IDENTITY": "viewer"})
-        assert as_viewer.returncode == 1 and "NOT confirmed" in as_viewer.stderr and "still engaged" in as_viewer.stderr
+        assert as_viewer.returncode == 1, as_viewer.stderr
+        assert "refused: identity viewer may not release the e-stop: role viewer; only operator may" in as_viewer.stderr
         as_operator = subprocess.run([sys.executable, "-m", "ops.cli", "estop", "--release"], capture_output=True,
                                      text=True, timeout=60, env=env)  # the CLI is the operator by default
         assert as_operator.returncode == 0, as_operator.stderr
         assert wait_for(lambda: holders_engaged(operator) == {"radio": False, "controller": False})
 
 
-def test_a_client_without_a_lab_certificate_never_gets_in(secure_lab, tmp_path):
+def test_every_lab_command_that_writes_says_what_a_viewer_may_not_do(secure_lab):
     stack, certs, _modem = secure_lab
-    plain = BusSettings(mode="client", connect=(stack.endpoint,), prefix=stack.prefix)  # plain TCP to the TLS port
+    env = dict(os.environ, PYTHONPATH=ROOT, LAB_CERTS_DIR=str(certs), ZENOH_CONNECT=stack.endpoint,
+               LAB_PREFIX=stack.prefix, LAB_IDENTITY="viewer")
+    with client(stack, certs, "operator") as operator:
+        (_k, before), = operator.get("control/params", ControlParams)
+        for argv, doing in ((["path", "line", "-6,-5", "6,-5"], "set the path"),
+                            (["params", "set", "k_ct=0.9"], "change the controller's parameters"),
+                            (["record", "start", "--name", "by-viewer"], "start a recording"),
+                            (["estop", "--release"], "release the e-stop")):
+            out = subprocess.run([sys.executable, "-m", "ops.cli", *argv], capture_output=True, text=True, timeout=60, env=env)
+            assert out.returncode == 1 and f"refused: identity viewer may not {doing}" in out.stderr, (argv, out.stderr)
+            assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+        (_k, after), = operator.get("control/params", ControlParams)
+        assert after.values == before.values
+
+
+def test_no_certificate_another_ca_an_expired_one_or_plain_tcp_is_refused_within_a_second(secure_lab, tmp_path):
+    stack, certs, _modem = secure_lab
+    plain = BusSettings(mode="client", connect=(stack.endpoint,), prefix=stack.prefix, transport="tcp")  # to the TLS port
     other_ca = tmp_path / "other"
     identity.init(other_ca, ["radio"], hostname="elsewhere")
-    for bus in (plain, dataclasses.replace(plain, transport="tls", certs_dir=other_ca, identity="radio")):
+    expired = tmp_path / "expired"  # the lab's own CA, and a certificate of it that ran out yesterday
+    expired.mkdir()
+    for name in ("ca.pem", "ca.key"):
+        shutil.copy(certs / name, expired / name)
+    identity.issue(expired, "radio", "service", days=1, valid_from=datetime.datetime.now(datetime.timezone.utc)
+                   - datetime.timedelta(days=2))
+    tls = dataclasses.replace(plain, transport="tls", certs_dir=certs, identity="radio")
+    no_cert = tls.zenoh_config(1000, name="radio")  # the lab's CA to check the router by, but no certificate of its own
+    for key in ("connect_certificate", "connect_private_key", "listen_certificate", "listen_private_key"):
+        no_cert.insert_json5(f"transport/link/tls/{key}", "null")
+    attempts = {"plain TCP": plain.zenoh_config(1000), "no certificate": no_cert,
+                "another CA": dataclasses.replace(tls, certs_dir=other_ca).zenoh_config(1000, name="radio"),
+                "expired": dataclasses.replace(tls, certs_dir=expired).zenoh_config(1000, name="radio")}
+    for what, conf in attempts.items():
+        conf.insert_json5("connect/timeout_ms", "0")  # give up at the first refusal, not after our services' retries
         t0 = time.monotonic()
-        with pytest.raises(BusUnavailable):
-            with Node("intruder", bus, announce=False, handle_signals=False, connect_timeout_s=1):
-                pass
-        assert time.monotonic() - t0 < 3.0
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(conf).close()
+        assert time.monotonic() - t0 < 1.0, what
 
 
 def test_a_bad_certificate_stops_a_service_at_start_with_one_line(secure_lab, tmp_path):

@@ -29,6 +29,7 @@ from ops.launcher import Stack, free_port
 from schemas import codec
 from schemas.messages import Pose2D
 from services.bus import BusSettings, Node
+from services.bus.qos import Qos
 
 PAYLOAD_BYTES = 200
 VARIANTS = ("bare", "bus")
@@ -40,6 +41,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flood", type=int, default=None, help="messages per variant flat out (default 60000, --long 300000)")
     p.add_argument("--secure", action="store_true",
                    help="also over mutual TLS with the lab's access control, against the plain run")
+
+
+# Both variants lossless, as the bare one has always been: the bench measures what the layer
+# costs, not what a pose key's shedding (drop, services/bus/qos.py) saves under a flood.
+LOSSLESS = Qos("block", "data", express=False)
 
 
 def key(variant: str, phase: str) -> str:
@@ -78,7 +84,7 @@ class Endpoints:
             zpub = self.bare.declare_publisher(f"lab/{key('bare', phase)}", congestion_control=zenoh.CongestionControl.BLOCK)
             counter = iter(range(1 << 62))
             return lambda t: zpub.put(struct.pack("<dq", t, next(counter)) + self.pad)
-        pub = self.node.publisher(key("bus", phase), Pose2D)
+        pub = self.node.publisher(key("bus", phase), Pose2D, qos=LOSSLESS)
         msg = probe(0.0)
 
         def put(t: float) -> None:
@@ -160,7 +166,7 @@ def run(args: argparse.Namespace) -> dict:
     seconds = args.seconds or (60.0 if args.long else 8.0)
     count_lat = int(seconds * args.rate)
     count_flood = args.flood or (300_000 if args.long else 60_000)
-    received, sent = _measure(args.rate, count_lat, count_flood, {})
+    received, sent = _measure(args.rate, count_lat, count_flood, {"LAB_TRANSPORT": "tcp"})  # the layer against bare zenoh
     bare, bus = received["bare"], received["bus"]
     result = {
         "rate_hz": args.rate,

@@ -23,7 +23,7 @@ import numpy as np
 from ops.estop import release_all
 from ops.launcher import Stack, free_port
 from schemas.messages import EStop, VelocityCommand
-from services.bus import BusSettings, Node
+from services.bus import Node
 from services.radio import basicx
 from services.radio.encoders import make_encoder
 from services.radio.pacer import wire_time_s
@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> dict:
         stack.start("radio", {"RADIO_SERIAL_URL": f"socket://127.0.0.1:{modem.port}", "RADIO_BAUD": str(BAUD),
                               "RADIO_STATE_FILE": os.path.join(state, "radio-estop.json")})
         stack.wait_alive(["radio"])
-        with Node("bench", BusSettings(mode="client", connect=(stack.endpoint,), prefix=stack.prefix),
+        with Node("bench", stack.client_settings(),
                   announce=False, handle_signals=False, connect_timeout_s=5) as node:
             wire = Wire(modem)
             loads = {"lab": _load(node, wire, LAB_CMD_HZ, trials), "2x": _load(node, wire, 2 * LAB_CMD_HZ, trials)}

@@ -3,7 +3,8 @@ the frame read off the radio's socket, each service its own process, through one
 loopback, on the event-driven path (a fix becomes a box pose, a box pose steps the controller at
 once, a command is sent at once). Baseline in the same run: bare zenoh over 3 hops — three relay
 processes with the pipeline's topology and none of its logic (the first reads lines from a TCP
-socket and puts the raw bytes, the second re-puts them, the third writes them to a TCP socket).
+socket and puts the raw bytes, the second re-puts them, the third writes them to a TCP socket),
+over the same transport: mutual TLS through the router's access control, as the lab runs.
 
 The two are interleaved at ``--rate`` each, the bare message half a period after the hub line,
 so both see the same machine. Times are this process's monotonic clock: from just before the
@@ -60,7 +61,7 @@ def relay(role: str, arg: str) -> None:
     import zenoh
 
     bus = BusSettings.from_env()
-    session = zenoh.open(bus.zenoh_config(5000))
+    session = zenoh.open(bus.zenoh_config(5000, name=bus.identity))
     stop = threading.Event()
     try:
         if role == "in":
@@ -134,8 +135,11 @@ class _Rig:
         self.modem: DeviceServer | None = None
 
     def start_bare(self) -> None:
-        """The baseline: three relay processes between two TCP ends of ours."""
-        env = self.stack.child_env()
+        """The baseline: three relay processes between two TCP ends of ours, over the lab's
+        transport (mutual TLS and the access control by default). They present the router's
+        certificate, which the access control lets pass everything, since no topic lists
+        their keys."""
+        env = self.stack.child_env({"LAB_IDENTITY": "router"})
         bare_in = DeviceServer("bare-in", max_received_chunks=None)  # keeps every arrival for the figures
         bare_out = DeviceServer("bare-out", max_received_chunks=None)
         self.bare_in, self.bare_out = bare_in, bare_out
@@ -244,6 +248,7 @@ def run(args: argparse.Namespace) -> dict:
     result: dict = {
         "rate_hz": args.rate,
         "samples": n,
+        "secure": rig.stack.client_settings().secure,
         "bare3_p50_ms": bare["p50"],
         "bare3_p99_ms": bare["p99"],
         "bare3_max_ms": bare["max"],
@@ -299,7 +304,7 @@ def _listen(stack: Stack, seen: dict[str, list[float]]):
     """Arrival times of pose/box and cmd/robot1 at the bench (bare zenoh, no decoding)."""
     import zenoh
 
-    bus = BusSettings(mode="client", connect=(stack.endpoint,), prefix=stack.prefix)
+    bus = stack.client_settings()
     session = zenoh.open(bus.zenoh_config(5000))
     session.declare_subscriber(f"{stack.prefix}/pose/box", lambda _s: seen["pose"].append(time.monotonic()))
     session.declare_subscriber(f"{stack.prefix}/cmd/robot1", lambda _s: seen["cmd"].append(time.monotonic()))

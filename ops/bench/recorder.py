@@ -129,15 +129,16 @@ def run(args: argparse.Namespace) -> dict:
     step_s = args.step or (3.0 if args.long else 1.0)
     rates = tuple(int(float(r)) for r in args.rates.split(",")) if args.rates else (LONG_RATES_HZ if args.long else RATES_HZ)
     workdir = Path(tempfile.mkdtemp(prefix="clusterbus-bench-recorder-"))
-    stack = Stack(port=free_port(), out=open(os.devnull, "w"))
+    plain = {**os.environ, "LAB_TRANSPORT": "tcp"}  # the recorder's own cost; its bare baseline keys are in no topic list
+    stack = Stack(port=free_port(), env=plain, out=open(os.devnull, "w"))
     steps = []
     try:
         stack.start_router()
         recorder = stack.start("recorder", env={"RECORDINGS_DIR": str(workdir), "RECORDER_KEYS": "uwb/tag/*/raw",
                                                 "LAB_LOG_LEVEL": "WARNING"})
         stack.wait_alive(["recorder"])
-        env = {**os.environ, "ZENOH_CONNECT": stack.endpoint, "ZENOH_MODE": "client", "LAB_PREFIX": "lab"}
-        bus = BusSettings(mode="client", connect=(stack.endpoint,), prefix="lab")
+        env = {**plain, "ZENOH_CONNECT": stack.endpoint, "ZENOH_MODE": "client", "LAB_PREFIX": "lab"}
+        bus = stack.client_settings()
         with Node("bench", bus, announce=False, handle_signals=False, connect_timeout_s=5) as node:
             deadline = time.monotonic() + 20
             while True:  # the token comes a moment before the queryables

@@ -460,11 +460,12 @@ class Node:
 
         self._declared.append(self._session().declare_queryable(self.key(rel_key), on_query))
 
-    def put(self, rel_key: str, msg: Any) -> None:
+    def put(self, rel_key: str, msg: Any, *, qos: Qos | None = None) -> None:
         """One-off put (an e-stop, a path): no declared publisher, no sequence numbering. The
-        key's quality of service from topics.toml, not zenoh's default DROP for session puts:
-        an e-stop must not be shed under load (an unlisted key is not shed either)."""
-        self._session().put(self.key(rel_key), codec.encode(msg), encoding=JSON, **key_qos(rel_key).zenoh_options())
+        key's quality of service from topics.toml (``qos`` replaces it), not zenoh's default DROP
+        for session puts: an e-stop must not be shed under load (an unlisted key is not shed either)."""
+        qos = qos or key_qos(rel_key)
+        self._session().put(self.key(rel_key), codec.encode(msg), encoding=JSON, **qos.zenoh_options())
         self.count("published")
 
     def get(self, selector: str, msg_cls: type[M], *, timeout: float = 2.0, payload: Any = None,
@@ -574,6 +575,9 @@ def run_service(
         bus = bus if bus is not None else BusSettings.from_env(env)
         bus.check_identity(name)
         config = load_config(env) if load_config is not None else None
+    if not bus.secure:
+        log.warning("plain TCP (LAB_TRANSPORT=tcp): no certificates and no access control; "
+                    "anyone who reaches the router can drive the robots")
     with Node(name, bus, config=config) as node:
         serve(node, config)  # type: ignore[arg-type]
     return 0

@@ -47,7 +47,7 @@ class BusSettings:
     listen: tuple[str, ...] = ()
     config_file: Path | None = None
     prefix: str = "lab"
-    transport: str = "tcp"  # tls: mutual TLS with the lab's certificates
+    transport: str = "tls"  # mutual TLS with the lab's certificates; tcp: plain, asked for explicitly
     certs_dir: Path | None = None  # with tls
     identity: str | None = None  # the certificate presented; None: the process's own name
 
@@ -72,9 +72,11 @@ class BusSettings:
                 raise SettingsError(f"ZENOH_CONFIG={config_file}: not a valid zenoh config: {exc}") from None
         if mode == "client" and not connect and config_file is None:
             connect = (DEFAULT_ROUTER,)
-        transport = env_choice(env, "LAB_TRANSPORT", TRANSPORTS, "tcp",
-                               doc="`tls`: mutual TLS with the lab's certificates, every tcp/ endpoint carried over TLS; `tcp`: plain")
-        identity = env_str(env, "LAB_IDENTITY", doc="with tls, the certificate to present (unset: the service's own name)")
+        transport = env_choice(env, "LAB_TRANSPORT", TRANSPORTS, "tls",
+                               doc="`tls`: mutual TLS with the lab's certificates, every tcp/ endpoint carried over TLS; "
+                                   "`tcp`: plain, no access control (for development; every service warns)")
+        identity = env_str(env, "LAB_IDENTITY",
+                           doc="with tls, the certificate to present (unset: a service's own name; `operator` for `lab` commands)")
         certs = None
         if transport == "tls":
             from services.identity import certs_dir

@@ -161,6 +161,8 @@ class _RecorderService:
             now = time.time()
             return recorder.sessions_message(now, only=recorder.session) if recorder.session else \
                 RecorderSessions(t=now, recording=False, directory=str(self.config.recordings_dir), sessions=[])
+        if request.key != "recorder/control":  # the access control tells askers apart by the exact key only
+            raise QueryError("a recorder control must be asked on recorder/control itself, not a wildcard")
         try:
             msg = codec.decode(RecorderControl, request.payload)
         except codec.MessageError as exc:

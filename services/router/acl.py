@@ -8,7 +8,9 @@ What it grants, under the prefix only:
   topic's writers grant `*` (the e-stop engage);
 - a key's writers: put and delete it (for a liveliness key: declare the token);
 - a key's answerers: declare the queryable and reply on it (a query reaches only declared
-  queryables, so asking is not restricted);
+  queryables, so asking is not restricted) — except a key with `asked_by` (a get that acts, the
+  recorder's control), whose query is denied to everyone else: zenoh's deny wins over the
+  read-in allow for a query on that very key, and the answerer ignores wildcard asks;
 - the routers' own certificates: everything, both ways, so linked routers pass traffic on
   (with deny by default a router link that matches no subject is denied every message,
   rmw_zenoh#468).
@@ -24,7 +26,7 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 
-from schemas import EVERYONE, OPERATOR, SELF, Topic
+from schemas import EVERYONE, OPERATOR, SELF, Topic, key_matches
 
 VIEWER = "viewer"
 ROUTERS = "routers"  # the subject of the routers' own certificates
@@ -41,18 +43,19 @@ def access_control(
     topics: Iterable[Topic],
     *,
     services: Sequence[str],
+    tools: Sequence[str] = (),
     prefix: str = "lab",
     operators: Sequence[str] = (OPERATOR,),
     viewers: Sequence[str] = (VIEWER,),
     routers: Sequence[str] = ("router",),
 ) -> dict:
     """zenoh's `access_control` object for ``topics`` under ``prefix``. ``services`` are the
-    service names (each its certificate's CN); ``operators`` and ``viewers`` the CNs holding
+    service names (each its certificate's CN), ``tools`` other programs' (`replay`); ``operators`` and ``viewers`` the CNs holding
     those roles; ``routers`` the CNs of the routers' own certificates (a router may also be the
     service named "router"). A role with no CN gets no subject: zenoh would match an empty one
     against every link."""
     topics = tuple(topics)
-    _check_names(services, operators, viewers, routers)
+    _check_names((*services, *tools), operators, viewers, routers)
     writes: dict[str, set[str]] = defaultdict(set)  # subject -> relative keys it may put/delete
     tokens: dict[str, set[str]] = defaultdict(set)  # subject -> liveliness keys it may declare
     answers: dict[str, set[str]] = defaultdict(set)  # subject -> keys it may answer
@@ -76,7 +79,7 @@ def access_control(
         rules.append(_rule("everyone-put", ("put", "delete"), ["ingress"], full(writes.pop(EVERY_IDENTITY))))
         every_rules.append("everyone-put")
 
-    cns = {name: [name] for name in services}
+    cns = {name: [name] for name in (*services, *tools)}
     cns[OPERATOR] = list(operators)
     cns[VIEWER] = list(viewers)
     cns[ROUTERS] = list(routers)
@@ -95,6 +98,13 @@ def access_control(
                 own.append(f"{subject}-{suffix}")
         if own:
             policies.append({"id": subject, "rules": own, "subjects": [subject]})
+    for topic in topics:  # a get that acts: denied (deny wins over the read-in allow) to all but its askers
+        if topic.asked_by:
+            # never a router's own CN: a deny there would stop the routers passing an operator's ask on
+            barred = [s for s in subjects if s not in topic.asked_by and not set(cns[s]) & set(routers)]
+            rule_id = f"ask-{topic.key}"
+            rules.append({**_rule(rule_id, ("query",), ["ingress"], full([topic.key])), "permission": "deny"})
+            policies.append({"id": rule_id, "rules": [rule_id], "subjects": barred})
     unknown = (set(writes) | set(answers) | set(tokens)) - set(cns)
     if unknown:
         raise ValueError(f"writers or answerers {', '.join(sorted(unknown))} are not services or roles")
@@ -135,6 +145,41 @@ def _check_names(services: Sequence[str], operators: Sequence[str], viewers: Seq
             if cn in seen:  # one CN, one role: a viewer named like a service would write its keys
                 raise ValueError(f"common name {cn!r} is both {seen[cn]} and {role}")
             seen[cn] = role
+
+
+def may_put(topics: Iterable[Topic], key: str, name: str, role: str) -> bool:
+    """Whether the generated access control lets identity ``name``, whose certificate gives it
+    ``role``, put the concrete relative ``key`` (what a tool checks, since zenoh drops a refused
+    put without a word)."""
+    return bool(writers_granting(topics, key, name, role))
+
+
+def writers_granting(topics: Iterable[Topic], key: str, name: str, role: str) -> list[str]:
+    """The writers entries of the topics matching ``key`` that grant ``name`` (role ``role``) its put."""
+    out = []
+    for topic in topics:
+        if topic.kind == "liveliness" or not key_matches(topic.key, key):
+            continue
+        for w in topic.writers:
+            if w in (EVERYONE, name) or (w == OPERATOR and role == OPERATOR) or (w == SELF and key == topic.key.replace("*", name)):
+                out.append(w)
+    return out
+
+
+def may_ask(topics: Iterable[Topic], key: str, name: str, role: str) -> bool:
+    """Whether a get on the concrete relative ``key`` by ``name`` (role ``role``) passes: every
+    identity may ask, except where a topic's `asked_by` names who alone may (a get that acts)."""
+    for topic in topics:
+        if topic.asked_by and topic.key == key:
+            return name in topic.asked_by or (role == OPERATOR and OPERATOR in topic.asked_by)
+    return True
+
+
+def writers_of(topics: Iterable[Topic], key: str) -> list[str]:
+    """Who may put the concrete relative ``key``, as topics.toml says (for a refusal's message)."""
+    shown = {EVERYONE: "every identity", SELF: "the service it names"}
+    return list(dict.fromkeys(shown.get(w, w) for t in topics if t.kind != "liveliness" and key_matches(t.key, key)
+                              for w in t.writers))
 
 
 def writers_table(topics: Iterable[Topic], prefix: str = "lab") -> str:

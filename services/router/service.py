@@ -35,14 +35,14 @@ def router_settings(env) -> BusSettings:
 
 def lab_access_control(bus: BusSettings) -> dict:
     """Deny by default, the rest from topics.toml (services/router/acl.py), for the services and
-    for the people whose valid certificates are in the lab's directory when the router starts
-    (a person issued later is let in by a router restart)."""
-    from schemas import services, topics
+    for the people whose valid certificates (their keys need not be here) are in the lab's
+    directory when the router starts (a person issued later is let in by a router restart)."""
+    from schemas import services, tools, topics
     from services.identity import list_identities
     from services.router.acl import access_control
 
-    people = [p for p in list_identities(bus.certs_dir) if p.problem is None]
-    return access_control(topics(), services=services(), prefix=bus.prefix,
+    people = [p for p in list_identities(bus.certs_dir, need_keys=False) if p.problem is None]
+    return access_control(topics(), services=services(), tools=tools(), prefix=bus.prefix,
                           operators=[p.name for p in people if p.role == "operator"],
                           viewers=[p.name for p in people if p.role == "viewer"])
 

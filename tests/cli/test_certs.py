@@ -17,7 +17,7 @@ from ops.registry import SERVICES
 from services import identity
 from tests.cli import Result
 
-EVERY = {*SERVICES, "operator", "viewer"}
+EVERY = set(identity.lab_identities(SERVICES))
 
 
 @pytest.fixture
@@ -49,7 +49,7 @@ def _snapshot(directory: Path) -> dict[str, tuple[str, int]]:
 def test_init_makes_everything_once(certs):
     first = certs("init", "--host", "lab-b")
     assert first.returncode == 0, first.stderr
-    assert "made the lab CA" in first.stdout and "issued: " + ", ".join([*SERVICES, "operator", "viewer"]) in first.stdout
+    assert "made the lab CA" in first.stdout and "issued: " + ", ".join(identity.lab_identities(SERVICES)) in first.stdout
     assert {p.stem for p in certs.dir.glob("*.pem")} == EVERY | {"ca"}
     assert all(stat.S_IMODE(k.stat().st_mode) == 0o600 for k in certs.dir.glob("*.key"))
     assert "lab-b" in identity.check_identity(certs.dir, "router").dns_names

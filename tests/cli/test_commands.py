@@ -88,7 +88,7 @@ def test_record_and_history_from_the_command_line(lab, cli, tmp_path):
     assert out.returncode == 0 and f"recording cli-run to {tmp_path / 'cli-run.mcap'}" in out.stdout
     again = cli("record", "start")
     assert again.returncode == 1 and "already recording session 'cli-run'" in again.stderr
-    pub = client.publisher("pose/box", Pose2D)
+    pub = lab.client("poses", who="uwb").publisher("pose/box", Pose2D)
     for i in range(25):
         pub.put(_pose(i))
         time.sleep(0.005)
@@ -125,7 +125,7 @@ def test_record_and_history_without_a_recorder_say_so(lab, cli):
 
 
 def test_topics_echo_and_hz_on_live_traffic(lab, cli):
-    client = lab.client()
+    client = lab.client(who="uwb")
     stream = Streamer(client, hz=25.0)
     try:
         time.sleep(0.5)
@@ -135,12 +135,12 @@ def test_topics_echo_and_hz_on_live_traffic(lab, cli):
         box = rows["pose/box"]
         assert box["rate_hz"] == pytest.approx(25.0, rel=0.25) and box["expected_hz"] == 12.0
         assert box["state"] == "fast" and box["schema"] == "clusterbus.Pose2D.v1" and box["lost"] == 0
-        assert box["writers"] == ["uwb"]
+        assert box["writers"] == ["uwb", "replay"]
         assert "uwb/tag/*/raw" in json.loads(topics.stdout)["silent"]
         table = cli("topics", "--seconds", "1")
         assert "lab/pose/box" in table.stdout and "silent" in table.stdout
         header, box_line = table.stdout.splitlines()[0], next(line for line in table.stdout.splitlines() if "lab/pose/box" in line)
-        assert header.split()[-1] == "writers" and box_line.split()[-1] == "uwb"
+        assert header.split()[-1] == "writers" and box_line.split()[-2:] == ["uwb,", "replay"]
 
         echo = cli("echo", "pose/box", "-n", "3", "--timeout", "5")
         assert echo.returncode == 0
@@ -160,7 +160,7 @@ def test_topics_echo_and_hz_on_live_traffic(lab, cli):
 
 
 def test_echo_marks_invalid_messages_and_times_out(lab, cli):
-    client = lab.client()
+    client = lab.client(who="uwb")
     raw = client.session
 
     def later():

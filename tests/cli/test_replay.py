@@ -18,7 +18,7 @@ import pytest
 
 from schemas import codec
 from schemas.messages import EStop, ForceReading, Pose2D, TagFix, VelocityCommand
-from services.bus import BusSettings, Node
+from services.bus import Node
 from services.recorder.core import Recorder, RecorderConfig
 from services.recordings import open_recording
 from tests.cli import in_process, run_lab
@@ -145,13 +145,14 @@ def test_replay_selects_keys_raw_and_a_time_window(lab, cli, recording):
     assert out.returncode == 1 and "nothing matched --keys" in out.stderr and "lab/pose/box" in out.stderr
 
 
-def test_include_commands_replays_commands_too(lab, cli, recording):
+def test_include_commands_replays_the_estop_but_the_access_control_keeps_commands_off(lab, cli, recording):
     path, _order = recording
     catcher = Catcher(lab.client())
-    out = cli("replay", str(path), "--rate", "50", "--include-commands", "--quiet")
+    out = cli("replay", str(path), "--rate", "50", "--include-commands")
     assert out.returncode == 0
     catcher.settle()
-    assert {"lab/cmd/robot1", "lab/estop"} <= catcher.keys()
+    assert "lab/estop" in catcher.keys() and "lab/cmd/robot1" not in catcher.keys()  # replay is no controller
+    assert "not replayed: lab/cmd/robot1: the access control refuses it (role service; only controller may)" in out.stderr
 
 
 def test_loop_replays_until_interrupted(lab, recording):
@@ -193,7 +194,7 @@ def test_ctrl_c_in_the_first_pass_reports_what_was_sent(lab, recording):
 
 def test_a_radio_on_the_bus_stops_a_replay_unless_forced(lab, cli, recording):
     path, _order = recording
-    bus = BusSettings(mode="client", connect=(lab.endpoint,), prefix="lab")
+    bus = lab.stack.client_settings("radio")
     with Node("radio", bus, announce=True, handle_signals=False, connect_timeout_s=5) as radio:
         radio.ready()  # its liveliness token: what replay looks for
         out = cli("replay", str(path), "--rate", "50")

@@ -1,7 +1,9 @@
 """The README's zenoh CLI look-ups (the `zenoh-cli` package, `.venv/bin/zenoh`) against a
-running stack: every registered service (ops/registry.py) answers `get 'lab/service/**'` with a
-valid clusterbus.ServiceStatus.v1; `subscribe` shows live JSON; the recorder's history,
-sessions and control keys work from the plain zenoh CLI too."""
+running secure stack, with the config `lab certs zenoh-config` writes: every registered service
+(ops/registry.py) answers a viewer's `get 'lab/service/**'` with a valid
+clusterbus.ServiceStatus.v1; `subscribe` shows live JSON; the recorder's history and sessions
+work from the plain zenoh CLI too, its control for an operator only; a viewer may engage the
+e-stop."""
 
 from __future__ import annotations
 
@@ -23,11 +25,18 @@ from tests.recorder.test_service import wait_ready
 ZENOH = Path(sys.executable).with_name("zenoh")
 
 
-def zenoh_cli(lab, *args: str, timeout: float = 20) -> list[dict]:
+def zenoh_config(lab, who: str, directory: Path) -> Path:
+    """The README's `lab certs zenoh-config WHO --out FILE`."""
+    path = directory / f"{who}.json5"
+    subprocess.run([sys.executable, "-m", "ops.cli", "certs", "zenoh-config", who, "--connect", lab.endpoint,
+                    "--out", str(path)], check=True, capture_output=True, timeout=30)
+    return path
+
+
+def zenoh_cli(config: Path, *args: str, timeout: float = 20) -> list[dict]:
     """Run the zenoh CLI the way the README shows; one JSON object per output line."""
-    cmd = [str(ZENOH), "--mode", "client", "--connect", lab.endpoint, "--cfg", "scouting/multicast/enabled:false",
-           *args, "--decoder", "json"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    out = subprocess.run([str(ZENOH), "--config", str(config), *args, "--decoder", "json"],
+                         capture_output=True, text=True, timeout=timeout)
     assert out.returncode == 0, out.stderr
     return [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
 
@@ -46,9 +55,10 @@ def stack(lab, tmp_path):
 def test_the_zenoh_cli_sees_every_service_and_the_recorder(stack):
     """One stack for all the look-ups: starting every service is the slow part."""
     lab, client, tmp_path = stack
+    viewer, operator = zenoh_config(lab, "viewer", tmp_path), zenoh_config(lab, "operator", tmp_path)
     deadline = time.monotonic() + 20
     while True:
-        answers = zenoh_cli(lab, "get", "-s", "lab/service/**")
+        answers = zenoh_cli(viewer, "get", "-s", "lab/service/**")
         services = {a.get("service") for a in answers}
         if services >= set(SERVICES) or time.monotonic() > deadline:
             break
@@ -59,7 +69,7 @@ def test_the_zenoh_cli_sees_every_service_and_the_recorder(stack):
         assert status.health in ("ok", "degraded") and status.version and status.uptime_s >= 0
         assert status.detail["pid"] > 0
 
-    pub = client.publisher("pose/testbody", Pose2D)
+    pub = lab.client("poses", who="uwb").publisher("pose/testbody", Pose2D)
     stop = threading.Event()
 
     def stream():
@@ -72,8 +82,7 @@ def test_the_zenoh_cli_sees_every_service_and_the_recorder(stack):
     thread.start()
     try:
         sub = subprocess.Popen(
-            [str(ZENOH), "--mode", "client", "--connect", lab.endpoint, "--cfg", "scouting/multicast/enabled:false",
-             "subscribe", "-k", "lab/pose/testbody", "--decoder", "json"],
+            [str(ZENOH), "--config", str(viewer), "subscribe", "-k", "lab/pose/testbody", "--decoder", "json"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         try:
             lines = [sub.stdout.readline() for _ in range(3)]
@@ -83,22 +92,22 @@ def test_the_zenoh_cli_sees_every_service_and_the_recorder(stack):
         seqs = [codec.from_dict(Pose2D, json.loads(line)).seq for line in lines]
         assert seqs == sorted(seqs) and len(set(seqs)) == 3
 
-        [history] = zenoh_cli(lab, "get", "-s", "lab/history/pose/testbody?since=-30")
+        [history] = zenoh_cli(viewer, "get", "-s", "lab/history/pose/testbody?since=-30")
         history = codec.from_dict(History, history)
         assert history.key == "pose/testbody" and len(history.samples) >= 3
 
-        [started] = zenoh_cli(lab, "get", "-s", "lab/recorder/control",
-                              "-v", '{"t": 0, "action": "start", "name": "from-zenoh-cli"}')
+        start = ("get", "-s", "lab/recorder/control", "-v", '{"t": 0, "action": "start", "name": "from-zenoh-cli"}')
+        assert zenoh_cli(viewer, *start) == []  # the access control: only an operator's get reaches the recorder
+        [started] = zenoh_cli(operator, *start)
         assert codec.from_dict(RecorderSessions, started).sessions[0]["name"] == "from-zenoh-cli"
-        [listed] = zenoh_cli(lab, "get", "-s", "lab/recorder/sessions")
+        [listed] = zenoh_cli(viewer, "get", "-s", "lab/recorder/sessions")
         assert listed["recording"] is True
-        [stopped] = zenoh_cli(lab, "get", "-s", "lab/recorder/control", "-v", '{"t": 0, "action": "stop"}')
+        [stopped] = zenoh_cli(operator, "get", "-s", "lab/recorder/control", "-v", '{"t": 0, "action": "stop"}')
         assert stopped["sessions"][0]["state"] == "finished"
         assert (tmp_path / "from-zenoh-cli.mcap").exists()
 
-        if "controller" in SERVICES:  # a put from the zenoh CLI reaches a service like any other
-            subprocess.run([str(ZENOH), "--mode", "client", "--connect", lab.endpoint, "--cfg",
-                            "scouting/multicast/enabled:false", "put", "-k", "lab/estop", "-v",
+        if "controller" in SERVICES:  # a viewer's put from the zenoh CLI engages the e-stop
+            subprocess.run([str(ZENOH), "--config", str(viewer), "put", "-k", "lab/estop", "-v",
                             '{"t": 0, "engaged": true, "reason": "operator", "source": "zenoh-cli"}'],
                            check=True, capture_output=True, timeout=20)
             deadline = time.monotonic() + 10

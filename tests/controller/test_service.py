@@ -29,14 +29,15 @@ def pose(body: str, x: float, y: float, theta: float) -> Pose2D:
 
 class Feeder:
     """Publishes the box and robots in formation (20 Hz) and both plates (2 Hz) until told to
-    pause a stream — the stand-in for the uwb and force services."""
+    pause a stream — the stand-in for the uwb and force services, with their identities."""
 
-    def __init__(self, client) -> None:
+    def __init__(self, lab) -> None:
         p = ControllerParams()
         slots = inverse_position(formation_from_box(*BOX, p.formation_r_m, p.formation_d_m))
         self.poses = {"box": BOX, "robot1": (slots.x1, slots.y1, slots.theta1), "robot2": (slots.x2, slots.y2, slots.theta2)}
-        self.pose_pubs = {b: client.publisher(f"pose/{b}", Pose2D) for b in self.poses}
-        self.force_pubs = {r: client.publisher(f"force/{r}", Force) for r in ("robot1", "robot2")}
+        uwb, force = lab.client("feeder-uwb", who="uwb"), lab.client("feeder-force", who="force")
+        self.pose_pubs = {b: uwb.publisher(f"pose/{b}", Pose2D) for b in self.poses}
+        self.force_pubs = {r: force.publisher(f"force/{r}", Force) for r in ("robot1", "robot2")}
         self.send_poses = threading.Event()
         self.send_forces = threading.Event()
         self.send_poses.set()
@@ -108,7 +109,7 @@ def controller(lab):
     client = lab.client()
     watch = Watch(client)
     time.sleep(0.3)  # let the subscriptions reach the router
-    yield client, watch, lambda: Feeder(client)
+    yield client, watch, lambda: Feeder(lab)
 
 
 def _status(client) -> ServiceStatus:
@@ -248,7 +249,7 @@ def test_a_controller_started_after_an_estop_adopts_it_from_the_latch_holders(la
     """An e-stop engaged while the controller was down is latched by another holder (here a
     stand-in answering gets on `estop`, as the radio does); the controller adopts it at start,
     commands nothing, and answers gets on `estop` with it; a release moves it on."""
-    holder = lab.client("latch-holder")
+    holder = lab.client("latch-holder", who="radio")
     key = "7720141510261101872/72e46303516b42c812d0d1073f2ed060"
     engaged = EStop(t=time.time(), engaged=True, reason="operator", source="test", holder="radio-standin",
                     active=[{"key": key, "id": None, "reason": "operator", "source": "test", "t": 1.0}])
@@ -257,7 +258,7 @@ def test_a_controller_started_after_an_estop_adopts_it_from_the_latch_holders(la
     client = lab.client()
     watch = Watch(client)
     client.put("control/path", LINE)
-    feeder = Feeder(client)
+    feeder = Feeder(lab)
     try:
         s = watch.wait_for(lambda s: s.mode == "stopped" and "e-stop" in s.reason, what="the adopted e-stop")
         assert "operator" in s.reason

@@ -66,7 +66,7 @@ def commands(lab):
     made = []
 
     def make(hz: float = LAB_CMD_HZ) -> Commands:
-        made.append(Commands(lab.client("commands"), hz))
+        made.append(Commands(lab.client("commands", who="controller"), hz))
         return made[-1]
     yield make
     for c in made:
@@ -170,7 +170,7 @@ def test_every_holder_restarted_is_still_engaged_and_drives_nothing(lab, modem, 
 def test_no_drive_frame_goes_out_before_the_latch_is_adopted(lab, modem, commands):
     """Commands flow before the radio starts, and another holder has the e-stop engaged: the
     radio's first frames are stops."""
-    holder = lab.client("latch-holder")
+    holder = lab.client("latch-holder", who="controller")
     engaged = EStop(t=0.0, engaged=True, reason="held elsewhere", source="test", holder="radio-standin",
                     active=[{"key": "k-elsewhere", "id": None, "reason": "held elsewhere", "source": "test", "t": 0.0}])
     holder.queryable("estop", lambda _req: engaged)

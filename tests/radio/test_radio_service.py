@@ -76,7 +76,7 @@ def status(client) -> ServiceStatus:
 def test_killed_controller_is_followed_by_a_stop_within_the_ttl(lab, modem):
     ttl = 0.3
     start_radio(lab, modem)
-    controller = lab.start("cmd-standin", {"STANDIN_TTL_S": str(ttl), "STANDIN_V_M_S": "0.2"},
+    controller = lab.start("controller", {"STANDIN_TTL_S": str(ttl), "STANDIN_V_M_S": "0.2"},
                            package="tests.support.cmd_publisher")
     modem.wait_for(lambda rx: any(f.addr == 1 and f.v_mm_s == 200 for _, f in basicx_frames(rx)), timeout_s=10)
     controller.expected_exit = True
@@ -94,7 +94,7 @@ def test_killed_controller_is_followed_by_a_stop_within_the_ttl(lab, modem):
 
 def test_estop_stops_within_100_ms_and_stays_latched_until_release(lab, modem):
     start_radio(lab, modem)
-    lab.start("cmd-standin", {"STANDIN_TTL_S": "0.5", "STANDIN_V_M_S": "0.3"}, package="tests.support.cmd_publisher")
+    lab.start("controller", {"STANDIN_TTL_S": "0.5", "STANDIN_V_M_S": "0.3"}, package="tests.support.cmd_publisher")
     client = lab.client()
     modem.wait_for(lambda rx: any(f.addr == 1 and f.v_mm_s == 300 for _, f in basicx_frames(rx)), timeout_s=10)
     t_put = time.monotonic()
@@ -116,7 +116,7 @@ def test_estop_stops_within_100_ms_and_stays_latched_until_release(lab, modem):
 
 def test_stale_command_stops_at_its_ttl(lab, modem):
     start_radio(lab, modem)
-    client = lab.client()
+    client = lab.client(who="controller")
     sent = []
     client.subscribe("radio/robot2/sent", RadioFrame, lambda m, _k: sent.append(m))
     time.sleep(0.3)
@@ -143,7 +143,7 @@ def test_limits_are_enforced_on_the_wire_aria(lab):
                             "RADIO_SERIAL_URL_ROBOT2": links[1].url})
         for link in links:
             link.wait_connected()
-        client = lab.client()
+        client = lab.client(who="controller")
         pub = client.publisher("cmd/robot1", VelocityCommand)
         for _ in range(25):  # 2.5 s of 3 m/s and 10 rad/s asked for
             pub.put(VelocityCommand(t=time.time(), robot="robot1", v_m_s=3.0, omega_rad_s=-10.0, ttl_s=0.5))
@@ -168,7 +168,7 @@ def test_limits_are_enforced_on_the_wire_aria(lab):
 
 def test_sigterm_sends_stop_frames_before_exiting(lab, modem):
     radio = start_radio(lab, modem)
-    client = lab.client()
+    client = lab.client(who="controller")
     pub = client.publisher("cmd/robot1", VelocityCommand)
     for _ in range(10):
         pub.put(VelocityCommand(t=time.time(), robot="robot1", v_m_s=0.2, omega_rad_s=0.1, ttl_s=1.0))
@@ -191,7 +191,7 @@ def test_bad_command_payloads_are_rejected_and_do_not_move_a_robot(lab, modem):
     import zenoh
 
     start_radio(lab, modem)
-    client = lab.client()
+    client = lab.client(who="controller")
     time.sleep(0.3)
     before = status(client).counters["rejected"]
     raw = client.session
@@ -221,7 +221,7 @@ def test_bursts_of_10000_bad_commands_are_counted_and_memory_stays_flat(lab, mod
     import zenoh
 
     radio = start_radio(lab, modem)
-    client = lab.client()
+    client = lab.client(who="controller")
     time.sleep(0.3)
     pub = client.session.declare_publisher("lab/cmd/robot1", encoding=zenoh.Encoding.APPLICATION_JSON,
                                            congestion_control=zenoh.CongestionControl.BLOCK)  # no loss: exact counts
@@ -302,7 +302,7 @@ def test_an_engaged_estop_survives_a_radio_restart_and_is_answered_on_get(lab, m
     state = tmp_path / "radio-estop.json"
     env = {"RADIO_SERIAL_URL": modem.url, "RADIO_STATE_FILE": str(state)}
     radio = lab.start("radio", env)
-    client = lab.client()
+    client = lab.client(who="controller")
     modem.wait_connected()
     client.put("estop", EStop(t=time.time(), engaged=True, reason="test", source="test"))
     deadline = time.monotonic() + 5

@@ -14,6 +14,7 @@ import zenoh
 from schemas import codec
 from schemas.messages import History, Path, Pose2D, RecorderControl, RecorderSessions, ServiceStatus
 from services.bus import QueryError
+from services.bus.qos import Qos
 from services.recordings import open_recording
 from tests.support.poll import wait_for
 
@@ -42,6 +43,17 @@ def recorder(lab, tmp_path):
     return child, client, tmp_path
 
 
+# The tests' bursts come faster than any live rate: lossless, so that every count is exact
+# (a pose key's own QoS sheds under load, services/bus/qos.py).
+LOSSLESS = Qos("block", "data", express=False)
+
+
+@pytest.fixture
+def poses(lab):
+    """A client with uwb's identity, the only one that may publish poses."""
+    return lab.client("poses", who="uwb")
+
+
 def wait_ready(client, timeout: float = 10.0) -> None:
     """The liveliness token comes with the node, a moment before the recorder has declared its
     subscribers and queryables; its status shows `recording` once it has."""
@@ -54,11 +66,11 @@ def wait_ready(client, timeout: float = 10.0) -> None:
     wait_for(ready, timeout, "the recorder to finish starting")
 
 
-def test_a_session_over_the_bus_records_every_message(recorder):
+def test_a_session_over_the_bus_records_every_message(recorder, poses):
     _child, client, tmp_path = recorder
     started = _control(client, "start", "bus-run")
     assert started["state"] == "recording" and started["files"] == [str(tmp_path / "bus-run.mcap")]
-    pub = client.publisher("pose/box", Pose2D)
+    pub = poses.publisher("pose/box", Pose2D, qos=LOSSLESS)
     for i in range(60):
         pub.put(_pose(x=0.01 * i))
         time.sleep(0.002)
@@ -95,10 +107,10 @@ def test_a_put_on_the_control_key_starts_and_stops_too(recorder):
     assert open_recording(tmp_path / "by-put.mcap").finished
 
 
-def test_sigterm_finalizes_the_file_within_two_seconds(recorder):
+def test_sigterm_finalizes_the_file_within_two_seconds(recorder, poses):
     child, client, tmp_path = recorder
     _control(client, "start", "term")
-    pub = client.publisher("pose/robot1", Pose2D)
+    pub = poses.publisher("pose/robot1", Pose2D, qos=LOSSLESS)
     for _ in range(30):
         pub.put(_pose("robot1"))
     wait_for(lambda: _status(client).detail["session_messages"] >= 30, what="30 messages recorded")
@@ -112,12 +124,12 @@ def test_sigterm_finalizes_the_file_within_two_seconds(recorder):
     assert sum(1 for m in rec.messages() if m.channel.topic == "lab/pose/robot1") == 30
 
 
-def test_autostart_records_from_the_start_and_finalizes_on_sigterm(lab, tmp_path):
+def test_autostart_records_from_the_start_and_finalizes_on_sigterm(lab, tmp_path, poses):
     child = lab.start("recorder", env={"RECORDINGS_DIR": str(tmp_path), "RECORDER_AUTOSTART": "auto-run"})
     client = lab.client()
     wait_ready(client)
     assert _status(client).detail["recording"] == "auto-run"
-    pub = client.publisher("pose/box", Pose2D)
+    pub = poses.publisher("pose/box", Pose2D, qos=LOSSLESS)
     for i in range(10):
         pub.put(_pose(x=i))
     wait_for(lambda: _status(client).detail["session_messages"] >= 10, what="10 messages recorded")
@@ -129,10 +141,10 @@ def test_autostart_records_from_the_start_and_finalizes_on_sigterm(lab, tmp_path
     assert [json.loads(m.data)["x_m"] for m in rec.messages() if m.channel.topic == "lab/pose/box"] == list(range(10))
 
 
-def test_kill_9_leaves_everything_before_the_last_flush_readable(recorder):
+def test_kill_9_leaves_everything_before_the_last_flush_readable(recorder, poses):
     child, client, tmp_path = recorder
     _control(client, "start", "killed")
-    pub = client.publisher("pose/box", Pose2D)
+    pub = poses.publisher("pose/box", Pose2D, qos=LOSSLESS)
     for i in range(100):
         pub.put(_pose(x=i))
     wait_for(lambda: _status(client).detail["session_messages"] >= 100, what="100 messages recorded")
@@ -147,10 +159,10 @@ def test_kill_9_leaves_everything_before_the_last_flush_readable(recorder):
     assert rec.problem is None or "summary" in rec.problem  # ends without the summary a finish writes
 
 
-def test_sequence_gaps_show_in_status_and_session_metadata(recorder):
+def test_sequence_gaps_show_in_status_and_session_metadata(recorder, poses):
     _child, client, tmp_path = recorder
     _control(client, "start", "lossy")
-    raw = client.session
+    raw = poses.session
     for seq in (0, 1, 2, 6, 7, 9):  # 3, 4, 5 and 8 never sent: four lost
         raw.put("lab/pose/box", codec.encode(_pose(), seq), congestion_control=zenoh.CongestionControl.BLOCK)  # never shed
     wait_for(lambda: _status(client).detail["session_messages"] >= 6, what="6 messages recorded")
@@ -163,10 +175,10 @@ def test_sequence_gaps_show_in_status_and_session_metadata(recorder):
     assert end["lost"] == 4 and end["gaps"] == {"pose/box": 4}
 
 
-def test_history_answers_since_and_start_end(recorder):
+def test_history_answers_since_and_start_end(recorder, poses):
     _child, client, _ = recorder
-    pub = client.publisher("pose/box", Pose2D)
-    other = client.publisher("pose/robot2", Pose2D)
+    pub = poses.publisher("pose/box", Pose2D, qos=LOSSLESS)
+    other = poses.publisher("pose/robot2", Pose2D, qos=LOSSLESS)
     t_before = time.time()
     for i in range(20):
         pub.put(_pose(x=i))
@@ -193,11 +205,11 @@ def test_history_answers_since_and_start_end(recorder):
         client.get("history/not/recorded", History)
 
 
-def test_a_session_asks_the_controller_for_the_path_it_holds(recorder):
+def test_a_session_asks_the_controller_for_the_path_it_holds(recorder, lab):
     """The path was put before the recorder started: the new file must still hold it."""
     _child, client, tmp_path = recorder
     held = Path(t=1.0, kind="circle", center=[0.0, 0.0], radius_m=2.5, clockwise=True)
-    client.queryable("control/path", lambda _req: held)  # the controller's get, played by the test
+    lab.client("controller", who="controller").queryable("control/path", lambda _req: held)  # the controller's get, played by the test
     _control(client, "start", "with-path")
     wait_for(lambda: _status(client).detail["session_messages"] >= 1, what="the answer to be recorded")
     stopped = _control(client, "stop")

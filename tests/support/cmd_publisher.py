@@ -1,7 +1,8 @@
-"""A stand-in controller for the radio's safety tests: a real service process that publishes a
-fixed `VelocityCommand` on `cmd/<robot>` at a fixed rate, so a test can kill it (-9) and watch
-what the radio does. Settings: STANDIN_ROBOT (robot1), STANDIN_V_M_S (0.2), STANDIN_OMEGA_RAD_S
-(0.0), STANDIN_TTL_S (0.3), STANDIN_RATE_HZ (10)."""
+"""A stand-in controller for the radio's safety tests: a real service process, on the bus as
+`controller` with the controller's identity, that publishes a fixed `VelocityCommand` on
+`cmd/<robot>` at a fixed rate, so a test can kill it (-9) and watch what the radio does.
+Settings: STANDIN_ROBOT (robot1), STANDIN_V_M_S (0.2), STANDIN_OMEGA_RAD_S (0.0), STANDIN_TTL_S
+(0.3), STANDIN_RATE_HZ (10)."""
 
 from __future__ import annotations
 
@@ -43,4 +44,4 @@ def serve(node: Node, cfg: StandInConfig) -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(run_service("cmd-standin", StandInConfig.from_env, serve))
+    raise SystemExit(run_service("controller", StandInConfig.from_env, serve))

@@ -166,7 +166,7 @@ def test_hub_lines_become_fixes_estimates_and_poses_and_garbage_is_counted(lab, 
 
 def test_commands_reach_the_robot_filter_and_a_mismatched_one_is_refused(lab, hub):
     start_uwb(lab, hub)
-    client = lab.client()
+    client = lab.client(who="controller")
     pub = client.publisher("cmd/robot1", VelocityCommand)
     time.sleep(0.3)
     for _ in range(3):
