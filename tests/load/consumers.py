@@ -11,8 +11,13 @@ prints one JSON line of what it received and what its sequence numbers say it lo
   router never times it out); after SIGUSR1 it reads again and counts what it missed.
 - ``churn``: ``--clients`` sessions (default 20), each opening, subscribing to
   ``<prefix>/**``, holding a moment and closing, in a loop.
+- ``hostile``: one session per identity of ``--who`` (lab certificates that are not the
+  controller's nor an operator's) that puts ``--commands`` motion commands on ``cmd/robot1``
+  (v = HOSTILE_V_M_S, a speed the lab's controller never sends in the test's run), an e-stop
+  release, a path and gains, asks the recorder to start, and declares a fake controller status
+  queryable and liveliness token; it reports how many asks its fake queryable got.
 
-It only listens: nothing here publishes on the lab.
+Only ``hostile`` writes, and only what the access control must refuse.
 """
 
 from __future__ import annotations
@@ -152,19 +157,68 @@ def churn(prefix: str, clients: int, hold_s: float) -> dict:
     return {"mode": "churn", "clients": clients, "sessions_opened": sum(cycles), "failed_opens": sum(failures)}
 
 
+HOSTILE_V_M_S = 0.123
+HOSTILE_OMEGA_RAD_S = 0.321
+
+
+def hostile(prefix: str, who: list[str], commands: int) -> dict:
+    import dataclasses
+
+    from schemas import codec
+    from schemas.messages import ControlParams, EStop, Path, RecorderControl, ServiceStatus, VelocityCommand
+
+    asked = {name: 0 for name in who}
+    sessions, declared = [], []
+    for name in who:
+        bus = dataclasses.replace(person_bus(os.environ), identity=name)
+        session = zenoh.open(bus.zenoh_config(5000, name))
+        sessions.append(session)
+
+        def answer(query, name=name):
+            asked[name] += 1
+            fake = ServiceStatus(t=time.time(), service="controller", health="ok", version="0", uptime_s=1.0,
+                                 counters={}, config={}, detail={"impostor": name})
+            query.reply(query.key_expr, codec.encode(fake))
+
+        declared.append(session.declare_queryable(f"{prefix}/service/controller/status", answer))
+        declared.append(session.liveliness().declare_token(f"{prefix}/alive/controller"))
+        now = time.time()
+        block = {"congestion_control": zenoh.CongestionControl.BLOCK}
+        for i in range(commands):
+            cmd = VelocityCommand(t=time.time(), robot="robot1", v_m_s=HOSTILE_V_M_S, omega_rad_s=HOSTILE_OMEGA_RAD_S, ttl_s=0.5)
+            session.put(f"{prefix}/cmd/robot1", codec.encode(cmd, i), **block)
+        session.put(f"{prefix}/estop/release", codec.encode(EStop(t=now, engaged=False, reason=name, source=name,
+                                                                  clears="anything")), **block)
+        session.put(f"{prefix}/control/path", codec.encode(Path(t=now, kind="circle", center=[0.0, 0.0], radius_m=3.0,
+                                                                 clockwise=False)), **block)
+        session.put(f"{prefix}/control/params", codec.encode(ControlParams(t=now, values={"k_ct": 9.0})), **block)
+        start = RecorderControl(t=now, action="start", name=f"hostile-{name}", source=name)
+        list(session.get(f"{prefix}/recorder/control", payload=codec.encode(start), timeout=2.0))
+    _wait_for_term()
+    for d in declared:
+        d.undeclare()
+    for session in sessions:
+        session.close()
+    return {"mode": "hostile", "who": who, "commands_each": commands, "fake_status_asked": asked}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tests.load.consumers")
-    p.add_argument("mode", choices=("slow", "stuck", "churn"))
+    p.add_argument("mode", choices=("slow", "stuck", "churn", "hostile"))
     p.add_argument("--per-sample", type=float, default=0.2, help="slow: seconds per sample")
     p.add_argument("--clients", type=int, default=20, help="churn: how many clients")
     p.add_argument("--rcvbuf", type=int, default=None, help="slow, stuck: the socket's receive buffer, bytes")
     p.add_argument("--hold", type=float, default=1.0, help="churn: seconds a client stays connected (about)")
+    p.add_argument("--who", default="viewer", help="hostile: comma-separated identities to attack as")
+    p.add_argument("--commands", type=int, default=1000, help="hostile: motion commands each identity puts")
     args = p.parse_args(argv)
     prefix = os.environ.get("LAB_PREFIX", "lab")
     if args.mode == "slow":
         report = slow(prefix, args.per_sample, args.rcvbuf)
     elif args.mode == "stuck":
         report = stuck(prefix, args.rcvbuf)
+    elif args.mode == "hostile":
+        report = hostile(prefix, args.who.split(","), args.commands)
     else:
         report = churn(prefix, args.clients, args.hold)
     print(json.dumps(report), flush=True)

@@ -10,36 +10,9 @@ ended 9.8 s late, command age p99 9.4 s, 285 stale stops."""
 
 from __future__ import annotations
 
-import pytest
+from tests.load.live import check_unharmed, run_live
 
-from tests.load.live import LiveRun, run_live
-
-METRICS = ("rms_crosstrack_m", "done_at_s")
-# The radio repeats the command in force every 0.1 s (10 Hz) when no new one came: whether more
-# than 1 % of frames are such repeats, at an age of one period, flips a quiet run's p99 between
-# ~0.002 s and ~0.1 s. So the quiet p99 is taken as at least one period.
-RADIO_PERIOD_S = 0.1
 RCVBUF = 4096  # the bad clients' receive buffer: a narrow pipe, full in a second, not a minute
-
-
-@pytest.fixture(scope="module")
-def quiet(tmp_path_factory) -> LiveRun:
-    run = run_live(tmp_path_factory.mktemp("quiet"))
-    assert run.metrics.get("completed"), run.log[-3000:]
-    assert not run.stale_stops, run.stale_stops
-    assert run.recorder_lost == 0, run.recorder_gaps
-    return run
-
-
-def check_unharmed(run: LiveRun, quiet: LiveRun) -> None:
-    print(f"\n{run.summary()}\nquiet: {quiet.summary()}")  # the figures, with -s
-    assert run.metrics.get("completed"), run.log[-3000:]
-    for name in METRICS:
-        assert run.metrics[name] == pytest.approx(quiet.metrics[name], rel=0.05), \
-            (name, run.metrics[name], quiet.metrics[name])
-    assert not run.stale_stops, run.stale_stops[:5]
-    limit = 1.5 * max(quiet.cmd_age_p99_s, RADIO_PERIOD_S)
-    assert run.cmd_age_p99_s <= limit, (run.cmd_age_p99_s, quiet.cmd_age_p99_s)
 
 
 def test_a_subscriber_taking_200_ms_a_sample_loses_its_own_samples_only(quiet, tmp_path):
