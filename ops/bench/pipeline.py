@@ -40,7 +40,10 @@ from services.sim.tcp import DeviceServer
 PIPELINE_SERVICES = ("uwb", "controller", "radio")
 BOX_TAGS = ("0021B001", "0021B002")  # the default body map's box end tags, (0, ±2.0) on the box
 BOX_XY = (0.0, -5.0)  # the box lies still on the thesis line, heading +x
-BARE_KEYS = ("bench/bare3/h1", "bench/bare3/h2")
+# Keys the access control lets the relays' identities put, so that the bare hops pay the same
+# rule checks as the services' (no service of the pipeline listens to either).
+BARE_KEYS = ("uwb/tag/00BE4C01/raw", "sim/truth/bench-relay")
+BARE_IDENTITIES = {"in": "uwb", "mid": "sim", "out": "viewer"}
 BARE_PAD = 60  # bytes: about a Dart line
 MATCH_WINDOW_S = 0.25  # a reply later than this counts as missed
 SHARE_LINES_MIN = 50  # lines of the phase that splits the time into the services' shares
@@ -136,15 +139,14 @@ class _Rig:
 
     def start_bare(self) -> None:
         """The baseline: three relay processes between two TCP ends of ours, over the lab's
-        transport (mutual TLS and the access control by default). They present the router's
-        certificate, which the access control lets pass everything, since no topic lists
-        their keys."""
-        env = self.stack.child_env({"LAB_IDENTITY": "router"})
+        transport (mutual TLS and the access control by default), each presenting an identity
+        that may put its key."""
         bare_in = DeviceServer("bare-in", max_received_chunks=None)  # keeps every arrival for the figures
         bare_out = DeviceServer("bare-out", max_received_chunks=None)
         self.bare_in, self.bare_out = bare_in, bare_out
         self.ends += [bare_in, bare_out]
         for role, arg in (("out", str(bare_out.port)), ("mid", "-"), ("in", str(bare_in.port))):
+            env = self.stack.child_env({"LAB_IDENTITY": BARE_IDENTITIES[role]})
             proc = subprocess.Popen([sys.executable, "-m", "ops.bench.pipeline", "relay", role, arg], env=env,
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log, text=True)
             self.relays.append(proc)
