@@ -88,8 +88,8 @@ def cmd_init(args: argparse.Namespace) -> int:
 
 def cmd_issue(args: argparse.Namespace) -> int:
     directory = _dir(args)
-    if args.name in SERVICES:
-        raise CommandError(f"{args.name!r} is a service's identity; `lab certs init` makes it")
+    if identity.lab_identities(SERVICES).get(args.name) == "service":
+        raise CommandError(f"{args.name!r} is a service's or tool's identity; `lab certs init` makes it")
     if identity.lab_identities(()).get(args.name, args.role) != args.role:
         raise CommandError(f"{args.name!r} is the lab's shared {args.name} identity; it keeps role {args.name}")
     try:

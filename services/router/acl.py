@@ -50,10 +50,10 @@ def access_control(
     routers: Sequence[str] = ("router",),
 ) -> dict:
     """zenoh's `access_control` object for ``topics`` under ``prefix``. ``services`` are the
-    service names (each its certificate's CN), ``tools`` other programs' (`replay`); ``operators`` and ``viewers`` the CNs holding
-    those roles; ``routers`` the CNs of the routers' own certificates (a router may also be the
-    service named "router"). A role with no CN gets no subject: zenoh would match an empty one
-    against every link."""
+    service names (each its certificate's CN), ``tools`` other programs' (`replay`);
+    ``operators`` and ``viewers`` the CNs holding those roles; ``routers`` the CNs of the
+    routers' own certificates (a router may also be the service named "router"). A role with
+    no CN gets no subject: zenoh would match an empty one against every link."""
     topics = tuple(topics)
     _check_names((*services, *tools), operators, viewers, routers)
     writes: dict[str, set[str]] = defaultdict(set)  # subject -> relative keys it may put/delete

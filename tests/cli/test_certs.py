@@ -97,7 +97,8 @@ def test_issue_a_person(certs):
 
 
 @pytest.mark.parametrize("args, words", [
-    (("uwb", "--role", "operator"), "a service's identity"),
+    (("uwb", "--role", "operator"), "a service's or tool's identity"),
+    (("replay", "--role", "viewer"), "a service's or tool's identity"),
     (("viewer", "--role", "operator", "--replace"), "keeps role viewer"),
     (("Bob", "--role", "viewer"), "not an identity name"),
     (("bob", "--role", "service"), "invalid choice: 'service'"),
