@@ -1,4 +1,5 @@
 """`lab certs init [--dir D] [--host NAME ...]`, `lab certs issue NAME --role operator|viewer`,
+`lab certs renew NAME`,
 `lab certs list [--json]`, `lab certs check NAME`, `lab certs bundle WHAT... --out DIR`: the
 lab's certificate authority and the identities it signs (services.identity does the work). The
 directory is LAB_CERTS_DIR (default `<state dir>/certs`). It prints names, roles, dates and
@@ -101,6 +102,17 @@ def cmd_issue(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_renew(args: argparse.Namespace) -> int:
+    directory = _dir(args)
+    try:
+        found = identity.renew(directory, args.name, days=args.days)
+    except IdentityError as exc:
+        raise CommandError(str(exc)) from None
+    print(f"renewed {found.name} (role {found.role}, expires {found.not_after:%Y-%m-%d}) with a new key: "
+          f"{found.cert_path}; restart what presents it (a person's: hand both files over again)")
+    return 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     directory = _dir(args)
     listed = identity.list_identities(directory)
@@ -181,6 +193,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     issue.add_argument("--days", type=int, default=identity.IDENTITY_DAYS,
                        help=f"validity in days (default {identity.IDENTITY_DAYS})")
     issue.add_argument("--replace", action="store_true", help="replace an existing identity of that name (a new key)")
+    renewing = verbs.add_parser("renew", help="issue an identity again (new key, same role and names), e.g. before it expires")
+    renewing.add_argument("name", help="the identity to renew: a service, a tool or a person")
+    renewing.add_argument("--days", type=int, default=identity.IDENTITY_DAYS,
+                          help=f"validity in days (default {identity.IDENTITY_DAYS})")
     listing = verbs.add_parser("list", help="each identity, its role and expiry, and whether it is usable")
     listing.add_argument("--json", action="store_true", help="print the list as JSON")
     check = verbs.add_parser("check", help="the check a service makes of its identity at start")
@@ -196,10 +212,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     zconf.add_argument("name", help="the identity to present, e.g. viewer")
     zconf.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the router (default tcp/127.0.0.1:7447; carried over TLS)")
     zconf.add_argument("--out", metavar="FILE", help="write it here (name it .json5) instead of printing it")
-    for q in (init, issue, listing, check, bundled, zconf):
+    for q in (init, issue, renewing, listing, check, bundled, zconf):
         q.add_argument("--dir", help="the certificates directory (default LAB_CERTS_DIR, or <state dir>/certs)")
     init.set_defaults(func=cmd_init)
     issue.set_defaults(func=cmd_issue)
+    renewing.set_defaults(func=cmd_renew)
     listing.set_defaults(func=cmd_list)
     check.set_defaults(func=cmd_check)
     bundled.set_defaults(func=cmd_bundle)

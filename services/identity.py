@@ -399,3 +399,17 @@ def bundle(ca_dir: Path, out: Path, names: Iterable[str], *, hosts: Iterable[str
 def _copy_identity(src: Path, out: Path, name: str) -> None:
     write_atomically(key_path(out, name), key_path(src, name).read_bytes())  # 0600 from creation
     write_atomically(cert_path(out, name), cert_path(src, name).read_bytes(), 0o644)
+
+
+def renew(directory: Path, name: str, *, days: int = IDENTITY_DAYS, now: dt.datetime | None = None) -> Identity:
+    """Issue ``name`` again with a new key: the same role and the same names and addresses (a
+    router's), valid ``days`` from now. The identity must be usable but for its dates: an
+    expired one is what this is for, one that is not ours is refused."""
+    try:
+        old = check_identity(directory, name, now=now)
+    except IdentityError as exc:
+        if "expired" not in str(exc) and "not valid until" not in str(exc):
+            raise
+        old = _identity(_load_cert(cert_path(directory, name)), cert_path(directory, name), key_path(directory, name))
+    hosts = [h for h in (*old.dns_names, *old.ip_addresses) if h != name]
+    return issue(directory, name, old.role, hosts=hosts, days=days, now=now, replace=True)

@@ -155,3 +155,18 @@ def test_as_a_process_one_line_and_no_traceback(tmp_path):
     out = run("check", "force")
     assert out.returncode == 1 and "Traceback" not in out.stderr and len(out.stderr.splitlines()) == 1
     assert "force.pem: certificate is corrupt" in out.stderr
+
+
+def test_renew_reissues_an_expired_router_with_its_names_and_a_new_key(certs):
+    import datetime
+
+    certs("init", "--host", "lab-a")
+    old_key = identity.key_path(certs.dir, "router").read_bytes()
+    past = datetime.datetime.now(datetime.timezone.utc) - datetime.timedelta(days=400)
+    identity.issue(certs.dir, "router", "service", hosts=["lab-a"], now=past, replace=True)  # ran out 35 days ago
+    assert certs("check", "router").returncode == 1
+    out = certs("renew", "router")
+    assert out.returncode == 0 and "renewed router (role service" in out.stdout
+    renewed = identity.check_identity(certs.dir, "router")
+    assert "lab-a" in renewed.dns_names and identity.key_path(certs.dir, "router").read_bytes() != old_key
+    assert certs("renew", "nobody").returncode == 1
