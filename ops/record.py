@@ -69,8 +69,11 @@ def cmd_stop(args: argparse.Namespace) -> int:
     s = reply.sessions[0]
     print(f"stopped {s['name']}: {s['messages']} messages, {s['lost']} lost by sequence gaps, "
           f"{s['bytes'] / 1e6:.2f} MB in {', '.join(s['files'])}")
-    if s["gaps"]:
-        print("gaps: " + ", ".join(f"{k}={v}" for k, v in s["gaps"].items()))
+    for what in ("gaps", "late", "restarts", "duplicates", "rejected"):
+        if s.get(what):  # sessions of an older recorder have only the gaps
+            print(f"{what}: " + ", ".join(f"{k}={v}" for k, v in s[what].items()))
+    if s.get("replayed"):
+        print(f"replayed: {s['replayed']} messages, filed apart (replay/<key>)")
     return 0
 
 

@@ -9,8 +9,10 @@ clusterbus recording is refused with the reason. Safety: motion commands and e-s
 replayed unless `--include-commands` is given; on a secure lab replay presents the `replay`
 identity, whom the access control lets put the recorded data keys only (never a command, an
 e-stop, a path or gains, whatever the flags); and with a radio service alive (real robots may
-be listening) replay refuses to start unless `--force`. Messages go out exactly as recorded
-(their own `t` and `seq`), each checked against its schema first.
+be listening) replay refuses to start, or stops the moment one comes up, unless `--force`.
+Messages go out as recorded (their own `t` and `seq`), each checked against its schema first,
+and each marked: the zenoh attachment `clusterbus.replay=<file>` and a publisher of its own, so
+the recorder files them apart and counts none of them as the live lab's loss.
 """
 
 from __future__ import annotations
@@ -19,18 +21,23 @@ import argparse
 import heapq
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+
+import zenoh
 
 from ops import CommandError
 from ops.client import cli_node, refusal
 from schemas import codec, key_matches, topics
 from services.bus.qos import Qos
-from services.recordings import Channel, RecordedMessage, RecordingError, open_recording
+from services.recordings import Channel, RecordedMessage, RecordingError, open_recording, replay_attachment
 
 REORDER_WINDOW_NS = 2_000_000_000  # a message may sit up to 2 s of log time out of file order
-COMMAND_KEYS = ("cmd/*", "estop", "estop/release", "force/*/tare", "recorder/control")  # never replayed by default
+# What steers the lab is never replayed by default: commands, the e-stop, tares, the recorder's
+# control, and the path and gains (a recorded path would replace the one a live run is on).
+COMMAND_KEYS = ("cmd/*", "estop", "estop/release", "force/*/tare", "recorder/control", "control/path", "control/params")
 PROGRESS_EVERY_S = 0.2
 # One lane for every key, lossless: a replay keeps the file's order across keys (each key's own
 # priority would let a real-time key overtake the data recorded before it) and never jumps ahead
@@ -66,6 +73,9 @@ class Selection:
             self.recorded.add(ch.topic)
         if ch.derived:
             return None  # Foxglove copies: computed by the recorder, not bus traffic
+        if ch.replayed:
+            self.skipped[ch.topic] = "messages of an earlier replay, filed apart by the recorder"
+            return None
         if not ch.topic.startswith(self.prefix + "/"):
             self.skipped[ch.topic] = f"not under the recording's prefix {self.prefix}/"
             return None
@@ -73,7 +83,7 @@ class Selection:
         if self.patterns is not None and not any(key_matches(p, key) for p in self.patterns):
             return None
         if not self.include_commands and any(key_matches(p, key) for p in COMMAND_KEYS):
-            self.skipped[ch.topic] = "a command or e-stop (use --include-commands)"
+            self.skipped[ch.topic] = "a command or e-stop, or it steers the lab (a tare, the path, the gains): use --include-commands"
             return None
         if (why := self.refused(key)) is not None:
             self.skipped[ch.topic] = f"the access control refuses it ({why})"
@@ -150,10 +160,63 @@ class Progress:
             print(file=sys.stderr, flush=True)
 
 
+class RadioAlive(Exception):
+    """A radio service came alive while replaying (real robots may be listening)."""
+
+
+class RadioWatch:
+    """Watches the radio's liveliness token for the whole replay: ``alive`` is set the moment
+    a radio service is up, whenever that is."""
+
+    def __init__(self, node) -> None:
+        self.alive = threading.Event()
+        self._sub = node.session.liveliness().declare_subscriber(node.key("alive/radio"), self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive.set()
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError:
+            pass
+
+
+class Publishers:
+    """One zenoh publisher per recorded channel (a recorded key may have had several
+    publishers), each message sent with the replay attachment (which recording it came from)
+    and its recorded ``seq`` as the source info, so a recorder counts a replay as a stream of its
+    own, never as the live lab's loss."""
+
+    def __init__(self, node, recording_name: str) -> None:
+        self._node = node
+        self._pubs: dict[tuple[int, str], zenoh.Publisher] = {}
+        self.attachment = replay_attachment(recording_name)
+
+    def put(self, channel_id: int, key: str, payload: bytes, seq: int) -> None:
+        pub = self._pubs.get((channel_id, key))
+        if pub is None:
+            pub = self._pubs[(channel_id, key)] = self._node.session.declare_publisher(
+                self._node.key(key), encoding=zenoh.Encoding.APPLICATION_JSON, **REPLAY_QOS.zenoh_options())
+        pub.put(payload, attachment=self.attachment, source_info=zenoh.SourceInfo(pub.id, seq))
+        self._node.count("published")
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._pubs.clear()
+
+
 def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns: int | None, rate: float,
-                  origin_ns: int, progress: Progress, loop: int, counts: dict) -> int:
+                  origin_ns: int, progress: Progress, loop: int, counts: dict, pubs: Publishers,
+                  radio: RadioWatch | None = None) -> int:
     """One pass over the file; returns messages sent. ``counts["sent"]`` counts them as they
-    go, so that a pass cut short by Ctrl-C still reports what it sent."""
+    go, so that a pass cut short by Ctrl-C still reports what it sent. Raises RadioAlive when
+    ``radio`` sees a radio service come up."""
     classes = codec.message_types()
     keys: dict[int, str | None] = {}
     order = LogTimeOrder()
@@ -173,13 +236,16 @@ def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns:
         due = clock[0] + (m.log_time_ns - clock[1]) / 1e9 / rate
         delay = due - time.monotonic()
         if delay > 0:
-            time.sleep(delay)
+            if radio is not None and radio.alive.wait(delay):
+                raise RadioAlive()
+        if radio is not None and radio.alive.is_set():
+            raise RadioAlive()
         try:
             msg = codec.decode(classes[m.channel.schema_name], m.data)
         except codec.MessageError:
             counts["invalid"] += 1
             return
-        node.put(keys[m.channel.id], msg, qos=REPLAY_QOS)
+        pubs.put(m.channel.id, keys[m.channel.id], codec.encode(msg), m.sequence)
         counts["sent"] += 1
         counts["keys"].add(keys[m.channel.id])
         progress.show((m.log_time_ns - origin_ns) / 1e9, counts["sent"], loop)
@@ -224,6 +290,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     started = time.monotonic()
     loop = 0
     interrupted = False
+    radio_came = False
     with cli_node(env={"LAB_IDENTITY": REPLAY_IDENTITY, **os.environ}) as node:
         selection.refused = lambda key: refusal(node.settings, key)
         alive = node.alive(timeout=1.0)
@@ -232,18 +299,32 @@ def cmd_replay(args: argparse.Namespace) -> int:
                                "controller; stop the radio (or use the simulator) or pass --force")
         if prefix != node.settings.prefix and not args.quiet:
             print(f"replaying keys recorded under {prefix}/ onto {node.settings.prefix}/", file=sys.stderr)
+        # The check holds for the whole replay, every loop: a radio that comes up stops it.
+        radio = None if args.force else RadioWatch(node)
+        pubs = Publishers(node, os.path.basename(str(args.file)))
         try:
             while True:
                 loop += 1
-                sent = _publish_pass(node, rec, selection, start_ns, end_ns, args.rate, origin_ns, progress, loop, counts)
+                sent = _publish_pass(node, rec, selection, start_ns, end_ns, args.rate, origin_ns, progress, loop, counts,
+                                     pubs, radio)
                 if not args.loop or sent == 0:
                     break
         except KeyboardInterrupt:
             interrupted = True
             progress.end()
             print("interrupted", file=sys.stderr)
+        except RadioAlive:
+            radio_came = True
+            progress.end()
         else:
             progress.end()
+        finally:
+            pubs.close()
+            if radio is not None:
+                radio.close()
+    if radio_came:
+        raise CommandError(f"a radio service came alive during the replay: stopped after {counts['sent']} messages "
+                           "(replayed data could drive real robots; --force replays anyway)")
     elapsed = time.monotonic() - started
     for topic, why in sorted(selection.skipped.items()):
         if not args.quiet:

@@ -76,7 +76,7 @@ def extract(rec: Recording) -> RunData:
     rows: list[tuple[int, int, str, object]] = []  # (log ns, file position, key, the few numbers kept)
     poses = {f"sim/truth/{b}" for b in BODIES} | {f"pose/{b}" for b in BODIES}
     last_ns = origin_ns
-    for m in rec.messages(lambda ch: not ch.derived):
+    for m in rec.messages(lambda ch: not ch.derived and not ch.replayed):
         run.messages += 1
         topic = m.channel.topic
         if not topic.startswith(prefix):
@@ -87,7 +87,7 @@ def extract(rec: Recording) -> RunData:
             t = topic_for_key(key)
             stream_channel[cid] = t is not None and t.kind == "stream"
         if stream_channel[cid]:
-            run.gaps.observe(key, m.sequence)
+            run.gaps.observe(key, m.sequence, m.channel.metadata.get("publisher"))
         last_ns = max(last_ns, m.log_time_ns)
         if key not in poses and key not in ("control/path", "control/status", "force/robot1", "force/robot2"):
             continue

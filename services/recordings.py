@@ -29,6 +29,12 @@ FORMAT = "clusterbus-recording/1"  # bumped when a reader could misread a file o
 SESSION_METADATA = "clusterbus.session"
 END_METADATA = "clusterbus.session.end"
 
+# A replayed message says so: `lab replay` sends each one with the zenoh attachment
+# `clusterbus.replay=<file name>`, and the recorder files it on channel `replay/<key>`, apart from
+# the live lab's (a file recorded before replays were marked has no such channel).
+REPLAY_ATTACHMENT = b"clusterbus.replay="
+REPLAY_TOPIC_PREFIX = "replay/"
+
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_LIMIT_BYTES = 256 << 20  # a corrupt length field must not make us allocate gigabytes
 
@@ -48,6 +54,23 @@ class Channel:
     def derived(self) -> bool:
         """A channel the recorder computed (Foxglove poses), not a bus key."""
         return "derived_from" in self.metadata
+
+    @property
+    def replayed(self) -> bool:
+        """A channel of replayed messages (`replay/<key>`), filed apart from the live ones."""
+        return "replay" in self.metadata or self.topic.startswith(REPLAY_TOPIC_PREFIX)
+
+
+def replay_attachment(recording_name: str) -> bytes:
+    """The attachment a replayed message carries: which recording it came from."""
+    return REPLAY_ATTACHMENT + recording_name.encode()
+
+
+def replay_of(attachment: bytes | None) -> str | None:
+    """The recording a sample's attachment says it was replayed from, or None (live)."""
+    if attachment is None or not attachment.startswith(REPLAY_ATTACHMENT):
+        return None
+    return attachment[len(REPLAY_ATTACHMENT):].decode(errors="replace") or "?"
 
 
 @dataclass(frozen=True)

@@ -101,7 +101,9 @@ class Publisher(Generic[M]):
         with self._seq_lock:
             seq = self._seq
             self._seq += 1
-        self._zpub.put(codec.encode(msg, seq if self._numbered else None))
+        # The source info names this publisher (session and entity), so a subscriber tells two
+        # publishers of one key apart and counts each one's sequence on its own.
+        self._zpub.put(codec.encode(msg, seq if self._numbered else None), source_info=zenoh.SourceInfo(self._zpub.id, seq))
         self._node.count("published")
         return seq
 

@@ -31,6 +31,7 @@ from services.recorder.gaps import SequenceGaps
 from services.recorder.history import HistoryBuffer
 from services.recorder.mcapfile import RecordingWriter
 from services.recorder.naming import Rotation, check_name, default_name, part_file, unique_name
+from services.recordings import REPLAY_TOPIC_PREFIX
 
 log = logging.getLogger("clusterbus.recorder")
 POSE_SCHEMA = "clusterbus.Pose2D.v1"
@@ -151,12 +152,15 @@ class Session:
         self.reason = ""
         self.files: list[Path] = []
         self.gaps = SequenceGaps()
+        self.replay_gaps = SequenceGaps()  # replayed streams, filed apart from the live ones
         self.messages = 0
+        self.replayed = 0
         self.derived = 0
         self.keys: set[str] = set()
         self.bytes_closed = 0
         self._part_messages = 0
         self._derived_channels: dict[str, tuple[int, int]] = {}
+        self._channel_ids: dict[tuple[str, str | None], int] = {}
         self._derived_last_ns: dict[str, int] = {}
         self._stream: IO[bytes] | None = None
         self._writer: RecordingWriter | None = None
@@ -176,6 +180,7 @@ class Session:
         self._part_messages = 0
         self._derived_channels.clear()
         self._derived_last_ns.clear()
+        self._channel_ids.clear()
         self._writer = RecordingWriter(stream, {
             "name": self.name,
             "path": str(path),
@@ -214,6 +219,8 @@ class Session:
                 "session_messages": self.messages,
                 "keys": len(self.keys),
                 **summary,
+                "replayed": self.replayed,
+                "replay": self.replay_gaps.summary(),
             })
             self.bytes_closed += writer.bytes_written
         finally:
@@ -231,23 +238,40 @@ class Session:
 
     # --- messages -----------------------------------------------------------------------------
 
-    def write(self, route: Route, message: dict, payload: bytes, received_ns: int, seq: int | None) -> None:
+    def write(self, route: Route, message: dict, payload: bytes, received_ns: int, seq: int | None,
+              publisher: str | None = None, replay: str | None = None) -> None:
         writer = self._writer
         if writer is None:
             return
         rec = self.recorder
         topic = rec.full_key(route.key)
-        channel = writer.channel(topic, route.topic.schema if route.topic else None,
-                                 schema_text(route.topic.schema) if route.topic and route.topic.schema else None,
-                                 rec.channel_metadata(route))
+        if replay is not None:
+            # A replayed message is filed apart: its own channel, outside the prefix, so a
+            # report or a replay of this file never takes it for the live lab's.
+            topic = f"{REPLAY_TOPIC_PREFIX}{topic}"
+        channel = self._channel_ids.get((topic, publisher))
+        if channel is None:
+            # One channel per publisher of a key (same topic), so a reader of the file counts
+            # each publisher's sequence on its own, as the recorder did.
+            meta = rec.channel_metadata(route)
+            if publisher is not None or replay is not None:
+                meta = {**meta, **({"publisher": publisher} if publisher else {}), **({"replay": replay} if replay else {})}
+            channel = self._channel_ids[(topic, publisher)] = writer.channel(
+                topic, route.topic.schema if route.topic else None,
+                schema_text(route.topic.schema) if route.topic and route.topic.schema else None, meta, publisher)
         t = message.get("t")
         publish_ns = int(t * 1e9) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 else received_ns
         writer.write(channel, received_ns, publish_ns, seq or 0, payload)
-        self.messages += 1
         self._part_messages += 1
+        if replay is not None:
+            self.replayed += 1
+            if seq is not None:
+                self.replay_gaps.observe(route.key, seq, publisher)
+            return
+        self.messages += 1
         self.keys.add(route.key)
         if seq is not None:
-            self.gaps.observe(route.key, seq)
+            self.gaps.observe(route.key, seq, publisher)
         if route.is_pose and rec.config.foxglove:
             self._write_foxglove(writer, route, message, received_ns, seq or 0, topic)
 
@@ -327,6 +351,11 @@ class Session:
             "keys": len(self.keys),
             "lost": summary["lost"],
             "gaps": summary["gaps"],
+            "late": summary["late"],
+            "restarts": summary["restarts"],
+            "duplicates": summary["duplicates"],
+            "rejected": summary["rejected"],
+            "replayed": self.replayed,
             "params": dict(self.params),
             "reason": self.reason,
         }
@@ -347,6 +376,7 @@ class Recorder:
         self.finished: list[Session] = []
         self.received = 0
         self.rejected = 0
+        self.replayed = 0
         self.write_errors = 0
         self._routes: dict[str, Route] = {}
         self._channel_meta: dict[str, dict[str, str]] = {}
@@ -371,11 +401,16 @@ class Recorder:
 
     # --- messages -----------------------------------------------------------------------------
 
-    def on_message(self, key: str, payload: bytes, received_ns: int) -> str | None:
-        """Handle one payload received on the relative ``key``; returns the reason it was
-        rejected, or None."""
+    def on_message(self, key: str, payload: bytes, received_ns: int, publisher: str | None = None,
+                   replay: str | None = None) -> str | None:
+        """Handle one payload received on the relative ``key`` from ``publisher`` (its id, when
+        the sample carried one); ``replay`` names the recording a replayed message came from.
+        Returns the reason it was rejected, or None."""
         self.received += 1
         route = self.route(key)
+        session = self.session
+        recording = session is not None and session.state == "recording"
+        message = None
         try:
             message = json.loads(payload)
             if route.check is not None:
@@ -383,18 +418,28 @@ class Recorder:
             elif not isinstance(message, dict):
                 raise codec.MessageError("expected a JSON object")
         except (ValueError, codec.MessageError, RecursionError) as exc:
+            # A reject, not a loss: its seq (when it has one) still counts as arrived.
             self.rejected += 1
+            bad_seq = message.get("seq") if route.has_seq and isinstance(message, dict) else None
+            bad_seq = bad_seq if type(bad_seq) is int and bad_seq >= 0 and replay is None else None
+            for gaps in (self.gaps, session.gaps) if recording else (self.gaps,):
+                gaps.reject(key)
+                if bad_seq is not None:
+                    gaps.observe(key, bad_seq, publisher)
             return f"{exc}"
         seq = message.get("seq") if route.has_seq else None
-        if seq is not None:
-            self.gaps.observe(key, seq)
-        self.history.add(key, received_ns / 1e9, payload)
-        if route.latched:
-            self.latched[key] = payload
-        session = self.session
-        if session is not None and session.state == "recording":
+        if replay is not None:
+            # Not the live lab's: neither its loss, nor its history, nor a value in force.
+            self.replayed += 1
+        else:
+            if seq is not None:
+                self.gaps.observe(key, seq, publisher)
+            self.history.add(key, received_ns / 1e9, payload)
+            if route.latched:
+                self.latched[key] = payload
+        if recording:
             try:
-                session.write(route, message, payload, received_ns, seq)
+                session.write(route, message, payload, received_ns, seq, publisher, replay)
             except (OSError, ValueError) as exc:
                 self._fail(received_ns / 1e9, exc)
         return None
@@ -501,6 +546,8 @@ class Recorder:
             "session_lost": session.gaps.total_lost if session else 0,
             "lost": self.gaps.total_lost,
             "gaps": dict(list(lost.items())[:50]),  # keys with loss, at most 50 listed
+            "rejected": dict(list(self.gaps.rejected.items())[:50]),
+            "replayed": self.replayed,
             "keys_seen": len(self._routes),
             "history": self.history.stats(),
             "sessions": len(self.finished) + (1 if session else 0),

@@ -1,5 +1,5 @@
 """Writing one MCAP file of a recording session: chunked, zstd-compressed, chunk and data CRCs
-on, one channel per key (message encoding `json`, schema encoding `jsonschema`, the schema text
+on, one channel per key and publisher (message encoding `json`, schema encoding `jsonschema`, the schema text
 from `schemas/` unchanged), and two metadata records — `clusterbus.session` at the start (name,
 path, params, version, host, format) and `clusterbus.session.end` at the end (counts and
 sequence gaps per key).
@@ -44,13 +44,15 @@ class RecordingWriter:
         self._writer.start(profile="", library=f"clusterbus-recorder/{services.__version__} {LIBRARY_IDENTIFIER}")
         self._writer.add_metadata(SESSION_METADATA, as_metadata({"format": FORMAT, **session}))
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        self._channels: dict[tuple[str, str | None], int] = {}
         self.messages = 0
         self.finished = False
 
-    def channel(self, topic: str, schema_name: str | None, schema_text: str | None, metadata: dict[str, str]) -> int:
-        """The channel id of ``topic``, registering it (and its schema) the first time."""
-        channel_id = self._channels.get(topic)
+    def channel(self, topic: str, schema_name: str | None, schema_text: str | None, metadata: dict[str, str],
+                publisher: str | None = None) -> int:
+        """The channel id of ``topic`` (one per ``publisher`` when given), registering it (and its
+        schema) the first time."""
+        channel_id = self._channels.get((topic, publisher))
         if channel_id is not None:
             return channel_id
         schema_id = 0  # no schema: a key outside the topic list
@@ -60,7 +62,7 @@ class RecordingWriter:
                 schema_id = self._writer.register_schema(schema_name, SchemaEncoding.JSONSchema, schema_text.encode("utf-8"))
                 self._schemas[schema_name] = schema_id
         channel_id = self._writer.register_channel(topic, MessageEncoding.JSON, schema_id, metadata)
-        self._channels[topic] = channel_id
+        self._channels[(topic, publisher)] = channel_id
         return channel_id
 
     def write(self, channel_id: int, log_time_ns: int, publish_time_ns: int, sequence: int, data: bytes) -> None:

@@ -22,6 +22,7 @@ from schemas.messages import ControlParams, Path, RecorderControl, RecorderSessi
 from services.bus import Node, QueryError, Request, run_service
 from services.recorder.core import Recorder, RecorderConfig, SessionError
 from services.recorder.history import History, WindowError, history_reply, parse_window
+from services.recordings import replay_of
 
 TICK_S = 0.1
 # Put-only keys whose owners also answer a get: asked once at the start of a session, so a path
@@ -100,12 +101,16 @@ class _RecorderService:
             if sample.kind != zenoh.SampleKind.PUT:
                 return  # a DELETE carries nothing to record
             payload = sample.payload.to_bytes()
+            source = sample.source_info
+            publisher = f"{source.source_id.zid}/{source.source_id.eid}" if source is not None else None
+            attachment = sample.attachment
+            replay = replay_of(attachment.to_bytes()) if attachment is not None else None
             with node.lock:
                 if node.stop_event.is_set():
                     return
                 if recorder.route(key).owner != pattern:
                     return  # another, earlier key expression records this key
-                reason = recorder.on_message(key, payload, received_ns)
+                reason = recorder.on_message(key, payload, received_ns, publisher, replay)
             node.count("received")
             if reason is not None:
                 node.count("rejected")

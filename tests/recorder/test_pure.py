@@ -50,6 +50,74 @@ def test_gaps_restart_and_duplicate_are_told_apart_from_loss():
     assert s["lost"] == 2 and s["restarts"] == {"cmd/robot1": 1} and s["duplicates"] == {"cmd/robot1": 1}
 
 
+def _account(events) -> dict:
+    g = SequenceGaps()
+    for key, seq, publisher in events:
+        g.observe(key, seq, publisher)
+    return g.summary()
+
+
+def test_a_reordered_message_is_late_not_lost():
+    # ...9, 11, 10, 12...: the per-key count before said 12 lost and a restart
+    s = _account([("pose/box", seq, "uwb") for seq in (*range(10), 11, 10, *range(12, 20))])
+    assert s["lost"] == 0 and s["late"] == {"pose/box": 1} and s["restarts"] == {} and s["duplicates"] == {}
+
+
+def test_a_message_that_never_comes_stays_lost_beside_a_late_one():
+    s = _account([("pose/box", seq, "uwb") for seq in (0, 1, 4, 2, 5, 6)])  # 2 late, 3 never came
+    assert s["lost"] == 1 and s["late"] == {"pose/box": 1}
+
+
+def test_two_publishers_on_one_key_lose_nothing():
+    # 1,000 messages each, interleaved, one counting from 0 and one from 5,000: before, 5,498,500 lost
+    events = [e for i in range(1000) for e in (("pose/box", i, "a"), ("pose/box", 5000 + i, "b"))]
+    s = _account(events)
+    assert s["lost"] == 0 and s["restarts"] == {} and s["publishers"] == {"pose/box": 2}
+
+
+def test_a_replay_beside_the_live_stream_is_a_stream_of_its_own():
+    # live at seq 40,000.. and a replay of seq 0.. at half its rate: before, 40,999,000 lost
+    events = []
+    for i in range(2000):
+        events.append(("pose/box", 40_000 + i, "live"))
+        if i % 2 == 0:
+            events.append(("pose/box", i // 2, "replay"))
+    s = _account(events)
+    assert s["lost"] == 0 and s["duplicates"] == {} and s["publishers"] == {"pose/box": 2}
+
+
+def test_a_restart_at_zero_from_the_same_publisher_is_a_restart_not_a_loss():
+    s = _account([("pose/box", seq, "uwb") for seq in (*range(50), *range(10))])
+    assert s["lost"] == 0 and s["restarts"] == {"pose/box": 1} and s["duplicates"] == {}
+    # back below the reorder window: a restart too, and 0-2 of the new count were lost
+    s = _account([("pose/box", seq, "uwb") for seq in (*range(5000), *range(3, 10))])
+    assert s["lost"] == 3 and s["restarts"] == {"pose/box": 1}
+
+
+def test_samples_without_a_publisher_id_share_one_stream():
+    assert _account([("pose/box", s, None) for s in (0, 1, 3, 2, 4)])["lost"] == 0
+
+
+def test_a_jump_far_beyond_the_reorder_window_keeps_memory_bounded():
+    g = SequenceGaps(window=100)
+    for seq in (0, 1_000_000, 999_950, 1):  # 999,950 is within the window: late; 1 is a restart
+        g.observe("pose/box", seq, "uwb")
+    stream = g.keys["pose/box"].streams["uwb"]
+    assert g.total_lost == 999_999 - 1 + 1 and g.keys["pose/box"].late == 1 and g.keys["pose/box"].restarts == 1
+    assert len(stream.missing) <= 200
+
+
+def test_rejects_are_counted_per_key_apart_from_loss():
+    g = SequenceGaps()
+    for seq in (0, 1, 2):
+        g.observe("pose/box", seq, "uwb")
+    g.reject("pose/box")
+    g.reject("pose/box")
+    g.reject("force/robot1")
+    s = g.summary()
+    assert s["lost"] == 0 and s["rejected"] == {"force/robot1": 1, "pose/box": 2} and g.total_rejected == 3
+
+
 # --- history ---------------------------------------------------------------------------------
 
 
