@@ -105,6 +105,10 @@ class ControllerService:
         self.period_s = 1.0 / cfg.rate_hz
         self.ctl = Controller(cfg.params)
         self.path_msg: Path | None = None
+        # The `t` of the path and the parameters put last: one older than these is not applied
+        # (a late or replayed put must not undo a newer one). A CONTROL_PATH has no `t`.
+        self.path_t = -math.inf
+        self.params_t = -math.inf
         if cfg.path is not None:
             self.ctl.set_path(cfg.path)
             self.path_msg = path_to_message(self.ctl.path, time.time())
@@ -151,12 +155,16 @@ class ControllerService:
         self.step()
 
     def on_path(self, msg: Path, _key: str) -> None:
+        if msg.t < self.path_t:
+            self._reject("path", f"path refused: its t {msg.t:.3f} is older than the path in force ({self.path_t:.3f})")
+            return
         try:
             self.ctl.set_path(msg)
         except PathError as exc:
             self._reject("path", f"path refused: {exc}")
         else:
             self.path_msg = path_to_message(self.ctl.path, msg.t)
+            self.path_t = msg.t
             self.node.detail.pop("path_error", None)
             self.node.count("paths")
             self.node.log.info("new path: %s", _describe_path(self.path_msg))
@@ -164,11 +172,16 @@ class ControllerService:
         self.step()
 
     def on_params(self, msg: ControlParams, _key: str) -> None:
+        if msg.t < self.params_t:
+            self._reject("params", f"parameters refused: their t {msg.t:.3f} is older than the change in force "
+                                   f"({self.params_t:.3f})")
+            return
         try:
             self.ctl.set_params(msg.values)
         except ParamError as exc:
             self._reject("params", f"parameters refused: {exc}")
         else:
+            self.params_t = msg.t
             self.node.detail.pop("params_error", None)
             self.node.count("param_changes")
             self.node.log.info("parameters changed: %s", json.dumps(msg.values, sort_keys=True))

@@ -202,6 +202,48 @@ def test_a_radio_on_the_bus_stops_a_replay_unless_forced(lab, cli, recording):
         assert cli("replay", str(path), "--rate", "50", "--force", "--quiet").returncode == 0
 
 
+def test_a_radio_that_comes_up_during_a_looping_replay_stops_it(lab, recording):
+    """The check holds for the whole replay: a radio started in the third pass of --loop stops
+    it at once (before: checked once at start, the loop went on)."""
+    path, _order = recording
+    catcher = Catcher(lab.client())
+    env = {**os.environ, "ZENOH_CONNECT": lab.endpoint}
+    proc = subprocess.Popen([sys.executable, "-m", "ops.cli", "replay", str(path), "--rate", "25", "--loop",
+                             "--keys", "lab/pose/**", "--quiet"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 20
+    while len(catcher.got) < 59 * 2 + 10 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    with Node("radio", lab.stack.client_settings("radio"), announce=True, handle_signals=False,
+              connect_timeout_s=5) as radio:
+        radio.ready()
+        came = time.monotonic()
+        out, err = proc.communicate(timeout=10)
+        stopped_s = time.monotonic() - came
+    assert proc.returncode == 1 and "a radio service came alive during the replay" in err, err
+    sent = int(re.search(r"stopped after (\d+) messages", err).group(1))
+    assert sent > 59 * 2 and stopped_s < 2.0 and "Traceback" not in err
+    n = len(catcher.got)
+    time.sleep(0.5)
+    assert len(catcher.got) == n  # nothing more went out
+
+
+def test_replayed_messages_carry_the_replay_marker(lab, cli, recording):
+    path, _order = recording
+    got = []
+    sub = lab.client().session.declare_subscriber(
+        "lab/pose/box", lambda s: got.append((s.attachment.to_bytes() if s.attachment else None, s.source_info)))
+    try:
+        assert cli("replay", str(path), "--rate", "50", "--quiet", "--keys", "lab/pose/box").returncode == 0
+        time.sleep(0.3)
+    finally:
+        sub.undeclare()
+    assert len(got) == 60 and all(a == b"clusterbus.replay=" + path.name.encode() for a, _ in got)
+    # one publisher of its own, sending the recorded seq (0-59; the late one in its log-time place)
+    assert len({(str(si.source_id.zid), si.source_id.eid) for _a, si in got}) == 1
+    assert [si.source_sn for _a, si in got] == list(range(60))
+
+
 def test_a_truncated_recording_replays_what_it_holds(lab, cli, recording, tmp_path):
     path, order = recording
     data = path.read_bytes()

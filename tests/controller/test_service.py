@@ -275,3 +275,29 @@ def test_a_controller_started_after_an_estop_adopts_it_from_the_latch_holders(la
         watch.wait_for(lambda s: s.mode != "stopped", what="resumption after the release")
     finally:
         feeder.close()
+
+
+def test_a_path_or_params_older_than_the_ones_in_force_are_refused(controller):
+    client, watch, _ = controller
+    client.put("control/path", Path(t=100.0, kind="polyline", points=[[-6.0, -5.0], [6.0, -5.0]]))
+    watch.wait_for(lambda s: s.mode != "idle", what="a path")
+    # a late or replayed put of an older path: refused, the newer one stays in force
+    client.put("control/path", Path(t=50.0, kind="polyline", points=[[-6.0, 3.0], [6.0, 3.0]]))
+    s = watch.wait_for(lambda s: s.last_rejection is not None, what="the old path refused")
+    assert "older than the path in force" in s.last_rejection
+    assert client.get("control/path", Path)[0][1].points == [[-6.0, -5.0], [6.0, -5.0]]
+    client.put("control/params", ControlParams(t=100.0, values={"k_h": 25.0}))
+    deadline = time.monotonic() + 3
+    while client.get("control/params", ControlParams)[0][1].values["k_h"] != 25.0:
+        assert time.monotonic() < deadline, "the change never took"
+        time.sleep(0.05)
+    client.put("control/params", ControlParams(t=99.0, values={"k_h": 5.0}))
+    watch.wait_for(lambda s: s.last_rejection and "parameters refused" in s.last_rejection, what="old params refused")
+    assert client.get("control/params", ControlParams)[0][1].values["k_h"] == 25.0
+    client.put("control/path", Path(t=101.0, kind="polyline", points=[[-6.0, 3.0], [6.0, 3.0]]))  # newer: taken
+    deadline = time.monotonic() + 3
+    while client.get("control/path", Path)[0][1].points != [[-6.0, 3.0], [6.0, 3.0]]:
+        assert time.monotonic() < deadline, "the newer path never took"
+        time.sleep(0.05)
+    counters = _status(client).counters
+    assert counters["path_rejected"] == 1 and counters["params_rejected"] == 1 and counters["paths"] == 2
