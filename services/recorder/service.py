@@ -40,6 +40,7 @@ class _RecorderService:
         self.recorder = Recorder(config, prefix=node.settings.prefix, host=node.detail.get("host"))
         self.subscribers: list[zenoh.Subscriber] = []
         self._lost_reported = 0
+        self.problem: str | None = None  # why the last start failed (a bad directory): degraded, still serving
 
     # --- the steps of `serve` -----------------------------------------------------------------
 
@@ -57,8 +58,13 @@ class _RecorderService:
         """A session at once when RECORDER_AUTOSTART names one."""
         if self.config.autostart:
             with self.node.lock:
-                self.control(RecorderControl(t=time.time(), action="start", name=self.config.autostart,
-                                             source="RECORDER_AUTOSTART"))
+                try:
+                    self.control(RecorderControl(t=time.time(), action="start", name=self.config.autostart,
+                                                 source="RECORDER_AUTOSTART"))
+                except QueryError as exc:
+                    # A recordings directory that cannot be used must not take the lab down: the
+                    # history and the status need no disk. Degraded, with the reason.
+                    self.node.log.error("RECORDER_AUTOSTART %s: not recording: %s", self.config.autostart, exc)
 
     def tick(self) -> None:
         """Every TICK_S: flush, rotate, refresh the status."""
@@ -85,7 +91,9 @@ class _RecorderService:
             node.count("lost", recorder.gaps.total_lost - self._lost_reported)
             self._lost_reported = recorder.gaps.total_lost
         last = recorder.finished[0] if recorder.finished else None
-        node.health = "degraded" if recorder.session is None and last is not None and last.state == "failed" else "ok"
+        failed = recorder.session is None and last is not None and last.state == "failed"
+        node.detail["problem"] = self.problem if recorder.session is None else None
+        node.health = "degraded" if failed or node.detail["problem"] else "ok"
 
     # --- the recorded keys --------------------------------------------------------------------
 
@@ -144,7 +152,14 @@ class _RecorderService:
         now = time.time()
         try:
             if msg.action == "start":
-                session = recorder.start(now, msg.name, msg.params, msg.source or "")
+                try:
+                    session = recorder.start(now, msg.name, msg.params, msg.source or "")
+                except SessionError as exc:
+                    if recorder.session is None:  # "already recording" is no problem of the recorder's
+                        self.problem = f"cannot start session {msg.name or ''}: {exc}".replace("  ", " ")
+                        self.refresh()
+                    raise
+                self.problem = None
                 threading.Thread(target=self.ask_latched, args=(session.name,), daemon=True, name="ask-latched").start()
             else:
                 session = recorder.stop(now)

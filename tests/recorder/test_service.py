@@ -217,3 +217,32 @@ def test_a_session_asks_the_controller_for_the_path_it_holds(recorder, lab):
     paths = [json.loads(m.data) for m in open_recording(tmp_path / "with-path.mcap").messages()
              if m.channel.topic == "lab/control/path"]
     assert paths == [codec.to_dict(held)]
+
+
+def test_a_bad_recordings_directory_leaves_the_recorder_serving_degraded(lab, tmp_path, poses):
+    """Before: autostart into an unusable directory killed the recorder (and with it `lab up`)."""
+    not_a_dir = tmp_path / "recordings"
+    not_a_dir.write_text("a file where the directory should be")
+    child = lab.start("recorder", env={"RECORDINGS_DIR": str(not_a_dir), "RECORDER_AUTOSTART": "lab"})
+    client = lab.client()
+    wait_ready(client)
+    status = _status(client)
+    assert status.health == "degraded" and "recordings directory" in status.detail["problem"]
+    assert status.detail["recording"] is None
+    pub = poses.publisher("pose/box", Pose2D, qos=LOSSLESS)
+    for i in range(5):
+        pub.put(_pose(x=float(i)))
+
+    def history():
+        try:
+            return client.get("history/pose/box", History)[0][1].samples
+        except QueryError:
+            return []
+    wait_for(lambda: len(history()) == 5, what="the history of 5 poses")
+    assert child.proc.poll() is None  # alive
+    not_a_dir.unlink()  # the directory is usable again: a start works and the problem clears
+    started = _control(client, "start", "after")
+    assert started["state"] == "recording"
+    wait_for(lambda: _status(client).health == "ok", what="health ok again")
+    assert _status(client).detail["problem"] is None
+    _control(client, "stop")
