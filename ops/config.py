@@ -17,6 +17,7 @@ from pathlib import Path
 from ops import CommandError
 from ops.registry import SERVICES
 from services.bus.settings import BusSettings, Setting, SettingsRecorder, env_log_level
+from services.bus.watchdog import LivenessSettings
 
 DOCS_PAGE = Path(__file__).resolve().parent.parent / "docs" / "settings.md"
 EVERY_SERVICE = "every service"
@@ -31,6 +32,7 @@ def settings_of(service: str) -> list[Setting]:
         recorder = SettingsRecorder({**STATE_HOME, "LAB_TRANSPORT": "tls"})  # so the tls settings show too
         BusSettings.from_env(recorder)
         env_log_level(recorder)
+        LivenessSettings.from_env(recorder)
     else:
         config_class = getattr(importlib.import_module(SERVICES[service]), service.capitalize() + "Config", None)
         if config_class is None:

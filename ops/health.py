@@ -27,6 +27,7 @@ from ops import CommandError
 from ops.client import cli_node
 from schemas.messages import ServiceStatus
 from services.bus import BusUnavailable, QueryError, SettingsError
+from services.bus.watchdog import status_line
 
 
 def check(node, service: str, timeout_s: float, degraded_ok: bool) -> tuple[bool, str]:
@@ -40,12 +41,7 @@ def check(node, service: str, timeout_s: float, degraded_ok: bool) -> tuple[bool
         return False, f"{service}: no answer on {node.key(key)} within {timeout_s:.1f} s"
     here = [s for s in answers if s.detail.get("host") == socket.gethostname()]
     status = (here or answers)[0]
-    line = f"{service}: {status.health}, up {status.uptime_s:.0f} s"
-    shown = {k: v for k, v in sorted(status.detail.items()) if k not in ("pid", "host")}
-    if shown:
-        line += " (" + ", ".join(f"{k}={v}" for k, v in shown.items()) + ")"
-    if len(line) > 300:  # Docker keeps the last lines in `docker inspect`; keep them readable
-        line = line[:297] + "..."
+    line = status_line(status)
     healthy = status.health == "ok" or (degraded_ok and status.health == "degraded")
     return healthy, line
 

@@ -37,6 +37,7 @@ from services.bus.alarm import Alarm
 from services.bus.qos import Qos, key_qos
 from services.bus.ratekeeper import Ratekeeper
 from services.bus.settings import BusSettings, env_log_level, exit_on_bad_settings
+from services.bus.watchdog import LOOP, HealthFile, HealthProbe, Heartbeats, LivenessSettings, Watchdog, report_stall
 
 M = TypeVar("M")
 log = logging.getLogger("clusterbus.bus")
@@ -122,10 +123,12 @@ class Node:
         handle_signals: bool = True,
         announce: bool = True,
         connect_timeout_s: float | None = None,
+        liveness: LivenessSettings | None = None,
     ) -> None:
         """``announce=False`` (command-line tools, benchmarks) declares no liveliness token and
         no status queryable; ``connect_timeout_s`` makes open fail instead of waiting forever
-        for a router."""
+        for a router. ``liveness`` (a service process: `run_service`) starts the watchdog and
+        the health file's probe once the service is ready (services/bus/watchdog.py)."""
         if not re.fullmatch(r"[A-Za-z0-9_-]+", name):
             raise ValueError(f"service name {name!r}: letters, digits, '_' and '-' only")
         self.name = name
@@ -151,6 +154,9 @@ class Node:
         self._deferred: list[Callable[[], None]] = []  # touched under self.lock only
         self._alarm: Alarm | None = None
         self._last_words: list[Callable[[], None]] = []
+        self.heartbeats = Heartbeats()
+        self._liveness = liveness if announce else None
+        self._health_probe: HealthProbe | None = None
 
     # --- life cycle ------------------------------------------------------------------------
 
@@ -192,6 +198,18 @@ class Node:
         self._declared.append(self._token)
         if self.health == "starting":
             self.health = "ok"
+        self._watch()
+
+    def _watch(self) -> None:
+        liveness = self._liveness
+        if liveness is None:
+            return
+        # The watchdog runs either way: its beats of the node lock tell the health probe too.
+        Watchdog(self.lock, self.heartbeats, liveness.stall_s, self.stop_event, name=self.name,
+                 on_stall=None if liveness.watchdog_s > 0 else report_stall).start()
+        if liveness.health_file is not None:
+            self._health_probe = HealthProbe(self, liveness.health_file, self.heartbeats, liveness.stall_s)
+            self._health_probe.start()
 
     def _open(self) -> zenoh.Session:
         """zenoh.open in a thread: with connect/timeout_ms -1 it blocks until a router answers,
@@ -229,6 +247,9 @@ class Node:
 
     def close(self) -> None:
         self.stop_event.set()
+        if self._health_probe is not None:
+            self._health_probe.close()
+            self._health_probe = None
         with self.lock:  # wait for a running handler to finish; new ones see stop_event
             self.run_deferred()  # what a last message left to do still goes out
             declared, self._declared = self._declared, []
@@ -514,14 +535,18 @@ class Node:
         """Run until SIGTERM/SIGINT (or stop_event). With ``on_tick``, call it every
         ``period_s`` under the node lock, counting overruns."""
         self.ready()
+        beats = self.heartbeats  # each turn of the loop beats LOOP, for the watchdog
         if on_tick is None:
+            beats.expect(LOOP, 0.5)
             while not self.stop_event.wait(0.5):
-                pass
+                beats.beat(LOOP)
             return
         if period_s is None or period_s <= 0:
             raise ValueError("spin with on_tick needs a positive period_s")
         keeper = Ratekeeper(period_s)
+        beats.expect(LOOP, period_s)
         while not self.stop_event.is_set():
+            beats.beat(LOOP)
             with self.lock:
                 if self.stop_event.is_set():
                     break
@@ -576,11 +601,14 @@ def run_service(
     with exit_on_bad_settings(name):
         bus = bus if bus is not None else BusSettings.from_env(env)
         bus.check_identity(name)
+        liveness = LivenessSettings.from_env(env)
         config = load_config(env) if load_config is not None else None
     if not bus.secure:
         log.warning("plain TCP (LAB_TRANSPORT=tcp): no certificates and no access control; "
                     "anyone who reaches the router can drive the robots")
-    with Node(name, bus, config=config) as node:
+    if liveness.health_file is not None:  # a restarted service is not healthy until it answers again
+        HealthFile(liveness.health_file).write(False, f"{name}: starting")
+    with Node(name, bus, config=config, liveness=liveness) as node:
         serve(node, config)  # type: ignore[arg-type]
     return 0
 
