@@ -483,12 +483,11 @@ class Node:
 
         self._declared.append(self._session().declare_queryable(self.key(rel_key), on_query))
 
-    def put(self, rel_key: str, msg: Any, *, qos: Qos | None = None) -> None:
+    def put(self, rel_key: str, msg: Any) -> None:
         """One-off put (an e-stop, a path): no declared publisher, no sequence numbering. The
-        key's quality of service from topics.toml (``qos`` replaces it), not zenoh's default DROP
-        for session puts: an e-stop must not be shed under load (an unlisted key is not shed either)."""
-        qos = qos or key_qos(rel_key)
-        self._session().put(self.key(rel_key), codec.encode(msg), encoding=JSON, **qos.zenoh_options())
+        key's quality of service from topics.toml, not zenoh's default DROP for session puts:
+        an e-stop must not be shed under load (an unlisted key is not shed either)."""
+        self._session().put(self.key(rel_key), codec.encode(msg), encoding=JSON, **key_qos(rel_key).zenoh_options())
         self.count("published")
 
     def get(self, selector: str, msg_cls: type[M], *, timeout: float = 2.0, payload: Any = None,
