@@ -1,5 +1,5 @@
 # One image for every clusterbus service. A container runs `lab run $LAB_SERVICE`; its
-# healthcheck asks that service's status queryable (`lab health`). compose.yaml sets both.
+# healthcheck reads the health file that service keeps (LAB_HEALTH_FILE). compose.yaml sets both.
 #
 #   docker build -t clusterbus .                       # pull-capable: python:3.11-slim-bookworm + PyPI
 #   ops/docker/build.sh                                # offline: local debootstrap base + host wheels
@@ -44,11 +44,15 @@ RUN /opt/clusterbus/bin/python /app/ops/docker/install_app.py && /opt/clusterbus
 ENV PATH=/opt/clusterbus/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     RECORDINGS_DIR=/recordings \
-    LAB_CERTS_DIR=/certs
+    LAB_CERTS_DIR=/certs \
+    LAB_HEALTH_FILE=/tmp/clusterbus-health
 USER lab
 WORKDIR /home/lab
-# `lab health` ($LAB_SERVICE answers its status queryable with health ok), run as its module so a
-# probe loads only the bus layer. Every 5 s; unhealthy after 60 s + 3 misses.
-HEALTHCHECK --interval=5s --timeout=10s --start-period=60s --retries=3 CMD ["python", "-m", "ops.health"]
+# The meaning of `lab health` ($LAB_SERVICE answers its status queryable through the router with
+# health ok) for the price of a `stat`: the service asks itself every 2 s and touches
+# LAB_HEALTH_FILE only when its own answer came back ok (services/bus/watchdog.py; the same
+# check as ops/deploy/services.yaml). Every 5 s; unhealthy after 60 s + 3 misses.
+HEALTHCHECK --interval=5s --timeout=3s --start-period=60s --retries=3 \
+    CMD f=${LAB_HEALTH_FILE:-/tmp/clusterbus-health}; read -r l < "$f" && echo "$l" && [ -z "$(find "$f" -mmin +0.1)" ] || { echo 'unhealthy: no ok answer to its own status query through the router for over 6 s'; exit 1; }
 STOPSIGNAL SIGTERM
 CMD ["sh", "-c", "exec lab run \"${LAB_SERVICE:?set LAB_SERVICE to the service this container runs}\""]

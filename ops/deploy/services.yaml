@@ -2,8 +2,8 @@
 # devices: compose.yaml (the simulated lab on one machine) and computer1/2/3.yaml (the lab
 # computers) extend these definitions and add those. Not meant to be run on its own.
 #
-# Every service: `lab run $LAB_SERVICE` (the image's command), healthcheck `lab health`
-# (asks lab/service/$LAB_SERVICE/status, presenting $LAB_SERVICE's certificate), tini as PID 1
+# Every service: `lab run $LAB_SERVICE` (the image's command), a healthcheck that reads the
+# service's health file (below), tini as PID 1
 # (init) so SIGTERM reaches the service, a graceful stop (each service exits within 2 s of
 # SIGTERM), bounded json logs. The bus is mutual TLS with the lab's certificates, mounted
 # read-only at /certs: the volume `certs` that the one-shot `certs` fills (compose.yaml), or a
@@ -23,6 +23,18 @@ services:
       driver: json-file
       options: {max-size: 10m, max-file: "3"}
     restart: unless-stopped
+    # The meaning of `lab health` ($LAB_SERVICE answers lab/service/$LAB_SERVICE/status through
+    # its router with health ok) for the price of a `stat`: the service asks its own status
+    # through the router every 2 s, presenting its own certificate, and touches the health file
+    # (LAB_HEALTH_FILE, set in the image) only when its own answer came back ok, with its loop
+    # and node lock not stalled (services/bus/watchdog.py). Its text is the last answer, which
+    # Docker keeps in `docker inspect`. A python probe here cost 0.3-0.4 s of CPU a check.
+    healthcheck: &healthcheck
+      test: ["CMD-SHELL", "f=$${LAB_HEALTH_FILE:-/tmp/clusterbus-health}; read -r l < \"$$f\" && echo \"$$l\" && [ -z \"$$(find \"$$f\" -mmin +0.1)\" ] || { echo 'unhealthy: no ok answer to its own status query through the router for over 6 s'; exit 1; }"]
+      interval: 5s
+      timeout: 3s
+      start_period: 60s
+      retries: 3
     environment:
       LAB_SERVICE: router
       ZENOH_LISTEN: tcp/0.0.0.0:7447
@@ -45,7 +57,8 @@ services:
     stop_signal: SIGTERM
     stop_grace_period: 10s
     logging: *logging
-    restart: unless-stopped   # a driver comes back after a crash; `docker kill`/`stop` stay down
+    restart: unless-stopped   # a driver comes back after a crash or a stall (its watchdog exits 3); `docker kill`/`stop` stay down
+    healthcheck: *healthcheck
     environment:
       LAB_SERVICE: uwb
       ZENOH_CONNECT: tcp/router:7447

@@ -14,7 +14,7 @@ HEALTH_PROBE_S through its router, from a second session of the process (a sessi
 its own queryable never leaves the session), presenting the service's own certificate. The
 health file's mtime is the last time that round trip came back from this very process with
 health "ok", with the node lock free and no heartbeat stale; its text is the last answer, one
-line as `lab health` prints it. A shell `test` on the file's age is then the healthcheck
+line as `lab health` prints it. A shell line that asks `find` the file's age is then the healthcheck
 (ops/deploy/services.yaml), with the meaning `lab health` has, for the price of a `stat`.
 Nothing here changes what a service publishes or answers; it only reads.
 """
@@ -279,7 +279,8 @@ class HealthProbe:
                 session.close()
             except Exception as exc:  # on the way out: nothing to do about it
                 log.debug("health probe session close: %s", exc)
-        self._thread.join(HEALTH_PROBE_TIMEOUT_S + 0.5)
+        if self._thread.ident is not None:
+            self._thread.join(HEALTH_PROBE_TIMEOUT_S + 0.5)
         self.file.write(False, f"{self._node.name}: stopped")
 
     def _run(self) -> None:
