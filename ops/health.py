@@ -1,9 +1,11 @@
-"""`lab health [SERVICE]`: is this one service up on the bus? The container healthcheck.
+"""`lab health [SERVICE]`: is this one service up on the bus? For people and scripts; a
+container's healthcheck reads the health file its service keeps with the same meaning, for the
+price of a `stat` instead of a Python start (services/bus/watchdog.py, docs/deploy.md).
 
 It asks the service's status queryable `lab/service/<name>/status` through the router named by
 ZENOH_CONNECT (as every service does) and exits 0 when the service answers with health "ok"
-(or "degraded" with `--degraded-ok`), 1 otherwise, printing one line either way — Docker keeps
-that line in `docker inspect`'s health log. SERVICE defaults to `$LAB_SERVICE`, which the image's
+(or "degraded" with `--degraded-ok`), 1 otherwise, printing one line either way (the line the
+health file holds too). SERVICE defaults to `$LAB_SERVICE`, which the image's
 containers set. Beside a router (ZENOH_LISTEN set, as in the router's container) it asks that
 router on loopback rather than listening itself or asking the routers it links to; with several
 answers (every lab computer runs a "router") the one from this host (container) wins. Over TLS
@@ -11,7 +13,7 @@ it presents the certificate of `$LAB_SERVICE` (the container's own service, whos
 the one the container holds) unless LAB_IDENTITY names another; without LAB_SERVICE, a person's
 (the operator's), like every `lab` command. Reading a status is open to every identity. It only
 reads: it never puts, declares or changes anything on the bus, and it gives up within its
-timeout instead of waiting for a router, so a hung bus cannot hang Docker.
+timeout instead of waiting for a router, so a hung bus cannot hang its caller.
 """
 
 from __future__ import annotations
@@ -87,12 +89,12 @@ def _arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    _arguments(sub.add_parser("health", help="exit 0 if SERVICE answers its status query with health ok (container healthcheck)"))
+    _arguments(sub.add_parser("health", help="exit 0 if SERVICE answers its status query with health ok"))
 
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m ops.health` — the same command without loading every other `lab` subcommand
-    (some import the filters and scipy: 1.5 s of CPU per probe, every 5 s, in every container)."""
+    (some import the filters and scipy: 1.5 s of CPU per probe instead of 0.3-0.4 s)."""
     args = _arguments(argparse.ArgumentParser(prog="lab health", description=__doc__.split("\n")[0])).parse_args(argv)
     try:
         return cmd_health(args)

@@ -1,4 +1,5 @@
-"""`lab health SERVICE` (the container healthcheck) against a real router and real services: over
+"""`lab health SERVICE` (what a container's health file means; tests/test_watchdog.py tests the
+file and the healthcheck's shell line) against a real router and real services: over
 mutual TLS with the run's lab certificates as deployed (the probe presenting $LAB_SERVICE's
 certificate, as in a container, else the operator's), and over plain TCP for the test services
 that have no identity of their own."""
@@ -101,7 +102,7 @@ def test_beside_a_router_the_probe_asks_it_on_loopback(lab):
 
 
 def test_the_module_form_is_the_same_command(lab):
-    """The image's HEALTHCHECK runs `python -m ops.health` (no other subcommand imported)."""
+    """`python -m ops.health` (no other subcommand imported) is the same command."""
     env = probe_env()
     env.update(ZENOH_CONNECT=lab.endpoint, LAB_SERVICE="router")
     ok = subprocess.run([sys.executable, "-m", "ops.health"], env=env, capture_output=True, text=True, timeout=30)
