@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("ops.launcher", "run the zenoh router (ZENOH_LISTEN overrides tcp/0.0.0.0:7447)"),
     "run": ("ops.launcher", "run one service in the foreground (what a container runs)"),
     "status": ("ops.status", "one line per live service (health, uptime, what it is doing); SERVICE for its detail"),
-    "health": ("ops.health", "exit 0 if SERVICE answers its status query with health ok (container healthcheck)"),
+    "health": ("ops.health", "exit 0 if SERVICE answers its status query with health ok"),
     "config": ("ops.config", "every setting of every service: default, range, meaning"),
     "bench": ("ops.bench", "run a benchmark and print its figures"),
     "experiment": ("ops.headless_experiment", "run a simulated experiment headless (line, circle or a .toml scenario)"),
