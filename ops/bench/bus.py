@@ -5,7 +5,8 @@ callback) and the bus layer (a typed Pose2D of about 200 bytes of JSON: encode, 
 decode, serialized handler). The latency phase interleaves them at 100 Hz each, the bus message
 half a period after the bare one, so both see the same machine; latency is the sender's clock
 against the receiver's (one host). The flat-out phase sends each variant as fast as one Python
-thread can and measures the receive rate and loss.
+thread can and measures the receive rate and loss. Both over plain TCP; then the bus layer
+again over mutual TLS with the lab's access control (as the lab runs), against the plain run.
 """
 
 from __future__ import annotations
@@ -39,8 +40,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=100.0, help="latency phase rate per variant, Hz (default 100)")
     p.add_argument("--seconds", type=float, default=None, help="latency phase length (default 8, --long 60)")
     p.add_argument("--flood", type=int, default=None, help="messages per variant flat out (default 60000, --long 300000)")
-    p.add_argument("--secure", action="store_true",
-                   help="also over mutual TLS with the lab's access control, against the plain run")
 
 
 # Both variants lossless, as the bare one has always been: the bench measures what the layer
@@ -186,8 +185,7 @@ def run(args: argparse.Namespace) -> dict:
         "bus_payload_bytes": len(codec.encode(probe(time.time()), 123456)),
     }
     result["targets_met"] = bool(result["p99_ratio"] <= 1.5 and result["bus_rate_hz"] >= 30_000 and result["bus_lost"] == 0)
-    if args.secure:
-        result.update(_secure(args.rate, count_lat, count_flood, bus))
+    result.update(_secure(args.rate, count_lat, count_flood, bus))
     return result
 
 

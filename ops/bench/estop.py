@@ -81,9 +81,11 @@ def _trial(node: Node, wire: Wire) -> list[float]:
     return [t - t_put for t in done.values()]
 
 
-def _load(node: Node, wire: Wire, hz: float, trials: int) -> dict:
+def _load(node: Node, controller: Node, wire: Wire, hz: float, trials: int) -> dict:
+    """``trials`` e-stops put by ``node`` (an operator, who may release them) while ``controller``
+    (the controller's identity, the only one that may) commands both robots at ``hz``."""
     stop = threading.Event()
-    feeder = threading.Thread(target=_commands, args=(node, hz, stop), daemon=True)
+    feeder = threading.Thread(target=_commands, args=(controller, hz, stop), daemon=True)
     feeder.start()
     rng = np.random.default_rng(1)
     first, every = [], []
@@ -115,10 +117,12 @@ def run(args: argparse.Namespace) -> dict:
         stack.start("radio", {"RADIO_SERIAL_URL": f"socket://127.0.0.1:{modem.port}", "RADIO_BAUD": str(BAUD),
                               "RADIO_STATE_FILE": os.path.join(state, "radio-estop.json")})
         stack.wait_alive(["radio"])
-        with Node("bench", stack.client_settings(),
-                  announce=False, handle_signals=False, connect_timeout_s=5) as node:
+        with Node("bench", stack.client_settings(), announce=False, handle_signals=False, connect_timeout_s=5) as node, \
+                Node("bench-commands", stack.client_settings("controller"), announce=False, handle_signals=False,
+                     connect_timeout_s=5) as controller:
             wire = Wire(modem)
-            loads = {"lab": _load(node, wire, LAB_CMD_HZ, trials), "2x": _load(node, wire, 2 * LAB_CMD_HZ, trials)}
+            loads = {"lab": _load(node, controller, wire, LAB_CMD_HZ, trials),
+                     "2x": _load(node, controller, wire, 2 * LAB_CMD_HZ, trials)}
     finally:
         stack.stop()
         modem.stop()
