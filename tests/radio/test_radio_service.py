@@ -120,6 +120,7 @@ def test_stale_command_stops_at_its_ttl(lab, modem):
     sent = []
     client.subscribe("radio/robot2/sent", RadioFrame, lambda m, _k: sent.append(m))
     time.sleep(0.3)
+    t_put = time.monotonic()
     client.put("cmd/robot2", VelocityCommand(t=time.time(), robot="robot2", v_m_s=0.04, omega_rad_s=0.0, ttl_s=0.4))
 
     def move_then_stop(rx):
@@ -129,7 +130,9 @@ def test_stale_command_stops_at_its_ttl(lab, modem):
         return (first_move, first_stop) if first_stop is not None else None
 
     first_move, first_stop = modem.wait_for(move_then_stop)
-    assert 0.35 <= first_stop - first_move <= 0.45, f"stop {first_stop - first_move:.3f} s after the command"
+    # from the put, not the first drive frame, whose own way to the wire varies with the machine's load:
+    # the TTL runs from when the radio received the command, never sooner than the put
+    assert 0.4 <= first_stop - t_put <= 0.55, f"stop {first_stop - t_put:.3f} s after the put, TTL 0.4 s"
     time.sleep(0.3)
     stale = [m for m in sent if m.reason == "stale"]
     assert stale and stale[0].v_m_s == 0.0 and stale[0].cmd_age_s == pytest.approx(0.4, abs=0.02)
