@@ -155,8 +155,8 @@ def test_include_commands_replays_the_estop_but_the_access_control_keeps_command
     assert "not replayed: lab/cmd/robot1: the access control refuses it (role service; only controller may)" in out.stderr
 
 
-def test_loop_replays_until_interrupted(lab, recording):
-    path, _order = recording
+def _looping_replay(lab, path) -> tuple[Catcher, subprocess.Popen]:
+    """`lab replay --loop` of the poses at x25, running into its third pass (59 poses a pass)."""
     catcher = Catcher(lab.client())
     env = {**os.environ, "ZENOH_CONNECT": lab.endpoint}
     proc = subprocess.Popen([sys.executable, "-m", "ops.cli", "replay", str(path), "--rate", "25", "--loop",
@@ -165,6 +165,12 @@ def test_loop_replays_until_interrupted(lab, recording):
     deadline = time.monotonic() + 20
     while len(catcher.got) < 59 * 2 + 10 and time.monotonic() < deadline:
         time.sleep(0.05)
+    return catcher, proc
+
+
+def test_loop_replays_until_interrupted(lab, recording):
+    path, _order = recording
+    catcher, proc = _looping_replay(lab, path)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
@@ -206,14 +212,7 @@ def test_a_radio_that_comes_up_during_a_looping_replay_stops_it(lab, recording):
     """The check holds for the whole replay: a radio started in the third pass of --loop stops
     it at once (before: checked once at start, the loop went on)."""
     path, _order = recording
-    catcher = Catcher(lab.client())
-    env = {**os.environ, "ZENOH_CONNECT": lab.endpoint}
-    proc = subprocess.Popen([sys.executable, "-m", "ops.cli", "replay", str(path), "--rate", "25", "--loop",
-                             "--keys", "lab/pose/**", "--quiet"], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 20
-    while len(catcher.got) < 59 * 2 + 10 and time.monotonic() < deadline:
-        time.sleep(0.05)
+    catcher, proc = _looping_replay(lab, path)
     with Node("radio", lab.stack.client_settings("radio"), announce=True, handle_signals=False,
               connect_timeout_s=5) as radio:
         radio.ready()
