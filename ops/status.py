@@ -30,15 +30,18 @@ def collect(node, timeout: float = 2.0) -> list[dict]:
 
     alive = node.alive(timeout=timeout)
     try:
-        answers = {s.service: s for _k, s in node.get("service/*/status", ServiceStatus, timeout=timeout)}
+        answers = [s for _k, s in node.get("service/*/status", ServiceStatus, timeout=timeout, every_answer=True)]
     except QueryError:
-        answers = {}
+        answers = []
     rows = []
-    for name in sorted(set(alive) | set(answers)):
-        status = answers.get(name)
-        row = codec.to_dict(status) if status else {"service": name, "health": "no answer"}
-        row["alive"] = name in alive
-        rows.append(row)
+    for name in sorted(set(alive) | {s.service for s in answers}):
+        mine = sorted((s for s in answers if s.service == name), key=lambda s: str(s.detail.get("host", "")))
+        for status in mine or [None]:
+            row = codec.to_dict(status) if status else {"service": name, "health": "no answer"}
+            row["alive"] = name in alive
+            if len(mine) > 1:  # one router per lab computer: each says which it is
+                row["label"] = f"{name}@{status.detail.get('host', '?')}"
+            rows.append(row)
     return rows
 
 
@@ -133,6 +136,8 @@ def _router(d: dict, row: dict) -> list[str]:
         facts.append("listening " + ", ".join(map(str, d["listen"])))
     if "linked_routers" in d:
         facts.append(f"{d['linked_routers']} routers linked")
+    if d.get("peers"):
+        facts.append(str(d["peers"]))
     return facts
 
 
@@ -206,7 +211,7 @@ def render(rows: list[dict], width: int = WIDTH) -> str:
     table = [("service", "health", "uptime")]
     for r in rows:
         health = r["health"] if r.get("alive", True) else f"{r['health']}, no token"
-        table.append((r["service"], health, uptime(r.get("uptime_s"))))
+        table.append((r.get("label", r["service"]), health, uptime(r.get("uptime_s"))))
     widths = [max(len(line[i]) for line in table) for i in range(3)]
     lead = [f"{a:<{widths[0]}}  {b:<{widths[1]}}  {c:>{widths[2]}}" for a, b, c in table]
     lines = [_clip(lead[0] + "  what", width).rstrip()]
@@ -268,7 +273,7 @@ def _inline(value: object) -> str:
 def render_detail(row: dict) -> str:
     """`lab status SERVICE`: a heading line, then counters, detail and config laid out."""
     health = row["health"] if row.get("alive", True) else f"{row['health']} (no liveliness token)"
-    head = f"{row['service']}: {health}"
+    head = f"{row.get('label', row['service'])}: {health}"
     if "uptime_s" in row:
         head += f", up {uptime(row['uptime_s'])}"
     if row.get("version"):
@@ -298,11 +303,14 @@ def cmd_status(args: argparse.Namespace) -> int:
     if not rows:
         raise CommandError(f"no live services under '{prefix}/alive/*' (is `lab up` running?)")
     if args.service:
-        row = next((r for r in rows if r["service"] == args.service), None)
-        if row is None:
-            raise CommandError(f"no service {args.service!r} answered; live: {', '.join(r['service'] for r in rows)}")
-        print(json.dumps(row, indent=2) if args.json else render_detail(row))
-        return 0 if row["health"] == "ok" else 1
+        chosen = [r for r in rows if args.service in (r["service"], r.get("label"))]
+        if not chosen:
+            raise CommandError(f"no service {args.service!r} answered; live: {', '.join(r.get('label', r['service']) for r in rows)}")
+        if args.json:
+            print(json.dumps(chosen[0] if len(chosen) == 1 else chosen, indent=2))
+        else:
+            print("\n\n".join(render_detail(r) for r in chosen))
+        return 0 if all(r["health"] == "ok" for r in chosen) else 1
     print(json.dumps(rows, indent=2) if args.json else render(rows))
     return 0 if all(r["health"] == "ok" for r in rows) else 1
 

@@ -12,14 +12,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import socket
+import threading
 from importlib import resources
 from pathlib import Path
 
 import zenoh
 
 from services.bus import BusSettings, Node, SettingsError, exit_on_bad_settings, run_service
+from services.router.peers import endpoint_host, peer_health
 
 DEFAULT_CONFIG = Path(str(resources.files("services.router") / "router.json5"))
+RESOLVE_EVERY_S = 10.0  # a peer's name that appears later (DNS, /etc/hosts) is noticed this soon
 
 
 def router_settings(env) -> BusSettings:
@@ -61,8 +65,36 @@ def loopback_endpoint(conf: zenoh.Config) -> str:
     raise SettingsError("ZENOH_LISTEN: the router needs at least one tcp/ (or, with LAB_TRANSPORT=tls, tls/) listen endpoint")
 
 
+class PeerNames:
+    """The configured peers' host names that do not resolve, refreshed by a thread of its own:
+    a lookup can take seconds, and the status must never wait for one."""
+
+    def __init__(self, endpoints: tuple[str, ...], stop: threading.Event) -> None:
+        self.unresolved: frozenset[str] = frozenset()
+        self._hosts = sorted({endpoint_host(e) for e in endpoints})
+        self._stop = stop
+        if self._hosts:
+            threading.Thread(target=self._run, name="router-peer-names", daemon=True).start()
+
+    def _run(self) -> None:
+        while True:
+            self.unresolved = frozenset(h for h in self._hosts if not _resolves(h))
+            if self._stop.wait(RESOLVE_EVERY_S):
+                return
+
+
+def _resolves(host: str) -> bool:
+    try:
+        socket.getaddrinfo(host, None)
+    except (socket.gaierror, UnicodeError):
+        return False
+    return True
+
+
 def main(env=None) -> int:
     env = os.environ if env is None else env
+    # zenoh's own warnings (a peer refused, a certificate rejected) reach the log; RUST_LOG overrides
+    zenoh.init_log_from_env_or("warn")
     with exit_on_bad_settings("router"):
         router_bus = router_settings(env)
         router_bus.check_identity("router")
@@ -75,9 +107,18 @@ def main(env=None) -> int:
         def serve(node: Node, _config: None) -> None:
             node.detail["listen"] = json.loads(conf.get_json("listen/endpoints"))
             node.detail["connect"] = list(router_bus.connect)
+            names = PeerNames(router_bus.connect, node.stop_event)
+            node.log.info("routing: listening on %s, linking to %s", ", ".join(map(str, node.detail["listen"])),
+                          ", ".join(router_bus.connect) or "no other router")
 
-            def tick() -> None:  # the routers this one is linked to, for the fault tests
-                node.detail["linked_routers"] = len(list(router.info.routers_zid()))
+            def tick() -> None:
+                linked = len(list(router.info.routers_zid()))
+                node.detail["linked_routers"] = linked
+                node.health, why = peer_health(router_bus.connect, linked, names.unresolved)
+                if why is None:
+                    node.detail.pop("peers", None)
+                else:
+                    node.detail["peers"] = why
 
             node.spin(1.0, tick)
 

@@ -123,6 +123,20 @@ def test_lines_fit_whatever_the_services_say():
     assert lines[5].split() == ["echo", "no", "answer", "-"]
 
 
+def test_each_router_has_its_own_line_saying_what_it_lacks():
+    rows = [
+        {"service": "router", "label": "router@lab-pc1", "health": "ok", "uptime_s": 60.0, "alive": True,
+         "detail": {"listen": ["tls/0.0.0.0:7447"], "linked_routers": 2}},
+        {"service": "router", "label": "router@lab-pc2", "health": "degraded", "uptime_s": 60.0, "alive": True,
+         "detail": {"listen": ["tls/0.0.0.0:7447"], "linked_routers": 1,
+                    "peers": "linked to 1 of 2 configured routers; lab-pc3 does not resolve here"}},
+    ]
+    lines = render(rows, width=160).splitlines()
+    assert lines[1].startswith("router@lab-pc1  ok ") and lines[1].endswith("2 routers linked")
+    assert lines[2].startswith("router@lab-pc2  degraded ") and lines[2].endswith("lab-pc3 does not resolve here")
+    assert render_detail(rows[1]).startswith("router@lab-pc2: degraded, up 1 min")
+
+
 def test_uptime_and_detail_layout():
     assert [uptime(s) for s in (0, 59.9, 60, 3599, 3600, 3725, 86400 + 7200, None)] == \
         ["0 s", "59 s", "1 min", "59 min", "1 h 00 min", "1 h 02 min", "1 d 02 h", "-"]
