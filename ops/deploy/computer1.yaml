@@ -2,6 +2,9 @@
 #
 #   docker compose -f ops/deploy/computer1.yaml --env-file ops/deploy/computer1.env up -d
 #
+# Nothing waits for another container's health: each service waits for its router by itself,
+# and a router missing a peer leaves its computer degraded (saying why in `lab status`),
+# never half-started.
 # Service definitions come from services.yaml (extends); this file adds what differs on the lab
 # computers: the router links to the other two computers' routers by host name, and the device
 # comes from the env file. A missing value stops `up` with a message naming the variable.
@@ -23,4 +26,4 @@ services:
     environment:
       UWB_SERIAL_URL: "${UWB_SERIAL_URL:?set UWB_SERIAL_URL to the DART hub, e.g. socket://dart-hub:5117}"
     depends_on:
-      router: {condition: service_healthy}
+      router: {condition: service_started}

@@ -3,6 +3,9 @@
 #
 #   docker compose -f ops/deploy/computer2.yaml --env-file ops/deploy/computer2.env up -d
 #
+# Nothing waits for another container's health: each service waits for its router by itself,
+# and a router missing a peer leaves its computer degraded (saying why in `lab status`),
+# never half-started.
 # Service definitions come from services.yaml (extends). The base modem FORCE_MODEM_DEVICE on the
 # host appears as /dev/force-modem in the force container, readable by the dialout group
 # (DIALOUT_GID, 20 on Debian and Ubuntu). A missing value stops `up` naming the variable.
@@ -27,7 +30,7 @@ services:
       - "${FORCE_MODEM_DEVICE:?set FORCE_MODEM_DEVICE to the base modem's serial port, e.g. /dev/ttyUSB0}:/dev/force-modem"
     group_add: ["${DIALOUT_GID:-20}"]
     depends_on:
-      router: {condition: service_healthy}
+      router: {condition: service_started}
 
   controller:
     extends: {file: services.yaml, service: controller}
@@ -37,8 +40,7 @@ services:
       # e.g. {"kind": "polyline", "points": [[-6, -5], [6, -5]]}. Unset: put one with `lab path`.
       CONTROL_PATH: "${CONTROL_PATH:-}"
     depends_on:
-      router: {condition: service_healthy}
-      force: {condition: service_healthy}
+      router: {condition: service_started}
 
   recordings:
     extends: {file: services.yaml, service: recordings}
@@ -51,7 +53,7 @@ services:
       - *certs
       - ${LAB_RECORDINGS:-../../recordings}:/recordings
     depends_on:
-      router: {condition: service_healthy}
+      router: {condition: service_started}
       recordings: {condition: service_completed_successfully}
 
 volumes:

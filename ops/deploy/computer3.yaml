@@ -3,6 +3,9 @@
 #
 #   docker compose -f ops/deploy/computer3.yaml --env-file ops/deploy/computer3.env up -d
 #
+# Nothing waits for another container's health: each service waits for its router by itself,
+# and a router missing a peer leaves its computer degraded (saying why in `lab status`),
+# never half-started.
 # Service definitions come from services.yaml (extends). The modem RADIO_MODEM_DEVICE on the host
 # appears as /dev/radio-modem in the radio container, writable by the dialout group
 # (DIALOUT_GID, 20 on Debian and Ubuntu). A missing value stops `up` naming the variable.
@@ -28,7 +31,7 @@ services:
       - "${RADIO_MODEM_DEVICE:?set RADIO_MODEM_DEVICE to the radio modem's serial port, e.g. /dev/ttyUSB0}:/dev/radio-modem"
     group_add: ["${DIALOUT_GID:-20}"]
     depends_on:
-      router: {condition: service_healthy}
+      router: {condition: service_started}
 
 volumes:
   radio-state:
