@@ -218,7 +218,22 @@ def render(rows: list[dict], width: int = WIDTH) -> str:
     for head, r in zip(lead[1:], rows):
         room = width - len(head) - 2
         lines.append(_clip(head, width) if room < 10 else f"{head}  {summary(r, room)}".rstrip())
+    versions = mixed_versions(rows)
+    if versions:
+        lines.append(_clip("versions differ: " + versions, width))
     return "\n".join(lines)
+
+
+def mixed_versions(rows: list[dict]) -> str | None:
+    """'0.1.0+gaaa (radio); 0.1.0+gbbb (controller, uwb)' when the services run more than one
+    version (a computer not yet upgraded, or rolled back), None when they agree."""
+    by_version: dict[str, list[str]] = {}
+    for r in rows:
+        if r.get("version"):
+            by_version.setdefault(r["version"], []).append(r.get("label", r["service"]))
+    if len(by_version) < 2:
+        return None
+    return "; ".join(f"{v} ({', '.join(names)})" for v, names in sorted(by_version.items(), key=lambda kv: len(kv[1])))
 
 
 # --- one service in full -----------------------------------------------------------------------

@@ -137,6 +137,15 @@ def test_each_router_has_its_own_line_saying_what_it_lacks():
     assert render_detail(rows[1]).startswith("router@lab-pc2: degraded, up 1 min")
 
 
+def test_a_lab_of_mixed_versions_says_so():
+    rows = [{"service": name, "health": "ok", "uptime_s": 5.0, "version": version}
+            for name, version in (("controller", "0.1.0+gaaaaaaaaaaaa"), ("radio", "0.1.0+gbbbbbbbbbbbb"),
+                                  ("uwb", "0.1.0+gaaaaaaaaaaaa"))]
+    assert render(rows).splitlines()[-1] == \
+        "versions differ: 0.1.0+gbbbbbbbbbbbb (radio); 0.1.0+gaaaaaaaaaaaa (controller, uwb)"
+    assert "versions differ" not in render(rows[:1] + rows[2:])
+
+
 def test_uptime_and_detail_layout():
     assert [uptime(s) for s in (0, 59.9, 60, 3599, 3600, 3725, 86400 + 7200, None)] == \
         ["0 s", "59 s", "1 min", "59 min", "1 h 00 min", "1 h 02 min", "1 d 02 h", "-"]
