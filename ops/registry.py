@@ -14,6 +14,7 @@ SERVICES: dict[str, str] = {
     "radio": "services.radio.service",
     "sim": "services.sim.service",
     "recorder": "services.recorder.service",
+    "foxglove": "services.foxglove.service",
 }
 
 # What `lab up` starts after the router, in this order (sensors before the consumers that need

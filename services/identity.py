@@ -196,6 +196,20 @@ def router_hosts(hostname: str, extra: Iterable[str] = ()) -> list[str]:
     return list(dict.fromkeys(["localhost", "127.0.0.1", "router", hostname, *extra]))
 
 
+# Services that other programs dial, beside the router: their certificates name this machine too,
+# so a browser's wss://127.0.0.1 or wss://HOST checks (the foxglove bridge).
+DIALLED_SERVICES = ("foxglove",)
+
+
+def identity_hosts(name: str, hostname: str, hosts: Iterable[str] = ()) -> list[str]:
+    """The names and addresses ``name``'s certificate carries beside its own name."""
+    if name == "router":
+        return router_hosts(hostname, hosts)
+    if name in DIALLED_SERVICES:
+        return list(dict.fromkeys(["localhost", "127.0.0.1", hostname, *hosts]))
+    return []
+
+
 def init(directory: Path, services: Iterable[str], *, hostname: str, hosts: Iterable[str] = (),
          now: dt.datetime | None = None) -> tuple[bool, list[str]]:
     """The CA if absent and every missing identity of the lab: (CA made, names issued).
@@ -205,7 +219,7 @@ def init(directory: Path, services: Iterable[str], *, hostname: str, hosts: Iter
     for name, role in lab_identities(services).items():
         if cert_path(directory, name).exists():
             continue
-        issue(directory, name, role, hosts=router_hosts(hostname, hosts) if name == "router" else (), now=now, replace=True)
+        issue(directory, name, role, hosts=identity_hosts(name, hostname, hosts), now=now, replace=True)
         issued.append(name)
     return made_ca, issued
 

@@ -1,0 +1,3 @@
+from services.foxglove.service import main
+
+raise SystemExit(main())
