@@ -295,6 +295,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     report = analyse(run, args.band)
     if rec.problem:
         report.notes.append(f"{rec.problem}; the report covers what the file holds")
+    report.metrics["skipped_messages"] = sum(c.messages for c in rec.skipped)
+    report.metrics["skipped_chunks"] = [
+        {"start_s": round((c.log_start_ns - rec.origin_ns) / 1e9, 3), "end_s": round((c.log_end_ns - rec.origin_ns) / 1e9, 3),
+         "messages": c.messages, "bytes": [c.start_byte, c.end_byte]} for c in rec.skipped]
     if rec.end and rec.end.get("lost") is not None:
         report.metrics["lost_while_recording"] = rec.end.get("lost")
     out_dir = FilePath(args.out) if args.out else FilePath(args.file).with_suffix("").with_name(FilePath(args.file).stem + "-report")

@@ -14,16 +14,19 @@ mcap library. It only reads.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel as McapChannel
-from mcap.records import Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Chunk, ChunkIndex, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 FORMAT = "clusterbus-recording/1"  # bumped when a reader could misread a file of this layout
 SESSION_METADATA = "clusterbus.session"
@@ -37,6 +40,10 @@ REPLAY_TOPIC_PREFIX = "replay/"
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_LIMIT_BYTES = 256 << 20  # a corrupt length field must not make us allocate gigabytes
+# A message index record: opcode (1) + length (8) + channel id (2) + array length (4), then 16
+# bytes (log time, offset) per message; the chunk index gives their total length per chunk.
+MESSAGE_INDEX_HEAD_BYTES = 15
+MESSAGE_INDEX_ENTRY_BYTES = 16
 
 
 class RecordingError(Exception):
@@ -74,6 +81,37 @@ def replay_of(attachment: bytes | None) -> str | None:
 
 
 @dataclass(frozen=True)
+class SkippedChunk:
+    """A chunk of a finished file that could not be read, and what the index says it held."""
+
+    start_byte: int
+    end_byte: int
+    log_start_ns: int
+    log_end_ns: int
+    messages: int  # every channel's, Foxglove copies included
+    why: str
+
+    def describe(self, origin_ns: int) -> str:
+        return (f"bytes {self.start_byte}-{self.end_byte}, log time {(self.log_start_ns - origin_ns) / 1e9:.3f}-"
+                f"{(self.log_end_ns - origin_ns) / 1e9:.3f} s, {self.messages} messages ({self.why})")
+
+
+def _chunk_records(raw: bytes) -> list:
+    """The records inside one Chunk record's bytes, its CRC checked."""
+    if len(raw) < 9 or raw[0] != Opcode.CHUNK:
+        raise ValueError("no chunk record at the offset the index gives")
+    length = int.from_bytes(raw[1:9], "little")
+    if length != len(raw) - 9:
+        raise ValueError(f"the chunk record says {length} bytes, the index {len(raw) - 9}")
+    return breakup_chunk(Chunk.read(ReadDataStream(io.BytesIO(raw[9:]))), validate_crc=True)
+
+
+def _indexed_messages(chunk: ChunkIndex) -> int:
+    entries = chunk.message_index_length - MESSAGE_INDEX_HEAD_BYTES * len(chunk.message_index_offsets)
+    return max(0, entries // MESSAGE_INDEX_ENTRY_BYTES)
+
+
+@dataclass(frozen=True)
 class RecordedMessage:
     index: int  # position in the file, for stable ordering of equal log times
     channel: Channel
@@ -108,12 +146,23 @@ class Recording:
     start_ns: int | None = None
     end_ns: int | None = None
     channels_in_summary: list[Channel] = field(default_factory=list)
+    chunks: list[ChunkIndex] = field(default_factory=list)  # from the summary, in file order
     problem: str | None = None
+    skipped: list[SkippedChunk] = field(default_factory=list)
+
+    @property
+    def origin_ns(self) -> int:
+        """When the recorder opened the file (times in reports count from here)."""
+        return int(float(self.session.get("started_t", 0)) * 1e9)
 
     def messages(self, want: Callable[[Channel], bool] | None = None) -> Iterator[RecordedMessage]:
         """Messages in file order (the recorder writes them in arrival order), optionally only
         those of channels ``want`` accepts."""
         self.problem = None
+        self.skipped = []
+        if self.chunks:
+            yield from self._by_chunk_index(want)
+            return
         channels: dict[int, Channel] = {}
         schemas: dict[int, str] = {}
         wanted: dict[int, bool] = {}
@@ -145,6 +194,39 @@ class Recording:
                     yield RecordedMessage(index, ch, record.log_time, record.publish_time, record.sequence, record.data)
                 elif isinstance(record, Footer):
                     break
+
+    def _by_chunk_index(self, want: Callable[[Channel], bool] | None) -> Iterator[RecordedMessage]:
+        """A finished file, one indexed chunk at a time: a bad chunk is skipped and listed."""
+        channels = {c.id: c for c in self.channels_in_summary}
+        wanted = {cid: want is None or want(ch) for cid, ch in channels.items()}
+        index = count = 0
+        with open(self.path, "rb") as f:
+            for chunk in self.chunks:
+                f.seek(chunk.chunk_start_offset)
+                raw = f.read(chunk.chunk_length)
+                try:
+                    records = _chunk_records(raw)
+                except Exception as exc:  # corrupt input can fail in any layer of the mcap library
+                    n = _indexed_messages(chunk)
+                    self.skipped.append(SkippedChunk(chunk.chunk_start_offset, chunk.chunk_start_offset + chunk.chunk_length,
+                                                     chunk.message_start_time, chunk.message_end_time, n,
+                                                     f"{type(exc).__name__}: {exc}"[:200]))
+                    index += n
+                    continue
+                for record in records:
+                    if not isinstance(record, Message):
+                        continue
+                    index += 1
+                    ch = channels.get(record.channel_id)
+                    if ch is None or not wanted[record.channel_id]:
+                        continue
+                    count += 1
+                    yield RecordedMessage(index, ch, record.log_time, record.publish_time, record.sequence, record.data)
+        if self.skipped:
+            lost = sum(s.messages for s in self.skipped)
+            self.problem = (f"skipped {len(self.skipped)} corrupt chunk{'s' if len(self.skipped) > 1 else ''} "
+                            f"({lost} messages): " + "; ".join(s.describe(self.origin_ns) for s in self.skipped)
+                            + f"; read {count} messages around them")
 
     def _ended_early(self, count: int, f, exc: Exception) -> str:
         try:
@@ -244,4 +326,5 @@ def open_recording(path: str | os.PathLike) -> Recording:
         rec.channels_in_summary = [
             Channel(c.id, c.topic, schema_names.get(c.schema_id), dict(c.metadata)) for c in summary.channels.values()
         ]
+        rec.chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
     return rec

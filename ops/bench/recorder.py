@@ -9,7 +9,10 @@ rate (BLOCK congestion control, so a receiver that cannot keep up slows the send
 losing data; the achieved send rate shows it). After the steps the session is stopped and the
 MCAP file is read back: a rate counts as lossless when every message sent is in the file, in
 sequence, and the sender achieved at least 95 % of the rate. Peak RSS is the recorder
-process's VmHWM. It writes only into a temporary directory.
+process's VmHWM. `--fsync-s S` runs the recorder with periodic fsync (RECORDER_FSYNC_S) and
+reports what the fsyncs cost: their count, total and longest time (each one holds the
+recorder's lock, so the longest is how long messages wait behind one). It writes only into a
+temporary directory.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ TARGET_RSS_MB = 150.0
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step", type=float, default=None, help="seconds per rate (default 1.0, --long 3.0)")
     p.add_argument("--rates", help="comma-separated rates in Hz (default 10k..50k, --long 5k..80k)")
+    p.add_argument("--fsync-s", type=float, default=0.0, help="the recorder's RECORDER_FSYNC_S (default 0: fsync on close only)")
 
 
 def fix_payload(tag: str, seq: int, t: float) -> bytes:
@@ -135,7 +139,7 @@ def run(args: argparse.Namespace) -> dict:
     try:
         stack.start_router()
         recorder = stack.start("recorder", env={"RECORDINGS_DIR": str(workdir), "RECORDER_KEYS": "uwb/tag/*/raw",
-                                                "LAB_LOG_LEVEL": "WARNING"})
+                                                "LAB_LOG_LEVEL": "WARNING", "RECORDER_FSYNC_S": repr(args.fsync_s)})
         stack.wait_alive(["recorder"])
         env = {**plain, "ZENOH_CONNECT": stack.endpoint, "ZENOH_MODE": "client", "LAB_PREFIX": "lab"}
         bus = stack.client_settings()
@@ -202,6 +206,8 @@ def run(args: argparse.Namespace) -> dict:
         "recorder_lost_by_gaps": status.detail.get("lost"),
         "recorder_rejected": status.counters.get("rejected", 0),
         "mcap_bytes": stopped["bytes"],
+        "fsync_s": args.fsync_s,
+        "fsync": status.detail.get("fsync"),  # before the stop: the periodic ones only
         "steps": table,
     }
     result["targets_met"] = bool(best_rec >= TARGET_LOSSLESS_HZ and rss_mb < TARGET_RSS_MB)

@@ -4,9 +4,12 @@ file with Foxglove copies of poses), sessions started and stopped on request, a 
 once a second, rotation by size or age, and the status and session lists the bus shows.
 
 It writes files under the recordings directory and nothing else: no zenoh, no threads, no clock
-of its own (callers pass receive times and `now`), so the tests drive it directly. A payload
-that fails its schema is counted and dropped, never written; a failing disk stops the session
-with state `failed` and the reason, it never takes the service down.
+of its own (callers pass receive times and `now`; it only times its own fsyncs), so the tests
+drive it directly. A payload that fails its schema is counted and dropped, never written. A
+part is fsynced, with its directory, when it closes (stop, rotation, shutdown), and every
+`fsync_s` when set. A failing disk (full, gone) never takes the service down: the part is cut
+back to its last flush, so the session's counts are what its files hold; the session waits
+(state `waiting`) and opens a new part once writing works again.
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ import logging
 import math
 import os
 import re
+import shutil
 import socket
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,13 +35,17 @@ from services.recorder import foxglove
 from services.recorder.gaps import SequenceGaps
 from services.recorder.history import HistoryBuffer
 from services.recorder.mcapfile import RecordingWriter
-from services.recorder.naming import Rotation, check_name, default_name, part_file, unique_name
+from services.recorder.naming import Rotation, check_name, default_name, next_part, part_file, unique_name
 from services.recordings import REPLAY_TOPIC_PREFIX
 
 log = logging.getLogger("clusterbus.recorder")
 POSE_SCHEMA = "clusterbus.Pose2D.v1"
 SESSIONS_KEPT = 100  # finished sessions listed on lab/recorder/sessions
 ON_DISK_LISTED = 200  # files of the recordings directory listed there too
+RETRY_S = 1.0  # a waiting session tries a new part this often
+# ...once the disk has room for a few chunks: the few kB a cut-back part frees must not start a
+# part that fills up again at once.
+RESUME_MIN_FREE_BYTES = 256_000
 _KEY_CHUNK = r"[A-Za-z0-9_.\-]+|\*|\*\*"
 
 
@@ -59,6 +68,7 @@ class RecorderConfig:
     rotate_bytes: int = 1 << 30  # 1 GiB a file
     rotate_s: float = 0.0  # off
     flush_s: float = 0.5  # what was flushed survives a kill -9
+    fsync_s: float = 0.0  # off: parts are fsynced when they close
     chunk_bytes: int = 1 << 20
     history_s: float = 300.0
     history_key_bytes: int = 2_000_000
@@ -89,6 +99,8 @@ class RecorderConfig:
                 doc="start a new part at this size, MB (10⁶ bytes); 0 off") * 1e6),
             rotate_s=env_float(env, "RECORDER_ROTATE_S", 0.0, lo=0.0, hi=1e7, doc="start a new part at this age"),
             flush_s=env_float(env, "RECORDER_FLUSH_S", 0.5, lo=0.05, hi=1.0, doc="flush period (what survives a kill -9)"),
+            fsync_s=env_float(env, "RECORDER_FSYNC_S", 0.0, lo=0.0, hi=3600.0,
+                doc="also fsync the open part this often, seconds (what survives a power cut); 0: only when a part closes"),
             chunk_bytes=env_int(env, "RECORDER_CHUNK_BYTES", 1 << 20, lo=4096, hi=64 << 20, doc="MCAP chunk size"),
             history_s=env_float(env, "RECORDER_HISTORY_S", 300.0, lo=1.0, hi=86400.0, doc="history ring length per key, seconds"),
             history_key_bytes=int(env_float(env, "RECORDER_HISTORY_KEY_MB", 2.0, lo=0.01, hi=1024.0,
@@ -151,6 +163,7 @@ class Session:
         self.state = "recording"
         self.reason = ""
         self.files: list[Path] = []
+        self.part = 0  # the number of the open (or last) part; a stale file's number is skipped
         self.gaps = SequenceGaps()
         self.replay_gaps = SequenceGaps()  # replayed streams, filed apart from the live ones
         self.messages = 0
@@ -158,33 +171,58 @@ class Session:
         self.derived = 0
         self.keys: set[str] = set()
         self.bytes_closed = 0
+        self.unwritten = 0  # arrived while the disk failed, or cut off with a failed part: in no file
+        self.write_errors = 0
         self._part_messages = 0
+        self._pending = (0, 0)  # (messages, replayed) written since the last successful flush
+        self._flushed_bytes = 0
+        self._retry_t = now
         self._derived_channels: dict[str, tuple[int, int]] = {}
         self._channel_ids: dict[tuple[str, str | None], int] = {}
         self._derived_last_ns: dict[str, int] = {}
         self._stream: IO[bytes] | None = None
         self._writer: RecordingWriter | None = None
         self._part_started = now
-        self._last_flush = now
+        self._last_flush = self._last_sync = now
         self._open_part(now)
 
     # --- files --------------------------------------------------------------------------------
 
     def _open_part(self, now: float) -> None:
         rec = self.recorder
-        path = rec.config.recordings_dir / part_file(self.name, len(self.files) + 1)
+        directory = rec.config.recordings_dir
+        part = next_part(self.name, self.part, set(os.listdir(directory)))
+        path = directory / part_file(self.name, part)
         stream = open(path, "xb")  # never overwrite a file
+        try:
+            self._start_writer(stream, path, part, now)
+        except (OSError, ValueError):
+            # A disk that is still full: the file is ours and holds at most a torn header.
+            self._writer = self._stream = None
+            _close_quietly(stream)
+            path.unlink(missing_ok=True)
+            raise
+        self.part = part
         self.files.append(path)
+        # The path, the gains and the e-stop were put before this file began: repeat the last
+        # of each so every part is complete on its own.
+        now_ns = int(now * 1e9)
+        for key, payload in list(rec.latched.items()):
+            self.write(rec.route(key), json.loads(payload), payload, now_ns, None)
+
+    def _start_writer(self, stream: IO[bytes], path: Path, part: int, now: float) -> None:
+        rec = self.recorder
         self._stream = stream
-        self._part_started = self._last_flush = now
+        self._part_started = self._last_flush = self._last_sync = now
         self._part_messages = 0
+        self._pending = (0, 0)
         self._derived_channels.clear()
         self._derived_last_ns.clear()
         self._channel_ids.clear()
         self._writer = RecordingWriter(stream, {
             "name": self.name,
             "path": str(path),
-            "part": len(self.files),
+            "part": part,
             "params": self.params,
             "source": self.source,
             "version": services.__version__,
@@ -195,36 +233,36 @@ class Session:
             "keys": list(rec.config.keys),
             "recorder": {"flush_s": rec.config.flush_s, "rotate_bytes": rec.config.rotate_bytes,
                          "rotate_s": rec.config.rotate_s, "foxglove": rec.config.foxglove,
-                         "foxglove_hz": rec.config.foxglove_hz},
+                         "foxglove_hz": rec.config.foxglove_hz, "fsync_s": rec.config.fsync_s},
         }, chunk_bytes=rec.config.chunk_bytes)
-        # The path, the gains and the e-stop were put before this file began: repeat the last
-        # of each so every part is complete on its own.
-        now_ns = int(now * 1e9)
-        for key, payload in list(rec.latched.items()):
-            self.write(rec.route(key), json.loads(payload), payload, now_ns, None)
+        self._flush()  # the header on disk now: a disk that is still full fails here, not later
+        rec.sync_directory()  # the new name survives a power cut
 
     def _close_part(self, now: float, reason: str) -> None:
         if self._writer is None or self._stream is None:
             return
         writer, stream = self._writer, self._stream
-        self._writer = self._stream = None
         summary = self.gaps.summary()
-        try:
-            writer.finish({
-                "stopped_t": now,
-                "reason": reason,
-                "part": len(self.files),
-                "part_messages": self._part_messages,
-                "part_foxglove_messages": writer.messages - self._part_messages,
-                "session_messages": self.messages,
-                "keys": len(self.keys),
-                **summary,
-                "replayed": self.replayed,
-                "replay": self.replay_gaps.summary(),
-            })
-            self.bytes_closed += writer.bytes_written
-        finally:
-            stream.close()
+        # A failure here leaves the part open for `suspend` to cut back to its last flush.
+        writer.finish({
+            "stopped_t": now,
+            "reason": reason,
+            "part": self.part,
+            "part_messages": self._part_messages,
+            "part_foxglove_messages": writer.messages - self._part_messages,
+            "session_messages": self.messages,
+            "keys": len(self.keys),
+            **summary,
+            "replayed": self.replayed,
+            "replay": self.replay_gaps.summary(),
+            "unwritten": self.unwritten,
+            "write_errors": self.write_errors,
+        })
+        self.recorder.fsync(stream)
+        self.bytes_closed += writer.bytes_written
+        stream.close()
+        self._writer = self._stream = None
+        self.recorder.sync_directory()
 
     @property
     def bytes(self) -> int:
@@ -244,6 +282,20 @@ class Session:
         if writer is None:
             return
         rec = self.recorder
+        # Counted before the write: a write the disk refuses is in the pending count that
+        # `suspend` moves to `unwritten`.
+        written, replayed = self._pending
+        self._pending = (written + (replay is None), replayed + (replay is not None))
+        self._part_messages += 1
+        if replay is not None:
+            self.replayed += 1
+            if seq is not None:
+                self.replay_gaps.observe(route.key, seq, publisher)
+        else:
+            self.messages += 1
+            self.keys.add(route.key)
+            if seq is not None:
+                self.gaps.observe(route.key, seq, publisher)
         topic = rec.full_key(route.key)
         if replay is not None:
             # A replayed message is filed apart: its own channel, outside the prefix, so a
@@ -262,17 +314,7 @@ class Session:
         t = message.get("t")
         publish_ns = int(t * 1e9) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 else received_ns
         writer.write(channel, received_ns, publish_ns, seq or 0, payload)
-        self._part_messages += 1
-        if replay is not None:
-            self.replayed += 1
-            if seq is not None:
-                self.replay_gaps.observe(route.key, seq, publisher)
-            return
-        self.messages += 1
-        self.keys.add(route.key)
-        if seq is not None:
-            self.gaps.observe(route.key, seq, publisher)
-        if route.is_pose and rec.config.foxglove:
+        if replay is None and route.is_pose and rec.config.foxglove:
             self._write_foxglove(writer, route, message, received_ns, seq or 0, topic)
 
     def _write_foxglove(self, writer: RecordingWriter, route: Route, pose: dict, received_ns: int, seq: int, source: str) -> None:
@@ -302,17 +344,53 @@ class Session:
 
     # --- time ---------------------------------------------------------------------------------
 
+    def _flush(self) -> None:
+        """Flush; what was flushed is what the part holds if the disk fails later."""
+        self._writer.flush()
+        self._flushed_bytes = self._writer.bytes_written
+        self._pending = (0, 0)
+
     def tick(self, now: float) -> None:
+        if self.state == "waiting":
+            if now - self._retry_t >= RETRY_S:
+                self._retry_t = now
+                self._resume(now)
+            return
         if self._writer is None:
             return
-        if now - self._last_flush >= self.recorder.config.flush_s:
-            self._writer.flush()
+        rec = self.recorder
+        if now - self._last_flush >= rec.config.flush_s:
+            self._flush()
             self._last_flush = now
-        if self.recorder.rotation.due(self._writer.bytes_written, now - self._part_started):
+        if rec.config.fsync_s > 0 and now - self._last_sync >= rec.config.fsync_s:
+            if self._last_flush != now:
+                self._flush()
+                self._last_flush = now
+            rec.fsync(self._stream)
+            self._last_sync = now
+        if rec.rotation.due(self._writer.bytes_written, now - self._part_started):
             self._close_part(now, "rotated")
             self._open_part(now)
 
+    def _resume(self, now: float) -> None:
+        directory = self.recorder.config.recordings_dir
+        try:
+            if shutil.disk_usage(directory).free < max(RESUME_MIN_FREE_BYTES, 4 * self.recorder.config.chunk_bytes):
+                return
+            self._open_part(now)
+        except (OSError, ValueError) as exc:
+            log.debug("session %s still cannot write: %s", self.name, exc)
+            return
+        self.state = "recording"
+        log.warning("session %s writes again, into %s (%d messages were not written)", self.name, self.files[-1],
+                    self.unwritten)
+
     def stop(self, now: float, reason: str, state: str = "finished") -> None:
+        if self.state == "waiting":
+            self.stopped_t = now
+            self.state = "failed"  # its last part was cut short and never finished
+            self.reason = f"{self.reason}; stopped ({reason}) before writing worked again"
+            return
         if self.state != "recording":
             return
         self.stopped_t = now
@@ -320,23 +398,32 @@ class Session:
         self.state = state
         self._close_part(now, reason)
 
-    def abandon(self, now: float, error: Exception) -> None:
-        """A write failed (disk full, directory gone): close what can be closed, mark failed."""
-        self.state = "failed"
-        self.stopped_t = now
+    def suspend(self, now: float, error: Exception) -> None:
+        """A write failed (disk full, directory gone): cut the part back to its last flush, so
+        the counts are what the files hold, and wait (state `waiting`) for writing to work."""
+        self.state = "waiting"
         self.reason = f"write error: {error}"
-        writer, stream = self._writer, self._stream
+        self.write_errors += 1
+        self._retry_t = now
+        stream = self._stream
         self._writer = self._stream = None
-        if writer is not None:
-            try:
-                self.bytes_closed += writer.bytes_written
-            except (OSError, ValueError):
-                pass
+        lost_written, lost_replayed = self._pending
+        self._pending = (0, 0)
+        self.messages -= lost_written
+        self.replayed -= lost_replayed
+        self.unwritten += lost_written + lost_replayed
         if stream is not None:
+            _close_quietly(stream)
             try:
-                stream.close()
-            except OSError:
-                pass
+                os.truncate(self.files[-1], self._flushed_bytes)  # a torn chunk would be unreadable anyway
+            except OSError as exc:
+                log.warning("cannot cut %s back to its last flush: %s", self.files[-1], exc)
+        self.bytes_closed += self._flushed_bytes if stream is not None else 0
+        self._flushed_bytes = 0
+
+    def missed(self) -> None:
+        """A message that arrived while waiting for the disk: in no file."""
+        self.unwritten += 1
 
     def info(self) -> dict:
         summary = self.gaps.summary()
@@ -356,9 +443,18 @@ class Session:
             "duplicates": summary["duplicates"],
             "rejected": summary["rejected"],
             "replayed": self.replayed,
+            "unwritten": self.unwritten,
+            "write_errors": self.write_errors,
             "params": dict(self.params),
             "reason": self.reason,
         }
+
+
+def _close_quietly(stream: IO[bytes]) -> None:
+    try:
+        stream.close()
+    except (OSError, ValueError):  # the buffer could not be written: the fd is closed anyway
+        pass
 
 
 class Recorder:
@@ -378,8 +474,28 @@ class Recorder:
         self.rejected = 0
         self.replayed = 0
         self.write_errors = 0
+        self.fsyncs = 0
+        self.fsync_s_total = 0.0
+        self.fsync_s_max = 0.0
         self._routes: dict[str, Route] = {}
         self._channel_meta: dict[str, dict[str, str]] = {}
+
+    def fsync(self, stream: IO[bytes]) -> None:
+        """fsync an open part, timed: what periodic fsync costs is in the status."""
+        t0 = time.perf_counter()
+        os.fsync(stream.fileno())
+        took = time.perf_counter() - t0
+        self.fsyncs += 1
+        self.fsync_s_total += took
+        self.fsync_s_max = max(self.fsync_s_max, took)
+
+    def sync_directory(self) -> None:
+        """fsync the recordings directory, so a part's name (new, or closed) survives a power cut."""
+        fd = os.open(self.config.recordings_dir, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
     def full_key(self, rel: str) -> str:
         return f"{self.prefix}/{rel}"
@@ -410,6 +526,7 @@ class Recorder:
         route = self.route(key)
         session = self.session
         recording = session is not None and session.state == "recording"
+        waiting = session is not None and session.state == "waiting"
         message = None
         try:
             message = json.loads(payload)
@@ -442,15 +559,18 @@ class Recorder:
                 session.write(route, message, payload, received_ns, seq, publisher, replay)
             except (OSError, ValueError) as exc:
                 self._fail(received_ns / 1e9, exc)
+        elif waiting:
+            session.missed()
+            if replay is None and seq is not None:
+                session.gaps.observe(key, seq, publisher)  # arrived: not the network's loss
         return None
 
     def _fail(self, now: float, exc: Exception) -> None:
         self.write_errors += 1
         session = self.session
-        log.error("recording %s stopped: %s", session.name if session else "?", exc)
         if session is not None:
-            session.abandon(now, exc)
-            self._retire(session)
+            log.error("recording %s cannot write (%s): waiting for the disk, then a new part", session.name, exc)
+            session.suspend(now, exc)
 
     # --- sessions -----------------------------------------------------------------------------
 
@@ -482,7 +602,8 @@ class Recorder:
         try:
             session.stop(now, reason)
         except (OSError, ValueError) as exc:
-            session.abandon(now, exc)
+            session.suspend(now, exc)
+            session.stop(now, reason)
         self._retire(session)
         log.info("session %s %s: %d messages, %d lost, %s", session.name, session.state, session.messages,
                  session.gaps.total_lost, ", ".join(str(p) for p in session.files))
@@ -544,6 +665,11 @@ class Recorder:
             "file": str(session.files[-1]) if session and session.files else None,
             "session_messages": session.messages if session else 0,
             "session_lost": session.gaps.total_lost if session else 0,
+            "session_state": session.state if session else None,
+            "session_unwritten": session.unwritten if session else 0,
+            "write_errors": self.write_errors,
+            "fsync": {"count": self.fsyncs, "total_ms": round(self.fsync_s_total * 1e3, 3),
+                      "max_ms": round(self.fsync_s_max * 1e3, 3)},
             "lost": self.gaps.total_lost,
             "gaps": dict(list(lost.items())[:50]),  # keys with loss, at most 50 listed
             "rejected": dict(list(self.gaps.rejected.items())[:50]),

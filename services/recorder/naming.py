@@ -30,6 +30,15 @@ def part_file(name: str, part: int) -> str:
     return f"{name}.mcap" if part == 1 else f"{name}.part{part}.mcap"
 
 
+def next_part(name: str, after: int, existing: Container[str]) -> int:
+    """The first part number above ``after`` whose file does not exist: a leftover
+    ``run1.part2.mcap`` (an earlier run's, a copy) is stepped over, never overwritten."""
+    part = after + 1
+    while part_file(name, part) in existing:
+        part += 1
+    return part
+
+
 def unique_name(name: str, existing: Container[str]) -> str:
     """``name``, or ``name_2``, ``name_3`` … when files of that name already exist."""
     candidate, n = name, 1

@@ -84,7 +84,7 @@ class _RecorderService:
 
     def refresh(self) -> None:
         """The status detail, the lost-message count and the health (degraded while the last
-        session failed and none is open)."""
+        session failed and none is open, or the open one waits for the disk)."""
         node, recorder = self.node, self.recorder
         node.detail.update(recorder.status_detail())
         if recorder.gaps.total_lost > self._lost_reported:
@@ -92,7 +92,11 @@ class _RecorderService:
             self._lost_reported = recorder.gaps.total_lost
         last = recorder.finished[0] if recorder.finished else None
         failed = recorder.session is None and last is not None and last.state == "failed"
-        node.detail["problem"] = self.problem if recorder.session is None else None
+        session = recorder.session
+        if session is None:
+            node.detail["problem"] = self.problem
+        else:  # a session waiting for the disk says why
+            node.detail["problem"] = session.reason if session.state == "waiting" else None
         node.health = "degraded" if failed or node.detail["problem"] else "ok"
 
     # --- the recorded keys --------------------------------------------------------------------

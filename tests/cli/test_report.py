@@ -80,6 +80,27 @@ def test_a_truncated_recording_is_reported_for_what_it_holds(tmp_path, capsys):
     assert "ends part-way" in (tmp_path / "r" / "report.html").read_text()
 
 
+def test_a_bad_chunk_is_skipped_and_the_report_says_which_range(tmp_path, capsys):
+    """Before: a flipped bit in one chunk ended the read there; now only that chunk is missing."""
+    from mcap.reader import make_reader
+
+    with open(GOLDEN, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    bad_chunk = chunks[5]
+    data = bytearray(GOLDEN.read_bytes())
+    data[bad_chunk.chunk_start_offset + bad_chunk.chunk_length // 2] ^= 0x10
+    flipped = tmp_path / "flipped.mcap"
+    flipped.write_bytes(bytes(data))
+    code, out, err = report(capsys, str(flipped), "--out", str(tmp_path / "r"), "--json")
+    assert code == 0
+    m = json.loads(out)
+    [skipped] = m["skipped_chunks"]
+    assert skipped["bytes"] == [bad_chunk.chunk_start_offset, bad_chunk.chunk_start_offset + bad_chunk.chunk_length]
+    assert m["skipped_messages"] == skipped["messages"] > 0
+    assert m["duration_s"] == pytest.approx(golden.DURATION_S, abs=0.5)  # read past the bad chunk to the end
+    assert "skipped 1 corrupt chunk" in err and "skipped 1 corrupt chunk" in (tmp_path / "r" / "report.html").read_text()
+
+
 def test_a_recording_without_a_path_or_a_box_is_refused_with_the_reason(tmp_path, capsys):
     rec = Recorder(RecorderConfig(recordings_dir=tmp_path))
     rec.start(1000.0, "nopath")

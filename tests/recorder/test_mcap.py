@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 from pathlib import Path
 
 import jsonschema
@@ -195,16 +196,112 @@ def test_sessions_refuse_double_start_and_stop_when_idle_and_never_overwrite(tmp
     assert codec.decode(type(listed), codec.encode(listed)) == listed
 
 
-def test_a_disk_error_fails_the_session_not_the_recorder(tmp_path):
+def test_a_disk_error_suspends_the_session_not_the_recorder(tmp_path):
     rec = Recorder(RecorderConfig(recordings_dir=tmp_path))
     session = rec.start(T0, "doomed")
     session._stream.close()  # what a vanished disk looks like to the writer
     rec.on_message("pose/box", pose(0, T0), ns(T0))
     rec.tick(T0 + 1)
-    assert session.state == "failed" and "write error" in session.reason
-    assert rec.session is None and rec.write_errors == 1
+    assert session.state == "waiting" and "write error" in session.reason
+    assert rec.session is session and rec.write_errors == 1
+    assert session.messages == 0 and session.unwritten == 1  # it never reached the file
     rec.on_message("pose/box", pose(1, T0 + 1), ns(T0 + 1))  # history still works
     assert len(rec.history.window("pose/box", Window(0, 1e19))) == 2
+    stopped = rec.stop(T0 + 1.5)  # stopped before writing worked again: failed, with the reason
+    assert stopped.state == "failed" and "write error" in stopped.reason and stopped.unwritten == 2
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 1 MiB tmpfs (needs root, as CI and the lab's own machines run the tests)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (not root)")
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_a_full_disk_suspends_the_session_and_it_resumes_into_a_new_part(small_disk):
+    """Before: a disk-full session said 3,151 messages where the file held 3,101, and stayed
+    failed. Now its counts are what the files hold, and it goes on once there is room."""
+    filler = small_disk / "filler"
+    filler.write_bytes(bytes(1_048_576 - 150_000))  # ~150 kB left
+    rec = Recorder(RecorderConfig(recordings_dir=small_disk, chunk_bytes=4096, foxglove=False))
+    session = rec.start(T0, "full")
+    sent = 0
+    t = T0
+    while session.state == "recording" and sent < 50_000:
+        t += 0.001
+        rec.on_message("uwb/tag/0021F7B1/raw", fix(sent, t), ns(t))
+        sent += 1
+        if sent % 20 == 0:
+            rec.tick(t)
+    assert session.state == "waiting" and "No space left" in session.reason
+    for _ in range(100):  # the disk is still full: these go to no file
+        t += 0.001
+        rec.on_message("uwb/tag/0021F7B1/raw", fix(sent, t), ns(t))
+        sent += 1
+    rec.tick(t + 2)  # a retry on a full disk stays waiting and leaves no file behind
+    assert session.state == "waiting" and session.files == [small_disk / "full.mcap"]
+    filler.unlink()
+    t += 3.5  # the next retry, a second after the last
+    rec.tick(t)
+    assert session.state == "recording" and session.files[-1] == small_disk / "full.part2.mcap"
+    for _ in range(200):
+        t += 0.001
+        rec.on_message("uwb/tag/0021F7B1/raw", fix(sent, t), ns(t))
+        sent += 1
+    stopped = rec.stop(t + 0.1)
+    assert stopped.state == "finished" and stopped.write_errors == 1
+    in_files = [m.sequence for f in stopped.files for m in open_recording(f).messages()]
+    assert len(in_files) == stopped.messages  # the counts are what the files hold
+    assert stopped.messages + stopped.unwritten == sent and stopped.unwritten >= 100
+    assert in_files == sorted(in_files) and in_files[-200:] == list(range(sent - 200, sent))
+    assert stopped.gaps.total_lost == 0  # all arrived: unwritten, not lost
+    end = open_recording(stopped.files[-1]).end
+    assert end["unwritten"] == stopped.unwritten and end["session_messages"] == stopped.messages
+    assert not open_recording(stopped.files[0]).finished  # cut back to its last flush: readable
+
+
+def test_a_stale_part_name_never_breaks_rotation(tmp_path):
+    """Before: a leftover run1.part2.mcap made the first rotation fail the session."""
+    stale = tmp_path / "run1.part2.mcap"
+    stale.write_bytes(b"an earlier run's part")
+    rec = Recorder(RecorderConfig(recordings_dir=tmp_path, rotate_bytes=6000, chunk_bytes=4096))
+    session = rec.start(T0, "run1")
+    assert session.name == "run1"  # run1.mcap itself was free
+    for i in range(300):
+        rec.on_message("uwb/tag/0021F7B1/raw", fix(i, T0 + 0.01 * i), ns(T0 + 0.01 * i))
+        rec.tick(T0 + 0.01 * i)
+    stopped = rec.stop(T0 + 5)
+    assert stopped.state == "finished" and len(stopped.files) >= 3
+    assert stopped.files[:2] == [tmp_path / "run1.mcap", tmp_path / "run1.part3.mcap"]
+    assert stale.read_bytes() == b"an earlier run's part"
+    seqs = [m.sequence for f in stopped.files for m in open_recording(f).messages()]
+    assert seqs == list(range(300))
+    assert [open_recording(f).session["part"] for f in stopped.files[:2]] == [1, 3]
+
+
+def test_parts_are_fsynced_on_close_and_every_fsync_s(tmp_path):
+    rec = Recorder(RecorderConfig(recordings_dir=tmp_path, fsync_s=0.25))
+    rec.start(T0, "synced")
+    for i in range(100):
+        rec.on_message("pose/box", pose(i, T0 + 0.01 * i), ns(T0 + 0.01 * i))
+        rec.tick(T0 + 0.01 * i)
+    assert rec.fsyncs == 3  # at 0.25, 0.5 and 0.75 s
+    rec.stop(T0 + 1.0)
+    assert rec.fsyncs == 4 and rec.status_detail()["fsync"]["count"] == 4  # and the close
+    quiet = Recorder(RecorderConfig(recordings_dir=tmp_path))  # the default: only on close
+    quiet.start(T0, "quiet")
+    for i in range(100):
+        quiet.on_message("pose/box", pose(i, T0 + 0.01 * i), ns(T0 + 0.01 * i))
+        quiet.tick(T0 + 0.01 * i)
+    assert quiet.fsyncs == 0
+    quiet.stop(T0 + 1.0)
+    assert quiet.fsyncs == 1
 
 
 # --- reading bad files ---------------------------------------------------------------------
@@ -226,23 +323,48 @@ def test_a_truncated_file_reads_up_to_its_last_whole_chunk(tmp_path):
     assert "ends part-way" in r.problem and f"read {len(seqs)} messages" in r.problem
 
 
-def test_a_corrupt_chunk_is_reported_with_what_came_before(tmp_path):
+def _flip_chunk(tmp_path: Path, name: str, which: int, finish: bool = True) -> tuple[Path, list, int]:
+    """A 600-fix file with 64 zero bytes in the middle of chunk ``which``: (copy, chunk indexes, total)."""
     rec = Recorder(RecorderConfig(recordings_dir=tmp_path, chunk_bytes=4096))
-    rec.start(T0, "rot13")
+    rec.start(T0, name)
     for i in range(600):
         rec.on_message("uwb/tag/0021F7B1/raw", fix(i, T0 + i * 0.01), ns(T0 + i * 0.01))
     path = rec.stop(T0 + 10).files[0]
     with open(path, "rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes
-    assert len(chunks) >= 3
     data = bytearray(path.read_bytes())
-    inside = chunks[1].chunk_start_offset + chunks[1].chunk_length // 2  # in the second chunk's data
+    inside = chunks[which].chunk_start_offset + chunks[which].chunk_length // 2  # in that chunk's data
     data[inside: inside + 64] = bytes(64)
-    bad = tmp_path / "flipped.mcap"
+    if not finish:  # an unfinished file: everything from the summary on is gone
+        data = data[: chunks[-1].chunk_start_offset + chunks[-1].chunk_length]
+    bad = tmp_path / f"flipped-{name}.mcap"
     bad.write_bytes(bytes(data))
+    return bad, chunks, 600
+
+
+def test_a_bad_chunk_of_a_finished_file_is_skipped_by_its_index_and_listed(tmp_path):
+    """Before: one bad chunk of a finished file ended the read there (1 % of the file read)."""
+    bad, chunks, total = _flip_chunk(tmp_path, "rot13", 1)
+    assert len(chunks) >= 4
     r = open_recording(bad)
+    assert r.finished
+    seqs = [m.sequence for m in r.messages() if m.channel.topic == "lab/uwb/tag/0021F7B1/raw"]
+    [skipped] = r.skipped
+    assert (skipped.start_byte, skipped.end_byte) == (chunks[1].chunk_start_offset,
+                                                      chunks[1].chunk_start_offset + chunks[1].chunk_length)
+    assert (skipped.log_start_ns, skipped.log_end_ns) == (chunks[1].message_start_time, chunks[1].message_end_time)
+    in_chunk = [i for i in range(total) if skipped.log_start_ns <= ns(T0 + i * 0.01) <= skipped.log_end_ns]
+    assert skipped.messages == len(in_chunk) > 10  # what the index said the chunk held
+    assert seqs == [i for i in range(total) if i not in in_chunk]  # every other chunk, in order
+    assert "skipped 1 corrupt chunk" in r.problem and f"{skipped.messages} messages" in r.problem
+
+
+def test_a_corrupt_chunk_of_an_unfinished_file_is_reported_with_what_came_before(tmp_path):
+    bad, chunks, total = _flip_chunk(tmp_path, "torn", 1, finish=False)
+    r = open_recording(bad)
+    assert not r.finished
     n = sum(1 for _ in r.messages())
-    assert 0 < n < 600 and r.problem and "corrupt" in r.problem
+    assert 0 < n < total and r.problem and "corrupt" in r.problem
 
 
 @pytest.mark.parametrize("content, reason", [

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
 import time
 
 import pytest
@@ -246,3 +247,47 @@ def test_a_bad_recordings_directory_leaves_the_recorder_serving_degraded(lab, tm
     wait_for(lambda: _status(client).health == "ok", what="health ok again")
     assert _status(client).detail["problem"] is None
     _control(client, "stop")
+
+
+def test_a_full_disk_degrades_the_recorder_and_the_session_resumes_when_there_is_room(lab, tmp_path, poses):
+    """A real 1 MiB tmpfs as RECORDINGS_DIR: the session waits (health degraded, the reason in
+    the status), writes again into a new part once space is freed, and what `lab record stop`
+    says is what the files hold."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (not root)")
+    try:
+        filler = disk / "filler"
+        filler.write_bytes(bytes(1_048_576 - 120_000))
+        lab.start("recorder", env={"RECORDINGS_DIR": str(disk), "RECORDER_FLUSH_S": "0.1",
+                                   "RECORDER_CHUNK_BYTES": "4096", "RECORDER_FOXGLOVE": "0"})
+        client = lab.client()
+        wait_ready(client)
+        _control(client, "start", "full")
+        pub = poses.publisher("pose/box", Pose2D, qos=LOSSLESS)
+        sent = 0
+        while _status(client).detail["session_state"] == "recording" and sent < 5000:
+            for _ in range(100):
+                pub.put(_pose(x=0.001 * sent))
+                sent += 1
+            time.sleep(0.15)
+        status = _status(client)
+        assert status.detail["session_state"] == "waiting" and status.health == "degraded"
+        assert "No space left" in status.detail["problem"]
+        filler.unlink()
+        wait_for(lambda: _status(client).detail["session_state"] == "recording", 5.0, "writing again")
+        assert _status(client).health == "ok"
+        for _ in range(100):
+            pub.put(_pose(x=0.001 * sent))
+            sent += 1
+        wait_for(lambda: _status(client).detail["session_messages"] + _status(client).detail["session_unwritten"] >= sent,
+                 what="every pose accounted for")
+        stopped = _control(client, "stop")
+        assert stopped["state"] == "finished" and stopped["write_errors"] == 1
+        assert stopped["files"] == [str(disk / "full.mcap"), str(disk / "full.part2.mcap")]
+        in_files = sum(1 for f in stopped["files"] for m in open_recording(f).messages() if m.channel.topic == "lab/pose/box")
+        assert in_files == stopped["messages"] and stopped["messages"] + stopped["unwritten"] == sent
+        assert stopped["lost"] == 0
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)  # lazy: the recorder may hold it until teardown
