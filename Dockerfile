@@ -38,9 +38,11 @@ COPY sim /app/sim
 COPY analysis /app/analysis
 COPY ops /app/ops
 COPY pyproject.toml /app/
+# The git revision built (ops/docker/build.sh passes it): part of the version every status shows.
+ARG LAB_REVISION=unknown
 # /app runs as the dev checkout does (an editable install, made by install_app.py since the
 # image has no build backend): importable, `lab` on PATH, the version known, bytecode compiled.
-RUN /opt/clusterbus/bin/python /app/ops/docker/install_app.py && /opt/clusterbus/bin/lab --help > /dev/null
+RUN LAB_REVISION="$LAB_REVISION" /opt/clusterbus/bin/python /app/ops/docker/install_app.py && /opt/clusterbus/bin/lab --help > /dev/null
 ENV PATH=/opt/clusterbus/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     RECORDINGS_DIR=/recordings \

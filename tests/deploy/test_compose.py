@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from importlib import metadata
 from pathlib import Path
 
 import pytest
@@ -23,6 +24,7 @@ from mcap.reader import make_reader
 
 from ops.launcher import free_port
 from schemas.messages import Pose2D
+from services import source_revision
 from services.bus import BusSettings, Node
 from tests.deploy import docker
 
@@ -174,6 +176,9 @@ def test_docker_compose_up_runs_the_lab(compose, image, tmp_path):
             {s: statuses[s]["config"]["bus"] for s in LAB_SERVICES}
         hosts = {statuses[s]["detail"]["host"] for s in LAB_SERVICES}
         assert len(hosts) == len(LAB_SERVICES), f"each service in its own container: hosts {hosts}"
+        built = f"{metadata.version('clusterbus')}+g{source_revision(docker.ROOT)}"  # built from this checkout
+        assert {statuses[s]["version"].removesuffix(".dirty") for s in LAB_SERVICES} == {built}, \
+            {s: statuses[s]["version"] for s in LAB_SERVICES}
         took = refused(port, people)
         print("refused: " + ", ".join(f"{how} in {s * 1000:.0f} ms" for how, s in took.items()))
         assert all(s < REFUSED_WITHIN_S for s in took.values()), took
