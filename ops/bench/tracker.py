@@ -11,7 +11,9 @@ m/s along a gently turning course (the same model, turns 0.3x); every tag fixed 
 with σ = 0.15 m Gaussian noise per axis and 2 % outliers displaced 1–5 m. Errors are
 taken at every fix after a 5 s warm-up: position error is the distance of the body's estimated
 centre from the true one; heading errors are wrapped. The update cost is the wall time of one
-`Tracker.on_fix` call (tag filter + body filter), p50 over every fix.
+`Tracker.on_fix` call (tag filter + body filter), p50 over every fix; its baseline is the same
+tracker with the tag filter it had before (`FilterpyTagTrack`: filterpy's KalmanFilter), run on
+the same fixes in the same run, whose estimates it must reproduce.
 """
 
 from __future__ import annotations
@@ -22,10 +24,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from services.scalar import wrap_angle
 from services.uwb.bodies import DEFAULT_BODY_MAP, BodyMap
-from services.uwb.tracker import Tracker, TrackerConfig
+from services.uwb.tracker import TagState, TagTrack, Tracker, TrackerConfig
 
 FIX_HZ = 12.0  # per tag, as the thesis's hub
 CMD_HZ = 10.0
@@ -113,6 +116,84 @@ def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP)
     return Run(t, truth, commands, fixes)
 
 
+class FilterpyTagTrack(TagTrack):
+    """The tag filter as it was until it was written out on floats: filterpy's KalmanFilter,
+    its F and Q filled in place, a closed-form 2x2 inverse. The update cost's baseline."""
+
+    _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+
+    def __init__(self, tag: str, cfg: TrackerConfig) -> None:  # not TagTrack's: x and P_upper are the filter's
+        self.tag, self.cfg, self._fix_var = tag, cfg, cfg.sigma_m**2
+        self.kf = KalmanFilter(dim_x=4, dim_z=2)
+        self.kf.H = self._H.copy()
+        self.kf.R = np.eye(2) * cfg.sigma_m**2
+        self.kf.inv = _inv2
+        self.kf.F = self._F = np.eye(4)
+        self.kf.Q = self._Q = np.zeros((4, 4))
+        self.t_state = self.t_fix = None
+        self.gated_run = 0
+
+    @property
+    def x(self) -> list[float]:
+        return self.kf.x.tolist()
+
+    @property
+    def P_upper(self) -> tuple[float, ...]:
+        P = self.kf.P
+        return tuple(P[i, j] for i in range(4) for j in range(i, 4))
+
+    def seed(self, x: float, y: float, now: float) -> None:
+        self.kf.x = np.array([x, y, 0.0, 0.0])
+        v2 = self.cfg.seed_speed_sigma_m_s**2
+        self.kf.P = np.diag([self.cfg.sigma_m**2, self.cfg.sigma_m**2, v2, v2])
+        self.t_state = self.t_fix = now
+        self.gated_run = 0
+
+    def predict_to(self, now: float) -> None:
+        if self.t_state is None or now - self.t_state <= 0.0:
+            return
+        dt = now - self.t_state
+        F, Q, q = self._F, self._Q, self.cfg.tag_q
+        F[0, 2] = F[1, 3] = dt
+        Q[0, 0] = Q[1, 1] = q * dt**3 / 3.0
+        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * dt**2 / 2.0
+        Q[2, 2] = Q[3, 3] = q * dt
+        self.kf.predict()
+        self.t_state = now
+
+    def _gate_distance2(self, x: float, y: float, now: float) -> float:
+        xs = self.kf.x.tolist()
+        P = self.kf.P.ravel().tolist()
+        dt = max(0.0, now - self.t_state) if self.t_state is not None else 0.0
+        qp = self.cfg.tag_q * dt**3 / 3.0
+        dt2, r2 = dt * dt, self._fix_var
+        s00 = P[0] + dt * (P[2] + P[8]) + dt2 * P[10] + qp + r2
+        s01 = P[1] + dt * (P[3] + P[9]) + dt2 * P[11]
+        s11 = P[5] + dt * (P[7] + P[13]) + dt2 * P[15] + qp + r2
+        dx, dy = x - (xs[0] + dt * xs[2]), y - (xs[1] + dt * xs[3])
+        det = s00 * s11 - s01 * s01
+        return (s11 * dx * dx - 2.0 * s01 * dx * dy + s00 * dy * dy) / det if det > 0.0 else math.inf
+
+    def update(self, x: float, y: float, now: float) -> None:
+        self.predict_to(now)
+        self.kf.update(np.array([x, y]), H=self.kf.H)
+        self.t_fix = now
+        self.gated_run = 0
+
+    def state(self, now: float) -> TagState:
+        self.predict_to(now)
+        x = self.kf.x.tolist()
+        age = now - self.t_fix if self.t_fix is not None else math.inf
+        return TagState(self.tag, x[0], x[1], x[2], x[3], tuple(self.kf.P.ravel().tolist()), max(0.0, age),
+                        age > self.cfg.coast_s)
+
+
+def _inv2(S: np.ndarray) -> np.ndarray:
+    a, b, c, d = S.ravel().tolist()
+    det = a * d - b * c
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
+
+
 def raw_pose(body, latest: dict[str, tuple[float, float]]) -> tuple[float, float, float] | None:
     """The thesis's pose: midpoint of the latest fix of each of two tags, heading the normal
     of the line through them (droneHeadingConditioner, with our body-frame convention)."""
@@ -127,8 +208,10 @@ def raw_pose(body, latest: dict[str, tuple[float, float]]) -> tuple[float, float
     return mx - (c * ox - s * oy), my - (s * ox + c * oy), wrap_angle(heading)
 
 
-def evaluate(run: Run, cfg: TrackerConfig | None = None, body_map: BodyMap = DEFAULT_BODY_MAP) -> dict:
+def evaluate(run: Run, cfg: TrackerConfig | None = None, body_map: BodyMap = DEFAULT_BODY_MAP,
+             track_cls: type[TagTrack] = TagTrack) -> dict:
     tracker = Tracker(body_map, cfg or TrackerConfig(sigma_m=SIGMA_M))
+    tracker.tracks = {tag: track_cls(tag, tracker.cfg) for tag in tracker.tracks}
     err = {b.name: {"pos": [], "head": [], "raw_pos": [], "raw_head": [], "raw_pos_inlier": []} for b in body_map.bodies}
     latest: dict[str, tuple[float, float]] = {}
     latest_outlier: dict[str, bool] = {}
@@ -182,14 +265,21 @@ def run(args: argparse.Namespace) -> dict:
     pooled = {k: [] for k in ("robot_pos", "robot_head", "robot_raw_pos", "robot_raw_head", "robot_raw_pos_inlier",
                               "box_pos", "box_head", "box_raw_pos", "box_raw_head", "box_raw_pos_inlier")}
     costs: list[int] = []
+    reference_costs: list[int] = []
+    differs_m = 0.0  # the most a position error differs from the reference filter's
     counts: dict[str, int] = {}
     fixes = outliers = 0
     for seed in range(args.seed, args.seed + seeds):
         sim = simulate(seed, seconds)
         fixes += len(sim.fixes)
         outliers += sum(1 for f in sim.fixes if f[4])
+        reference = evaluate(sim, track_cls=FilterpyTagTrack)
         result = evaluate(sim)
         costs += result["costs_ns"]
+        reference_costs += reference["costs_ns"]
+        for body, e in result["errors"].items():
+            pos, ref = np.asarray(e["pos"]), np.asarray(reference["errors"][body]["pos"])
+            differs_m = max(differs_m, float(np.max(np.abs(pos - ref))) if pos.shape == ref.shape else math.inf)
         for k, v in result["counts"].items():
             counts[k] = counts.get(k, 0) + v
         for body, e in result["errors"].items():
@@ -218,7 +308,10 @@ def run(args: argparse.Namespace) -> dict:
         "box_heading_raw_rms_deg": round(math.degrees(_rms(pooled["box_raw_head"])), 2),
         "update_p50_us": round(float(np.percentile(us, 50)), 1),
         "update_p99_us": round(float(np.percentile(us, 99)), 1),
+        "reference_update_p50_us": round(float(np.percentile(np.asarray(reference_costs) / 1e3, 50)), 1),
+        "reference_max_pos_diff_m": differs_m,
     }
+    out["update_ratio"] = round(out["update_p50_us"] / out["reference_update_p50_us"], 3)
     out["robot_pos_ratio"] = round(out["robot_pos_rms_m"] / out["robot_pos_raw_rms_m"], 3)
     out["box_pos_ratio"] = round(out["box_pos_rms_m"] / out["box_pos_raw_rms_m"], 3)
     out["targets_met"] = bool(
@@ -227,6 +320,8 @@ def run(args: argparse.Namespace) -> dict:
         and out["robot_heading_rms_deg"] <= 5.0
         and out["box_heading_rms_deg"] <= 2.0
         and out["update_p50_us"] <= 100.0
+        and out["update_ratio"] <= 0.5
+        and out["reference_max_pos_diff_m"] <= 1e-9
     )
     out["wall_s"] = round(time.perf_counter() - wall0, 1)
     return out

@@ -1,6 +1,6 @@
 """Filters behind the uwb service: a Kalman filter per tag, and a pose filter per body.
 
-Per tag (`TagTrack`, filterpy `KalmanFilter`): constant velocity on (x, y, vx, vy), continuous
+Per tag (`TagTrack`): constant velocity on (x, y, vx, vy), continuous
 white-acceleration noise; a fix whose Mahalanobis distance from the prediction exceeds the
 gate is rejected (counted); the filter coasts through dropouts and is stale once no fix was
 accepted for `coast_s`; a stale track is re-seeded by its next fix, and a track that gated
@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from services.scalar import wrap_angle
 from services.uwb.bodies import ROBOT, Body, BodyMap, Mount
@@ -146,15 +145,6 @@ class Command:
     until: float  # the command may be acted on until this time (now + ttl at receipt)
 
 
-def _inv2(S: np.ndarray) -> np.ndarray:
-    """Inverse of a 2x2 innovation covariance in closed form (np.linalg.inv costs ~7x more)."""
-    a, b, c, d = S.ravel().tolist()  # floats: arithmetic on numpy scalars costs several times more
-    det = a * d - b * c
-    if not det > 0.0:
-        raise np.linalg.LinAlgError("innovation covariance is not positive definite")
-    return np.array([[d / det, -b / det], [-c / det, a / det]])
-
-
 def _mahalanobis2(dx: float, dy: float, s00: float, s01: float, s11: float) -> float:
     det = s00 * s11 - s01 * s01
     if det <= 0.0:
@@ -166,24 +156,27 @@ def _mahalanobis2(dx: float, dy: float, s00: float, s01: float, s11: float) -> f
 
 
 class TagTrack:
-    """Constant-velocity Kalman filter of one tag (filterpy), with gating and staleness."""
-
-    _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+    """Constant-velocity Kalman filter of one tag, with gating and staleness. ``x`` is
+    (x, y, vx, vy) as four floats, ``P_upper`` the upper triangle of the covariance, row-major
+    (p00, p01, p02, p03, p11, p12, p13, p22, p23, p33). Written out on floats for the structure
+    of F = [[I, dt I], [0, I]] and H = [I, 0]: filterpy's KalmanFilter, which this replaced,
+    spent ~4x the time in numpy's per-call overhead on 4x4 matrices (ops/bench/tracker.py keeps
+    it as the reference and measures both)."""
 
     def __init__(self, tag: str, cfg: TrackerConfig) -> None:
         self.tag = tag
         self.cfg = cfg
-        self.kf = KalmanFilter(dim_x=4, dim_z=2)
-        self.kf.H = self._H.copy()
-        self.kf.R = np.eye(2) * cfg.sigma_m**2
-        self.kf.inv = _inv2  # every inverse filterpy takes here is of a 2x2 S
-        # predict_to fills these in place; as the filter's own F and Q, filterpy's predict takes
-        # them without the checks it gives matrices passed per call
-        self.kf.F = self._F = np.eye(4)
-        self.kf.Q = self._Q = np.zeros((4, 4))
+        self.x = [0.0] * 4
+        self.P_upper = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
+        self._fix_var = cfg.sigma_m**2
         self.t_state: float | None = None  # time the filter state refers to
         self.t_fix: float | None = None  # time of the last accepted fix
         self.gated_run = 0
+
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance as a symmetric 4x4 array, built on demand (for checks, not the filter)."""
+        return np.array(_full4(self.P_upper)).reshape(4, 4)
 
     @property
     def seeded(self) -> bool:
@@ -193,9 +186,9 @@ class TagTrack:
         return self.t_fix is not None and now - self.t_fix <= self.cfg.coast_s
 
     def seed(self, x: float, y: float, now: float) -> None:
-        self.kf.x = np.array([x, y, 0.0, 0.0])
-        v2 = self.cfg.seed_speed_sigma_m_s**2
-        self.kf.P = np.diag([self.cfg.sigma_m**2, self.cfg.sigma_m**2, v2, v2])
+        self.x = [x, y, 0.0, 0.0]
+        r, v2 = self._fix_var, self.cfg.seed_speed_sigma_m_s**2
+        self.P_upper = (r, 0.0, 0.0, 0.0, r, 0.0, 0.0, v2, 0.0, v2)
         self.t_state = self.t_fix = now
         self.gated_run = 0
 
@@ -205,15 +198,22 @@ class TagTrack:
         dt = now - self.t_state
         if dt <= 0.0:
             return
-        F, Q = self._F, self._Q
-        F[0, 2] = F[1, 3] = dt
+        x0, x1, x2, x3 = self.x
+        self.x = [x0 + dt * x2, x1 + dt * x3, x2, x3]
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.P_upper
+        # With P = [[A, B], [Bᵀ, C]] over (position, velocity): F P Fᵀ = [[A + dt (Bᵀ + B'), B'],
+        # [B'ᵀ, C]] where B' = B + dt C; plus continuous white acceleration, per axis
+        # q·[[dt³/3, dt²/2], [dt²/2, dt]] (composes exactly: coasting in many small steps
+        # equals one long step)
+        b02, b03, b12, b13 = p02 + dt * p22, p03 + dt * p23, p12 + dt * p23, p13 + dt * p33
         q = self.cfg.tag_q
-        # continuous white acceleration, per axis q·[[dt³/3, dt²/2], [dt²/2, dt]] (composes
-        # exactly, so coasting in many small steps equals one long step)
-        Q[0, 0] = Q[1, 1] = q * dt**3 / 3.0
-        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * dt**2 / 2.0
-        Q[2, 2] = Q[3, 3] = q * dt
-        self.kf.predict()
+        n3, n2 = q * dt**3 / 3.0, q * dt**2 / 2.0
+        self.P_upper = (
+            p00 + dt * (p02 + b02) + n3, p01 + dt * (p12 + b03), b02 + n2, b03,
+            p11 + dt * (p13 + b13) + n3, b12, b13 + n2,
+            p22 + q * dt, p23,
+            p33 + q * dt,
+        )
         self.t_state = now
 
     def offer(self, x: float, y: float, now: float) -> str:
@@ -240,32 +240,51 @@ class TagTrack:
 
     def _gate_distance2(self, x: float, y: float, now: float) -> float:
         """Mahalanobis distance² of a fix from the track predicted to ``now``: the position
-        block of `predict_to` in closed form, on floats, leaving the filter as it is. It is on
-        the way to the body pose, and filterpy's full predict costs several times more (the
-        filter is predicted in `update`, after the pose has gone out; predictions compose)."""
-        xs = self.kf.x.tolist()
-        P = self.kf.P.ravel().tolist()  # row-major 4x4 over (x, y, vx, vy)
+        block of `predict_to`, leaving the filter as it is (the filter is predicted in
+        `update`, after the pose has gone out; predictions compose)."""
+        xs, P = self.x, self.P_upper
         dt = max(0.0, now - self.t_state) if self.t_state is not None else 0.0
         qp = self.cfg.tag_q * dt**3 / 3.0
         dt2 = dt * dt
-        r2 = self.cfg.sigma_m**2
-        s00 = P[0] + dt * (P[2] + P[8]) + dt2 * P[10] + qp + r2
-        s01 = P[1] + dt * (P[3] + P[9]) + dt2 * P[11]
-        s11 = P[5] + dt * (P[7] + P[13]) + dt2 * P[15] + qp + r2
+        r2 = self._fix_var
+        s00 = P[0] + 2.0 * dt * P[2] + dt2 * P[7] + qp + r2
+        s01 = P[1] + dt * (P[3] + P[5]) + dt2 * P[8]
+        s11 = P[4] + 2.0 * dt * P[6] + dt2 * P[9] + qp + r2
         return _mahalanobis2(x - (xs[0] + dt * xs[2]), y - (xs[1] + dt * xs[3]), s00, s01, s11)
 
     def update(self, x: float, y: float, now: float) -> None:
         """The second half of `offer`: the Kalman update with a fix `gate` accepted."""
         self.predict_to(now)
-        # H given: filterpy then takes z as it is (a 1-D z for a 1-D x) instead of reshaping it
-        self.kf.update(np.array([x, y]), H=self.kf.H)
+        x0, x1, x2, x3 = self.x
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.P_upper
+        r = self._fix_var
+        s00, s01, s11 = p00 + r, p01, p11 + r  # S = H P Hᵀ + R
+        det = s00 * s11 - s01 * s01  # > 0: the position block of P plus R > 0
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det  # S⁻¹
+        # P Hᵀ is P's first two columns, row i: (u_i, w_i); K = P Hᵀ S⁻¹, row i: (ka_i, kb_i)
+        u0, w0, u1, w1, u2, w2, u3, w3 = p00, p01, p01, p11, p02, p12, p03, p13
+        ka0, kb0 = u0 * i00 + w0 * i01, u0 * i01 + w0 * i11
+        ka1, kb1 = u1 * i00 + w1 * i01, u1 * i01 + w1 * i11
+        ka2, kb2 = u2 * i00 + w2 * i01, u2 * i01 + w2 * i11
+        ka3, kb3 = u3 * i00 + w3 * i01, u3 * i01 + w3 * i11
+        dx, dy = x - x0, y - x1
+        self.x = [x0 + (ka0 * dx + kb0 * dy), x1 + (ka1 * dx + kb1 * dy),
+                  x2 + (ka2 * dx + kb2 * dy), x3 + (ka3 * dx + kb3 * dy)]
+        # P − K (P Hᵀ)ᵀ (= P − K S Kᵀ): its upper triangle, so P stays exactly symmetric
+        self.P_upper = (
+            p00 - (ka0 * u0 + kb0 * w0), p01 - (ka0 * u1 + kb0 * w1), p02 - (ka0 * u2 + kb0 * w2),
+            p03 - (ka0 * u3 + kb0 * w3),
+            p11 - (ka1 * u1 + kb1 * w1), p12 - (ka1 * u2 + kb1 * w2), p13 - (ka1 * u3 + kb1 * w3),
+            p22 - (ka2 * u2 + kb2 * w2), p23 - (ka2 * u3 + kb2 * w3),
+            p33 - (ka3 * u3 + kb3 * w3),
+        )
         self.t_fix = now
         self.gated_run = 0
 
     def state(self, now: float) -> TagState:
         """The estimate predicted to ``now`` (coasting if no fix came since)."""
         self.predict_to(now)
-        x = self.kf.x.tolist()
+        x = self.x
         age = now - self.t_fix if self.t_fix is not None else math.inf
         return TagState(
             tag=self.tag,
@@ -273,10 +292,16 @@ class TagTrack:
             y_m=x[1],
             vx_m_s=x[2],
             vy_m_s=x[3],
-            cov=tuple(self.kf.P.ravel().tolist()),
+            cov=_full4(self.P_upper),
             age_s=max(0.0, age),
             stale=age > self.cfg.coast_s,
         )
+
+
+def _full4(P: tuple[float, ...]) -> tuple[float, ...]:
+    """The symmetric 4x4, row-major, of `TagTrack.P_upper`."""
+    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = P
+    return (p00, p01, p02, p03, p01, p11, p12, p13, p02, p12, p22, p23, p03, p13, p23, p33)
 
 
 # --- per body --------------------------------------------------------------------------------
@@ -638,8 +663,8 @@ class Tracker:
         points, var = {}, 0.0
         for t in tracks:
             t.predict_to(now)
-            points[t.tag] = (float(t.kf.x[0]), float(t.kf.x[1]))
-            var = max(var, float(t.kf.P[0, 0]), float(t.kf.P[1, 1]))
+            points[t.tag] = (t.x[0], t.x[1])
+            var = max(var, t.P_upper[0], t.P_upper[4])
         bf.seed(points, var, now)
         if isinstance(bf, RobotFilter) and bf.body.name in self.commands:
             cmd = self.commands[bf.body.name]

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from filterpy.kalman import KalmanFilter
 
 from services.scalar import wrap_angle
 from services.uwb.bodies import DEFAULT_BODY_MAP as BODIES
@@ -74,7 +75,7 @@ def test_a_3m_jump_is_gated_and_leaves_the_estimate_alone():
     assert track.offer(0.05, -0.02, t + DT) == ACCEPTED  # the next good fix is taken
 
 
-def test_the_gate_s_closed_form_prediction_equals_filterpy_s_predict():
+def test_the_gate_s_closed_form_prediction_is_the_predicted_track_s():
     rng = np.random.default_rng(3)
     track, t = _converged_track()
     for k in range(50):
@@ -82,12 +83,43 @@ def test_the_gate_s_closed_form_prediction_equals_filterpy_s_predict():
         x, y = rng.normal(0.0, 0.3, size=2)
         closed = track._gate_distance2(x, y, t)
         track.predict_to(t)
-        P, m = track.kf.P, track.kf.x
+        P, m = track.P, track.x
         S = P[:2, :2] + np.eye(2) * track.cfg.sigma_m**2
         d = np.array([x - m[0], y - m[1]])
         assert closed == pytest.approx(float(d @ np.linalg.solve(S, d)), rel=1e-9)
         if k % 3 == 0:
             track.update(x, y, t)
+
+
+def test_the_tag_filter_on_floats_is_filterpy_s_kalman_filter():
+    """The written-out predict and update are filterpy's KalmanFilter (Joseph form) with the
+    same F, Q, H and R, through fixes at irregular gaps."""
+    cfg = TrackerConfig()
+    track = TagTrack("0021A101", cfg)
+    kf = KalmanFilter(dim_x=4, dim_z=2)
+    kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+    kf.R = np.eye(2) * cfg.sigma_m**2
+    rng = np.random.default_rng(4)
+    t = 0.0
+    track.seed(0.5, -1.0, t)
+    kf.x = np.array([0.5, -1.0, 0.0, 0.0])
+    kf.P = np.diag([cfg.sigma_m**2] * 2 + [cfg.seed_speed_sigma_m_s**2] * 2)
+    for _ in range(200):
+        dt = rng.uniform(0.02, 0.4)
+        t += dt
+        x, y = 0.5 + 0.2 * t + rng.normal(0.0, 0.15), -1.0 + rng.normal(0.0, 0.15)
+        track.update(x, y, t)
+        q = cfg.tag_q
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = dt
+        block = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        Q = np.zeros((4, 4))
+        for axis in (0, 1):
+            Q[np.ix_([axis, axis + 2], [axis, axis + 2])] = block
+        kf.predict(F=F, Q=Q)
+        kf.update(np.array([x, y]))
+        assert track.x == pytest.approx(kf.x.tolist(), abs=1e-12)
+        np.testing.assert_allclose(track.P, kf.P, atol=1e-12)
 
 
 def test_a_tag_that_really_moved_is_reseeded_after_a_run_of_gated_fixes():
@@ -109,7 +141,7 @@ def test_a_silent_tag_coasts_then_goes_stale_then_reseeds():
     coast = track.state(last + 0.5)
     assert coast.x_m == pytest.approx(0.2 * (last + 0.5), abs=0.02)  # carried on at its speed
     assert coast.age_s == pytest.approx(0.5) and not coast.stale
-    assert coast.cov[0] > track.kf.R[0, 0] / 10  # and grew less sure
+    assert coast.cov[0] > cfg.sigma_m**2 / 10  # and grew less sure
     stale = track.state(last + 1.01)
     assert stale.stale and stale.age_s > 1.0
     assert track.offer(5.0, 5.0, last + 1.5) == SEEDED  # no gate for a stale track

@@ -1,0 +1,39 @@
+"""A headless run's metrics, for a seed, are the ones recorded from the code before it was made
+faster (issue 17: the tag filter on floats, the loop's own costs): a change meant to speed
+things up must not move a single figure. Recorded on 2026-12-17 from commit b1f9336; a change
+that means to alter the run records them anew, saying why in its commit."""
+
+from __future__ import annotations
+
+import pytest
+
+from sim.experiment import run_experiment
+from sim.scenario import builtin
+
+GOLDEN = {
+    ("line", "best", 1): {
+        "completed": True, "controller": "best", "done_at_s": 55.817, "duration_s": 56.825, "final_mode": "done",
+        "final_reason": "the box passed the end of the path", "force_tracking_rms_n": 11.0681, "formation_breaks": 0,
+        "geofence_stop_s": None, "laps": None, "left_workspace": False, "max_force_n": 33.34,
+        "max_force_true_n": 35.4, "outside_workspace_max_m": 0.0, "pushing_from_s": 0.0, "radio_rejected": 0,
+        "reforming_s": 0.0, "rms_crosstrack_m": 0.9193, "rms_crosstrack_measured_m": 0.9099,
+        "rms_crosstrack_settled_m": 0.0674, "scenario": "line", "seed": 1, "settle_time_s": 16.7,
+        "stopped_after_push_s": 0.0, "tracker_gated": 83,
+    },
+    ("circle", "thesis", 1): {
+        "completed": True, "controller": "thesis", "done_at_s": None, "duration_s": 150.0, "final_mode": "pushing",
+        "final_reason": "pushing around the circle", "force_tracking_rms_n": 13.0041, "formation_breaks": 3,
+        "geofence_stop_s": None, "laps": 1.611, "left_workspace": False, "max_force_n": 37.8,
+        "max_force_true_n": 60.13, "outside_workspace_max_m": 0.0, "pushing_from_s": 0.0, "radio_rejected": 0,
+        "reforming_s": 22.0, "rms_crosstrack_m": 0.6726, "rms_crosstrack_measured_m": 0.6816,
+        "rms_crosstrack_settled_m": None, "scenario": "circle", "seed": 1, "settle_time_s": None,
+        "stopped_after_push_s": 0.0, "tracker_gated": 218,
+    },
+}
+TIMING = {"wall_s", "realtime_factor", "realtime_factor_cpu"}  # the machine's, not the run's
+
+
+@pytest.mark.parametrize("name, law, seed", sorted(GOLDEN))
+def test_a_seed_s_metrics_are_the_recorded_ones(name, law, seed):
+    metrics = run_experiment(builtin(name).with_overrides(seed=seed, controller=law), keep_series=False).metrics
+    assert {k: v for k, v in metrics.items() if k not in TIMING} == GOLDEN[(name, law, seed)]
