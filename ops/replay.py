@@ -1,6 +1,9 @@
 """`lab replay FILE.mcap [--rate 2] [--keys 'lab/uwb/**'] [--raw] [--start 10] [--end 60] [--loop]`:
 publish a recording's messages again, in log-time order (equal times keep file order), with
-their recorded spacing divided by `--rate`, and a progress bar on stderr.
+their recorded spacing divided by `--rate`, and a progress bar on stderr. Log time is the
+router's timestamp of each sample (a hybrid logical clock: one router's never goes back), and
+the pace is kept on the monotonic clock, so neither a step of this computer's clock nor of the
+recording computer's reorders or rushes a replay.
 
 `--raw` replays only the raw sensor keys (the topic list's `…/raw` keys: UWB fixes and plate
 readings), so the uwb, force and controller services downstream reprocess them as live data.
@@ -236,7 +239,9 @@ def _publish_pass(node, rec, selection: Selection, start_ns: int | None, end_ns:
         due = clock[0] + (m.log_time_ns - clock[1]) / 1e9 / rate
         delay = due - time.monotonic()
         if delay > 0:
-            if radio is not None and radio.alive.wait(delay):
+            if radio is None:
+                time.sleep(delay)  # --force: nothing to watch, but the pace is the same
+            elif radio.alive.wait(delay):
                 raise RadioAlive()
         if radio is not None and radio.alive.is_set():
             raise RadioAlive()

@@ -11,8 +11,13 @@ MCAP file is read back: a rate counts as lossless when every message sent is in 
 sequence, and the sender achieved at least 95 % of the rate. Peak RSS is the recorder
 process's VmHWM. `--fsync-s S` runs the recorder with periodic fsync (RECORDER_FSYNC_S) and
 reports what the fsyncs cost: their count, total and longest time (each one holds the
-recorder's lock, so the longest is how long messages wait behind one). It writes only into a
-temporary directory.
+recorder's lock, so the longest is how long messages wait behind one).
+
+Then, in the same run, the history phase: 1,000 fixes a second for `--history-s` seconds
+quiet, then as long again while this process asks `history/**` back to back (the ring is full
+from the steps). For each half: the recorder's lag p99 (router timestamp to handled, from the
+histogram in its status: a bucket bound) and log time − publish time p99 from the file. It
+writes only into a temporary directory.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -30,8 +36,9 @@ import zenoh
 
 from ops.launcher import Stack, free_port
 from schemas import codec
-from schemas.messages import RecorderControl, RecorderSessions, ServiceStatus, TagFix
-from services.bus import BusSettings, Node
+from schemas.messages import History, RecorderControl, RecorderSessions, ServiceStatus, TagFix
+from services.bus import BusSettings, Node, QueryError
+from services.recorder.lag import quantile_bound_ms
 from services.recordings import open_recording
 
 RATES_HZ = (10_000, 20_000, 30_000, 40_000, 50_000)
@@ -39,12 +46,15 @@ LONG_RATES_HZ = (5_000, 10_000, 20_000, 30_000, 40_000, 50_000, 60_000, 80_000)
 ACHIEVED_FRACTION = 0.95
 TARGET_LOSSLESS_HZ = 20_000
 TARGET_RSS_MB = 150.0
+HISTORY_PHASE_HZ = 1000
+QUIET_TAG, QUERIED_TAG = "0000A001", "0000A002"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step", type=float, default=None, help="seconds per rate (default 1.0, --long 3.0)")
     p.add_argument("--rates", help="comma-separated rates in Hz (default 10k..50k, --long 5k..80k)")
     p.add_argument("--fsync-s", type=float, default=0.0, help="the recorder's RECORDER_FSYNC_S (default 0: fsync on close only)")
+    p.add_argument("--history-s", type=float, default=3.0, help="seconds of each half of the history phase (default 3)")
 
 
 def fix_payload(tag: str, seq: int, t: float) -> bytes:
@@ -66,13 +76,15 @@ def peer_pub() -> None:
         key, tag, rate_s, seconds_s = line.split()
         rate, seconds = float(rate_s), float(seconds_s)
         n = int(rate * seconds)
-        t0 = time.time()
-        payloads = [fix_payload(tag, i, t0 + i / rate) for i in range(n)]
         pub = pubs.get(key)
         if pub is None:
             pub = pubs[key] = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON,
                                                         congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.3)  # let the subscribers' interest arrive
+        t0 = time.time() + 0.05  # each fix's t is when it is due to be sent (the payloads take a moment)
+        payloads = [fix_payload(tag, i, t0 + i / rate) for i in range(n)]
+        while time.time() < t0:
+            time.sleep(0.001)
         start = time.perf_counter()
         sent = 0
         while sent < n:
@@ -129,6 +141,54 @@ def _ask(proc: subprocess.Popen, line: str) -> dict:
     return json.loads(proc.stdout.readline())
 
 
+def _lag_counts(node) -> list[int]:
+    return node.get("service/recorder/status", ServiceStatus, timeout=3)[0][1].detail["lag_ms"]["counts"]
+
+
+def _p99_ms(values: list[int]) -> float | None:
+    if not values:
+        return None
+    ordered = sorted(values)
+    return round(ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))] / 1e6, 3)
+
+
+def _history_phase(node, pub: subprocess.Popen, seconds: float) -> dict:
+    """Fixes at HISTORY_PHASE_HZ, quiet and then under back-to-back `history/**` gets."""
+    before = _lag_counts(node)
+    _ask(pub, f"lab/uwb/tag/{QUIET_TAG}/raw {QUIET_TAG} {HISTORY_PHASE_HZ} {seconds}")
+    time.sleep(0.3)
+    quiet = _lag_counts(node)
+    done = threading.Event()
+    queries = [0, 0]  # answered, bytes
+
+    def ask_history() -> None:
+        while not done.is_set():
+            try:
+                answers = node.get("history/**", History, timeout=5)
+            except QueryError:
+                continue
+            queries[0] += 1
+            queries[1] += sum(len(h.samples) for _k, h in answers)
+
+    asker = threading.Thread(target=ask_history, daemon=True)
+    asker.start()
+    _ask(pub, f"lab/uwb/tag/{QUERIED_TAG}/raw {QUERIED_TAG} {HISTORY_PHASE_HZ} {seconds}")
+    done.set()
+    asker.join(10)
+    time.sleep(0.3)
+    queried = _lag_counts(node)
+    return {
+        "rate_hz": HISTORY_PHASE_HZ,
+        "seconds": seconds,
+        "history_gets": queries[0],
+        "history_samples_answered": queries[1],
+        "lag_p99_ms_quiet": quantile_bound_ms([b - a for a, b in zip(before, quiet)], 0.99),
+        "lag_p99_ms_queried": quantile_bound_ms([b - a for a, b in zip(quiet, queried)], 0.99),
+        "lag_counts_quiet": [b - a for a, b in zip(before, quiet)],
+        "lag_counts_queried": [b - a for a, b in zip(quiet, queried)],
+    }
+
+
 def run(args: argparse.Namespace) -> dict:
     step_s = args.step or (3.0 if args.long else 1.0)
     rates = tuple(int(float(r)) for r in args.rates.split(",")) if args.rates else (LONG_RATES_HZ if args.long else RATES_HZ)
@@ -168,6 +228,7 @@ def run(args: argparse.Namespace) -> dict:
                 baseline = _ask(counter, "counts")
                 time.sleep(0.5)
                 status = node.get("service/recorder/status", ServiceStatus, timeout=3)[0][1]
+                history_phase = _history_phase(node, pub, args.history_s)
                 rss_mb = _rss_mb(recorder.proc.pid)
                 stopped = node.get("recorder/control", RecorderSessions, timeout=10,
                                    payload=RecorderControl(t=time.time(), action="stop"))[0][1].sessions[0]
@@ -176,9 +237,12 @@ def run(args: argparse.Namespace) -> dict:
                     proc.stdin.close()
                     proc.wait(10)
         recorded: dict[str, list[int]] = {}
+        delays: dict[str, list[int]] = {}  # log time - publish time, ns, of the history phase's keys
         for path in stopped["files"]:
             for m in open_recording(path).messages(lambda ch: not ch.derived):
                 recorded.setdefault(m.channel.topic, []).append(m.sequence)
+                if m.channel.topic in (f"lab/uwb/tag/{QUIET_TAG}/raw", f"lab/uwb/tag/{QUERIED_TAG}/raw"):
+                    delays.setdefault(m.channel.topic, []).append(m.log_time_ns - m.publish_time_ns)
     finally:
         stack.stop()
     table = []
@@ -208,6 +272,11 @@ def run(args: argparse.Namespace) -> dict:
         "mcap_bytes": stopped["bytes"],
         "fsync_s": args.fsync_s,
         "fsync": status.detail.get("fsync"),  # before the stop: the periodic ones only
+        "history_phase": {
+            **history_phase,
+            "log_minus_publish_p99_ms_quiet": _p99_ms(delays.get(f"lab/uwb/tag/{QUIET_TAG}/raw", [])),
+            "log_minus_publish_p99_ms_queried": _p99_ms(delays.get(f"lab/uwb/tag/{QUERIED_TAG}/raw", [])),
+        },
         "steps": table,
     }
     result["targets_met"] = bool(best_rec >= TARGET_LOSSLESS_HZ and rss_mb < TARGET_RSS_MB)

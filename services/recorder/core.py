@@ -172,6 +172,7 @@ class Session:
         self.keys: set[str] = set()
         self.bytes_closed = 0
         self.unwritten = 0  # arrived while the disk failed, or cut off with a failed part: in no file
+        self.arrival_logged = 0
         self.write_errors = 0
         self._part_messages = 0
         self._pending = (0, 0)  # (messages, replayed) written since the last successful flush
@@ -230,6 +231,9 @@ class Session:
             "prefix": rec.prefix,
             "started_t": now,
             "session_started_t": self.started_t,
+            # log_time: the router's hybrid-logical-clock timestamp of each sample, so files of
+            # three computers order alike; a sample without one is logged at its arrival
+            "log_time": "router-timestamp",
             "keys": list(rec.config.keys),
             "recorder": {"flush_s": rec.config.flush_s, "rotate_bytes": rec.config.rotate_bytes,
                          "rotate_s": rec.config.rotate_s, "foxglove": rec.config.foxglove,
@@ -257,6 +261,7 @@ class Session:
             "replay": self.replay_gaps.summary(),
             "unwritten": self.unwritten,
             "write_errors": self.write_errors,
+            "arrival_logged": self.arrival_logged,
         })
         self.recorder.fsync(stream)
         self.bytes_closed += writer.bytes_written
@@ -276,7 +281,7 @@ class Session:
 
     # --- messages -----------------------------------------------------------------------------
 
-    def write(self, route: Route, message: dict, payload: bytes, received_ns: int, seq: int | None,
+    def write(self, route: Route, message: dict, payload: bytes, log_ns: int, seq: int | None,
               publisher: str | None = None, replay: str | None = None) -> None:
         writer = self._writer
         if writer is None:
@@ -312,20 +317,20 @@ class Session:
                 topic, route.topic.schema if route.topic else None,
                 schema_text(route.topic.schema) if route.topic and route.topic.schema else None, meta, publisher)
         t = message.get("t")
-        publish_ns = int(t * 1e9) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 else received_ns
-        writer.write(channel, received_ns, publish_ns, seq or 0, payload)
+        publish_ns = int(t * 1e9) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 else log_ns
+        writer.write(channel, log_ns, publish_ns, seq or 0, payload)
         if replay is None and route.is_pose and rec.config.foxglove:
-            self._write_foxglove(writer, route, message, received_ns, seq or 0, topic)
+            self._write_foxglove(writer, route, message, log_ns, seq or 0, topic)
 
-    def _write_foxglove(self, writer: RecordingWriter, route: Route, pose: dict, received_ns: int, seq: int, source: str) -> None:
+    def _write_foxglove(self, writer: RecordingWriter, route: Route, pose: dict, log_ns: int, seq: int, source: str) -> None:
         hz = self.recorder.config.foxglove_hz
         if hz > 0:
             # A view needs no more than a few tens of frames a second; a flood of poses must not
             # triple the recorder's work.
             last = self._derived_last_ns.get(route.key)
-            if last is not None and received_ns - last < 1e9 / hz:
+            if last is not None and log_ns - last < 1e9 / hz:
                 return
-            self._derived_last_ns[route.key] = received_ns
+            self._derived_last_ns[route.key] = log_ns
         ids = self._derived_channels.get(route.key)
         if ids is None:
             pose_topic, tf_topic = foxglove.pose_topics(route.key)
@@ -335,10 +340,10 @@ class Session:
                 writer.channel(tf_topic, foxglove.TRANSFORM_SCHEMA, foxglove.SCHEMAS[foxglove.TRANSFORM_SCHEMA], meta),
             )
         pid, tid = ids
-        stamp = received_ns
+        stamp = log_ns
         dumps = json.dumps
-        writer.write(pid, received_ns, received_ns, seq, dumps(foxglove.pose_in_frame(pose, stamp)).encode())
-        writer.write(tid, received_ns, received_ns, seq,
+        writer.write(pid, log_ns, log_ns, seq, dumps(foxglove.pose_in_frame(pose, stamp)).encode())
+        writer.write(tid, log_ns, log_ns, seq,
                      dumps(foxglove.frame_transform(pose, foxglove.frame_name(route.key), stamp)).encode())
         self.derived += 2
 
@@ -445,6 +450,7 @@ class Session:
             "replayed": self.replayed,
             "unwritten": self.unwritten,
             "write_errors": self.write_errors,
+            "arrival_logged": self.arrival_logged,
             "params": dict(self.params),
             "reason": self.reason,
         }
@@ -474,6 +480,7 @@ class Recorder:
         self.rejected = 0
         self.replayed = 0
         self.write_errors = 0
+        self.arrival_logged = 0  # samples without a router timestamp: logged at their arrival
         self.fsyncs = 0
         self.fsync_s_total = 0.0
         self.fsync_s_max = 0.0
@@ -517,12 +524,15 @@ class Recorder:
 
     # --- messages -----------------------------------------------------------------------------
 
-    def on_message(self, key: str, payload: bytes, received_ns: int, publisher: str | None = None,
-                   replay: str | None = None) -> str | None:
+    def on_message(self, key: str, payload: bytes, log_ns: int, publisher: str | None = None,
+                   replay: str | None = None, arrival_time: bool = False) -> str | None:
         """Handle one payload received on the relative ``key`` from ``publisher`` (its id, when
         the sample carried one); ``replay`` names the recording a replayed message came from.
-        Returns the reason it was rejected, or None."""
+        ``log_ns`` is the router's timestamp of the sample, or (``arrival_time``) the time it
+        arrived, when it carried none. Returns the reason it was rejected, or None."""
         self.received += 1
+        if arrival_time:
+            self.arrival_logged += 1
         route = self.route(key)
         session = self.session
         recording = session is not None and session.state == "recording"
@@ -551,14 +561,16 @@ class Recorder:
         else:
             if seq is not None:
                 self.gaps.observe(key, seq, publisher)
-            self.history.add(key, received_ns / 1e9, payload)
+            self.history.add(key, log_ns / 1e9, payload)
             if route.latched:
                 self.latched[key] = payload
         if recording:
+            if arrival_time:
+                session.arrival_logged += 1
             try:
-                session.write(route, message, payload, received_ns, seq, publisher, replay)
+                session.write(route, message, payload, log_ns, seq, publisher, replay)
             except (OSError, ValueError) as exc:
-                self._fail(received_ns / 1e9, exc)
+                self._fail(log_ns / 1e9, exc)
         elif waiting:
             session.missed()
             if replay is None and seq is not None:
@@ -668,6 +680,7 @@ class Recorder:
             "session_state": session.state if session else None,
             "session_unwritten": session.unwritten if session else 0,
             "write_errors": self.write_errors,
+            "arrival_logged": self.arrival_logged,
             "fsync": {"count": self.fsyncs, "total_ms": round(self.fsync_s_total * 1e3, 3),
                       "max_ms": round(self.fsync_s_max * 1e3, 3)},
             "lost": self.gaps.total_lost,

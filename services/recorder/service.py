@@ -21,13 +21,18 @@ from schemas import codec, key_matches
 from schemas.messages import ControlParams, Path, RecorderControl, RecorderSessions
 from services.bus import Node, QueryError, Request, run_service
 from services.recorder.core import Recorder, RecorderConfig, SessionError
-from services.recorder.history import History, WindowError, history_reply, parse_window
+from services.recorder.history import REPLY_BUDGET_BYTES, History, WindowError, history_reply, parse_window
+from services.recorder.lag import LagHistogram
 from services.recordings import replay_of
 
 TICK_S = 0.1
-# Put-only keys whose owners also answer a get: asked once at the start of a session, so a path
-# set before recording began is in the file.
+# Put-only keys whose owners also answer a get: asked at the start of a session and whenever the
+# controller comes up, so the path and gains in force are in the file even when the recorder
+# started first (`lab up`: the controller's defaults are never put).
 ASK_AT_START = (("control/path", Path), ("control/params", ControlParams))
+ASKED_BY = "alive/controller"
+ASK_ROUNDS = 6  # a new token comes a moment before its queryables: ask again, 0.5 s apart
+ASK_RETRY_S = 0.5
 
 
 class _RecorderService:
@@ -39,6 +44,7 @@ class _RecorderService:
         self.config = config
         self.recorder = Recorder(config, prefix=node.settings.prefix, host=node.detail.get("host"))
         self.subscribers: list[zenoh.Subscriber] = []
+        self.lag = LagHistogram()  # router timestamp -> handled, per sample
         self._lost_reported = 0
         self.problem: str | None = None  # why the last start failed (a bad directory): degraded, still serving
 
@@ -49,10 +55,14 @@ class _RecorderService:
         node = self.node
         for pattern in self.config.keys:
             self.subscribers.append(node.session.declare_subscriber(node.key(pattern), self._on_sample_for(pattern)))
+        self.subscribers.append(node.session.liveliness().declare_subscriber(
+            node.key(ASKED_BY), self._on_controller_token, history=True))
         node.subscribe("recorder/control", RecorderControl, self.on_control_put)
         node.queryable("recorder/control", self.on_control_get)
         node.queryable("recorder/sessions", lambda _req: self.recorder.sessions_message(time.time()))
-        node.queryable("history/**", self.on_history)
+        # Unlocked: it copies the window under the lock and decodes it outside, so a big reply
+        # never holds up the recording.
+        node.queryable("history/**", self.on_history, locked=False)
 
     def autostart(self) -> None:
         """A session at once when RECORDER_AUTOSTART names one."""
@@ -87,6 +97,7 @@ class _RecorderService:
         session failed and none is open, or the open one waits for the disk)."""
         node, recorder = self.node, self.recorder
         node.detail.update(recorder.status_detail())
+        node.detail["lag_ms"] = self.lag.detail()
         if recorder.gaps.total_lost > self._lost_reported:
             node.count("lost", recorder.gaps.total_lost - self._lost_reported)
             self._lost_reported = recorder.gaps.total_lost
@@ -104,11 +115,12 @@ class _RecorderService:
     def _on_sample_for(self, pattern: str) -> Callable[[zenoh.Sample], None]:
         """The raw callback for one recorded key expression: the bytes as published, recorded
         only by the first key expression that covers the key."""
-        node, recorder = self.node, self.recorder
+        node, recorder, lag = self.node, self.recorder, self.lag
         prefix_len = len(node.settings.prefix) + 1
 
         def on_sample(sample: zenoh.Sample) -> None:
-            received_ns = time.time_ns()
+            stamp = sample.timestamp  # the router's hybrid logical clock (services/router/router.json5)
+            log_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns()
             key = str(sample.key_expr)[prefix_len:]
             if sample.kind != zenoh.SampleKind.PUT:
                 return  # a DELETE carries nothing to record
@@ -122,31 +134,56 @@ class _RecorderService:
                     return
                 if recorder.route(key).owner != pattern:
                     return  # another, earlier key expression records this key
-                reason = recorder.on_message(key, payload, received_ns, publisher, replay)
+                if stamp is not None:
+                    lag.add(time.time_ns() - log_ns)
+                reason = recorder.on_message(key, payload, log_ns, publisher, replay, arrival_time=stamp is None)
             node.count("received")
             if reason is not None:
                 node.count("rejected")
                 node.throttled.warning(f"reject:{key}", f"not recorded, a bad message on {key}: {reason}")
         return on_sample
 
+    def _on_controller_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        with self.node.lock:
+            session = self.recorder.session
+            name = session.name if session is not None else None
+        if name is not None:
+            self._ask_in_background(name)
+
+    def _ask_in_background(self, session_name: str) -> None:
+        threading.Thread(target=self.ask_latched, args=(session_name,), daemon=True, name="ask-latched").start()
+
     def ask_latched(self, session_name: str) -> None:
-        """ASK_AT_START's keys, asked once for a new session (in a thread of its own)."""
+        """ASK_AT_START's keys for the session named (in a thread of its own): each answer is
+        recorded, unless the same value is in force already; unanswered keys are asked again."""
         node, recorder = self.node, self.recorder
-        for key, cls in ASK_AT_START:
-            if recorder.route(key).owner is None:
-                continue
-            try:
-                answers = node.get(key, cls, timeout=1.0)
-            except (QueryError, zenoh.ZError) as exc:
-                node.log.debug("no answer on %s: %s", key, exc)
-                continue
-            for rel, msg in answers[:1]:
-                payload = codec.encode(msg)
+        pending = [(key, cls) for key, cls in ASK_AT_START if recorder.route(key).owner is not None]
+        for attempt in range(ASK_ROUNDS):
+            if attempt and node.stop_event.wait(ASK_RETRY_S):
+                return
+            unanswered = []
+            for key, cls in pending:
+                try:
+                    answers = node.get(key, cls, timeout=1.0)
+                except (QueryError, zenoh.ZError) as exc:
+                    node.log.debug("no answer on %s: %s", key, exc)
+                    answers = []
+                if not answers:
+                    unanswered.append((key, cls))
+                    continue
+                payload = codec.encode(answers[0][1])
                 with node.lock:
                     session = recorder.session
-                    if session is None or session.name != session_name or recorder.latched.get(rel) == payload:
-                        continue
-                    recorder.on_message(rel, payload, time.time_ns())
+                    if session is None or session.name != session_name:
+                        return
+                    if recorder.latched.get(key) != payload:
+                        # an answer, not a sample: logged when it came (not counted as unstamped)
+                        recorder.on_message(key, payload, time.time_ns())
+            pending = unanswered
+            if not pending:
+                return
 
     # --- recorder/control, recorder/sessions, history/** -----------------------------------------
 
@@ -164,7 +201,7 @@ class _RecorderService:
                         self.refresh()
                     raise
                 self.problem = None
-                threading.Thread(target=self.ask_latched, args=(session.name,), daemon=True, name="ask-latched").start()
+                self._ask_in_background(session.name)
             else:
                 session = recorder.stop(now)
         except SessionError as exc:
@@ -194,7 +231,8 @@ class _RecorderService:
         return self.control(msg)
 
     def on_history(self, request: Request) -> list[tuple[str, History]]:
-        """history/<key or pattern>?<window>: each matching key's recent messages."""
+        """history/<key or pattern>?<window>: each matching key's recent messages. The window
+        is copied under the lock (references only) and decoded outside it."""
         recorder = self.recorder
         now = time.time()
         pattern = request.key[len("history/"):] if request.key.startswith("history/") else "**"
@@ -203,16 +241,17 @@ class _RecorderService:
         except WindowError as exc:
             raise QueryError(str(exc)) from None
         history = recorder.history
-        if "*" in pattern:
-            keys = [k for k in history.keys() if key_matches(pattern, k)]
-            if not keys:
-                raise QueryError(f"no keys matching {pattern} in the recorder's history")
-        else:
-            if pattern not in history.keys() and recorder.route(pattern).owner is None:
-                raise QueryError(f"the recorder keeps no history of {pattern} (it subscribes {', '.join(self.config.keys)})")
-            keys = [pattern]
-        return [(f"history/{k}", history_reply(k, history.window(k, window), window, now, history.oldest_t(k)))
-                for k in keys]
+        with self.node.lock:
+            if "*" in pattern:
+                keys = [k for k in history.keys() if key_matches(pattern, k)]
+                if not keys:
+                    raise QueryError(f"no keys matching {pattern} in the recorder's history")
+            else:
+                if pattern not in history.keys() and recorder.route(pattern).owner is None:
+                    raise QueryError(f"the recorder keeps no history of {pattern} (it subscribes {', '.join(self.config.keys)})")
+                keys = [pattern]
+            copied = [(k, history.window(k, window, REPLY_BUDGET_BYTES), history.oldest_t(k)) for k in keys]
+        return [(f"history/{k}", history_reply(k, samples, window, now, oldest)) for k, samples, oldest in copied]
 
 
 def serve(node: Node, config: RecorderConfig) -> None:

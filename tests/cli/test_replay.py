@@ -122,6 +122,17 @@ def test_replay_keeps_log_time_order_ties_in_file_order_and_scales_spacing(lab, 
     assert "not replayed: lab/estop" in out.stderr
 
 
+def test_a_forced_replay_keeps_the_pace_on_the_monotonic_clock(lab, cli, recording):
+    """Before: --force (no radio watch) sent the whole file at once."""
+    path, _order = recording
+    catcher = Catcher(lab.client())
+    out = cli("replay", str(path), "--rate", "5", "--force")
+    assert out.returncode == 0, out.stderr
+    catcher.settle()
+    fixes = [t for k, _p, t in catcher.got if k.endswith("/raw") and "uwb" in k]
+    assert fixes[-1] - fixes[0] == pytest.approx((SPAN_S - 1 / 12) / 5, abs=0.35)
+
+
 def test_replay_selects_keys_raw_and_a_time_window(lab, cli, recording):
     path, order = recording
     catcher = Catcher(lab.client())

@@ -428,3 +428,15 @@ def test_the_golden_recording_still_reads(tmp_path):
     for m in r.messages():
         by_topic[m.channel.topic] = by_topic.get(m.channel.topic, 0) + 1
     assert by_topic == json.loads((DATA / "recordings" / "golden.counts.json").read_text())
+
+
+def test_a_sample_without_a_router_timestamp_is_logged_at_arrival_and_counted(tmp_path):
+    rec = Recorder(RecorderConfig(recordings_dir=tmp_path))
+    rec.start(T0, "mixed")
+    rec.on_message("pose/box", pose(0, T0), ns(T0 + 0.001))
+    rec.on_message("pose/box", pose(1, T0 + 0.1), ns(T0 + 0.101), arrival_time=True)  # a peer's: no timestamp
+    stopped = rec.stop(T0 + 1)
+    assert stopped.arrival_logged == 1 and rec.arrival_logged == 1 and stopped.info()["arrival_logged"] == 1
+    r = open_recording(stopped.files[0])
+    assert r.end["arrival_logged"] == 1
+    assert [m.log_time_ns for m in r.messages() if m.channel.topic == "lab/pose/box"] == [ns(T0 + 0.001), ns(T0 + 0.101)]

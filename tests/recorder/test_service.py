@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from schemas import codec
-from schemas.messages import History, Path, Pose2D, RecorderControl, RecorderSessions, ServiceStatus
+from schemas.messages import ControlParams, History, Path, Pose2D, RecorderControl, RecorderSessions, ServiceStatus
 from services.bus import QueryError
 from services.bus.qos import Qos
 from services.recordings import open_recording
@@ -291,3 +291,53 @@ def test_a_full_disk_degrades_the_recorder_and_the_session_resumes_when_there_is
         assert stopped["lost"] == 0
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)  # lazy: the recorder may hold it until teardown
+
+
+def test_log_time_is_the_routers_timestamp_of_each_sample(recorder, poses, lab):
+    """Every receiver of a put sees the same router timestamp; the file's log time is it, not
+    the recorder's clock (#17 item 5)."""
+    _child, client, tmp_path = recorder
+    stamps: list[int] = []
+    watcher = lab.client("watcher")
+    sub = watcher.session.declare_subscriber(
+        "lab/pose/box", lambda s: stamps.append(s.timestamp.get_time_as_ntp64().as_nanos()))
+    time.sleep(0.3)  # the watcher's interest reaches the router
+    _control(client, "start", "stamped")
+    pub = poses.publisher("pose/box", Pose2D, qos=LOSSLESS)
+    for i in range(20):
+        pub.put(_pose(x=float(i)))
+        time.sleep(0.005)
+    wait_for(lambda: _status(client).detail["session_messages"] >= 20 and len(stamps) >= 20, what="20 poses")
+    stopped = _control(client, "stop")
+    sub.undeclare()
+    assert stopped["arrival_logged"] == 0
+    rec = open_recording(tmp_path / "stamped.mcap")
+    logged = [m.log_time_ns for m in rec.messages() if m.channel.topic == "lab/pose/box"]
+    assert logged == stamps and logged == sorted(logged)
+    assert rec.session["log_time"] == "router-timestamp"
+    lag = _status(client).detail["lag_ms"]
+    assert sum(lag["counts"]) >= 20
+
+
+def test_the_path_and_gains_in_force_are_in_a_file_begun_before_the_controller(lab, tmp_path):
+    """`lab up`: the recorder autostarts first and the controller's gains are never put. When
+    the controller comes up, the recorder asks it and writes both answers (#17 item 5)."""
+    child = lab.start("recorder", env={"RECORDINGS_DIR": str(tmp_path), "RECORDER_AUTOSTART": "early"})
+    client = lab.client()
+    wait_ready(client)
+    held_path = Path(t=1.0, kind="circle", center=[0.0, 0.0], radius_m=2.5, clockwise=True)
+    held_params = ControlParams(t=2.0, values={"lookahead_m": 0.6, "k_ct": 1.5})
+    time.sleep(1.5)  # the session's own question went unanswered: no controller yet
+    controller = lab.client("controller", who="controller", announce=True)  # its token, then its queryables
+    controller.queryable("control/path", lambda _req: held_path)
+    controller.queryable("control/params", lambda _req: held_params)
+
+    def recorded() -> int:
+        return _status(client).detail["session_messages"]
+    wait_for(lambda: recorded() >= 2, 10.0, "both answers recorded")
+    child.proc.send_signal(signal.SIGTERM)
+    assert child.proc.wait(5) == 0
+    child.expected_exit = True
+    messages = {m.channel.topic: json.loads(m.data) for m in open_recording(tmp_path / "early.mcap").messages()}
+    assert messages["lab/control/path"] == codec.to_dict(held_path)
+    assert messages["lab/control/params"] == codec.to_dict(held_params)
