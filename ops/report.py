@@ -8,9 +8,11 @@ controller's own path geometry (`services.controller.paths`): the true one from
 `lab/sim/truth/box` when the simulator ran, the measured one from `lab/pose/box`. Forces come
 from `lab/control/status` (desired and measured per robot, one time base). The metric
 definitions and the figures are `analysis.metrics` and `analysis.figures`, shared with the experiment
-runner. Times are the recorder's receive times, in seconds from when the (first) path was set —
-the start of the run, as the experiment runner counts it. Loss is
+runner. Times are the recorded log times (the router's timestamps), in seconds from when the
+(first) path was set — the start of the run, as the experiment runner counts it. Loss is
 counted from the recorded sequence numbers (so a truncated file is judged by what it holds).
+Holes are shown: per key every silence longer than three expected periods (`analysis.holes`),
+the restarts and duplicates, and a note for each metric computed over a key with a hole or a loss.
 This only reads the recording and writes into DIR.
 """
 
@@ -28,6 +30,7 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
+from analysis.holes import holes, incomplete_metrics
 from analysis.metrics import SETTLE_BAND_M, run_metrics
 from ops import CommandError
 from schemas import codec, topic_for_key
@@ -63,6 +66,8 @@ class RunData:
     force_measured: list[list[float]] = field(default_factory=list)
     plate_max_n: float | None = None
     gaps: SequenceGaps = field(default_factory=SequenceGaps)
+    times: dict[str, list[float]] = field(default_factory=dict)  # stream key -> log times (s), for holes
+    rates: dict[str, float] = field(default_factory=dict)  # stream key -> its expected rate
     messages: int = 0
     duration_s: float = 0.0
 
@@ -86,8 +91,12 @@ def extract(rec: Recording) -> RunData:
         if cid not in stream_channel:
             t = topic_for_key(key)
             stream_channel[cid] = t is not None and t.kind == "stream"
+            if stream_channel[cid] and t.rate_hz > 0:
+                run.rates[key] = t.rate_hz
         if stream_channel[cid]:
             run.gaps.observe(key, m.sequence, m.channel.metadata.get("publisher"))
+            if key in run.rates:
+                run.times.setdefault(key, []).append((m.log_time_ns - origin_ns) / 1e9)
         last_ns = max(last_ns, m.log_time_ns)
         if key not in poses and key not in ("control/path", "control/status", "force/robot1", "force/robot2"):
             continue
@@ -199,10 +208,23 @@ def analyse(run: RunData, band_m: float = SETTLE_BAND_M) -> Report:
     if metrics["max_force_n"] is None and run.plate_max_n is not None:
         metrics["max_force_n"] = round(run.plate_max_n, 4)
     summary = run.gaps.summary()
+    found = [h for key in sorted(run.times) for h in holes(key, run.times[key], run.rates[key], run.duration_s)]
+    incomplete = incomplete_metrics(found, "sim/truth/box" if t_true.size else "pose/box", run0, summary["gaps"])
+    for metric, reasons in incomplete.items():
+        if metrics.get(metric) is not None:
+            notes.append(f"{metric} is computed over incomplete data: {'; '.join(reasons)}")
+    hole_table: dict[str, list[dict]] = {}
+    for h in found:
+        hole_table.setdefault(h.key, []).append(h.as_dict())
     metrics.update({
         "crosstrack_source": source,
         "lost_messages": summary["lost"],
         "lost_by_key": summary["gaps"],
+        "holes": hole_table,  # per key, silences longer than 3 expected periods (s from the file start)
+        "restarts": summary["restarts"],
+        "duplicates": summary["duplicates"],
+        "late": summary["late"],
+        "incomplete": {m: r for m, r in incomplete.items() if metrics.get(m) is not None},
         "duration_s": round(run.duration_s, 3),
         "path_set_at_s": round(run0, 3),
         "messages": run.messages,
@@ -256,6 +278,19 @@ def _value(v) -> str:
     return f"{v:g}" if isinstance(v, (int, float)) else str(v)
 
 
+def hole_lines(metrics: dict) -> list[tuple[str, str]]:
+    """(key, what happened) per key with a hole, a restart or a duplicate."""
+    lines = []
+    for key, found in metrics["holes"].items():
+        spans = ", ".join(f"{h['length_s']:g} s from {h['start_s']:g} s" + (" to the end" if h.get("to_end") else "")
+                          for h in found)
+        lines.append((key, f"{len(found)} hole{'s' if len(found) > 1 else ''} (no message for longer than "
+                           f"3 expected periods): {spans}"))
+    lines += [(key, f"{n} restart{'s' if n > 1 else ''} of a publisher") for key, n in metrics["restarts"].items()]
+    lines += [(key, f"{n} duplicate{'s' if n > 1 else ''}") for key, n in metrics["duplicates"].items()]
+    return lines
+
+
 def render_html(rec: Recording, report: Report, pngs: dict[str, FilePath]) -> str:
     """One page, no external files: the figures are embedded as data URIs."""
     s = rec.session
@@ -263,6 +298,8 @@ def render_html(rec: Recording, report: Report, pngs: dict[str, FilePath]) -> st
                    for k, label, unit in METRIC_LABELS)
     lost = "".join(f"<tr><td><code>{html.escape(k)}</code></td><td>{n}</td></tr>"
                    for k, n in report.metrics["lost_by_key"].items()) or "<tr><td colspan=2>none</td></tr>"
+    holes_rows = "".join(f"<tr><td><code>{html.escape(line[0])}</code></td><td>{html.escape(line[1])}</td></tr>"
+                         for line in hole_lines(report.metrics)) or "<tr><td colspan=2>none</td></tr>"
     meta = {"session": s.get("name"), "file": str(rec.path), "host": s.get("host"), "clusterbus": s.get("version"),
             "started": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(s.get("started_t", 0)))),
             "params": json.dumps(s.get("params", {})), "crosstrack from": report.metrics["crosstrack_source"]}
@@ -280,6 +317,7 @@ td{{border:1px solid #ccc;padding:.3em .7em}}img{{max-width:100%}}figure{{margin
 <table>{meta_rows}</table>
 <h2>Metrics</h2><table>{rows}</table>
 <h2>Lost messages by key</h2><table>{lost}</table>
+<h2>Holes, restarts, duplicates</h2><table>{holes_rows}</table>
 {f"<h2>Notes</h2><ul>{notes}</ul>" if notes else ""}
 <h2>Figures</h2>{images}
 </body></html>
@@ -322,6 +360,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"{label:<{width}}  {_value(report.metrics.get(k))} {unit}".rstrip())
     if report.metrics["lost_by_key"]:
         print("lost by key: " + ", ".join(f"{k}={n}" for k, n in report.metrics["lost_by_key"].items()))
+    for key, what in hole_lines(report.metrics):
+        print(f"{key}: {what}")
     print(f"report: {page}")
     return 0
 

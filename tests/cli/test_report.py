@@ -117,3 +117,43 @@ def test_a_recording_without_a_path_or_a_box_is_refused_with_the_reason(tmp_path
     rec.stop(2001.0)
     code, _out, err = report(capsys, str(tmp_path / "nobox.mcap"), "--out", str(tmp_path / "r"))
     assert code == 1 and "holds no box pose" in err
+
+
+def test_a_hole_is_reported_and_the_metrics_over_it_are_marked_incomplete(tmp_path, capsys):
+    """Before: 60 s of pose/box with the publisher down for 20 s (restarting at 0) said 0 lost
+    and an RMS over two thirds of the run, with no word of the hole (#23 item 2)."""
+    t0 = 5000.0
+    rec = Recorder(RecorderConfig(recordings_dir=tmp_path))
+    rec.on_message("control/path", codec.encode(PathMsg(t=t0, kind="polyline", points=[[-6, -5], [6, -5]])), int(t0 * 1e9))
+    rec.start(t0, "holed")
+    seq = 0
+    for i in range(60 * 12):  # 12 Hz
+        t = t0 + 1 + i / 12
+        if 20 <= t - t0 < 40:
+            continue  # the publisher is down
+        if t - t0 >= 40 and seq > 0 and t - t0 - 1 / 12 < 40:
+            seq = 0  # and comes back counting from 0
+        rec.on_message("pose/box", codec.encode(Pose2D(t=t, body="box", x_m=-6 + 0.1 * i / 12, y_m=-5.1, theta_rad=0,
+                                                       vx_m_s=0.1, vy_m_s=0, omega_rad_s=0, cov=[0.0] * 9,
+                                                       stale=False), seq), int(t * 1e9))
+        seq += 1
+    rec.stop(t0 + 62)
+    code, out, err = report(capsys, str(tmp_path / "holed.mcap"), "--out", str(tmp_path / "r"), "--json")
+    assert code == 0
+    m = json.loads(out)
+    assert m["lost_messages"] == 0 and m["restarts"] == {"pose/box": 1}
+    [hole] = m["holes"]["pose/box"]
+    assert hole["start_s"] == pytest.approx(20 - 1 / 12, abs=0.01) and hole["end_s"] == pytest.approx(40, abs=0.01)
+    assert hole["length_s"] == pytest.approx(20 + 1 / 12, abs=0.01)
+    assert set(m["incomplete"]) >= {"rms_crosstrack_m", "settle_time_s"}
+    assert "pose/box: 20.1 s without a message from 19.9 s" in m["incomplete"]["rms_crosstrack_m"][0]
+    assert "rms_crosstrack_m is computed over incomplete data" in err
+    page = (tmp_path / "r" / "report.html").read_text()
+    assert "1 restart of a publisher" in page and "1 hole" in page
+
+
+def test_a_complete_run_has_no_holes_and_nothing_incomplete(tmp_path, capsys):
+    code, out, _err = report(capsys, str(GOLDEN), "--out", str(tmp_path), "--json")
+    m = json.loads(out)
+    assert code == 0 and m["holes"] == {} and m["restarts"] == {} and m["duplicates"] == {}
+    assert m["incomplete"] == {}  # its 2 lost plate readings (force/robot2) feed no metric: forces come from control/status
