@@ -88,7 +88,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("history", help="a key's recent samples from the recorder's ring buffer")
     p.add_argument("key", help="e.g. pose/box (wildcards allowed)")
     p.add_argument("--since", type=float, default=None, help="seconds back from now, e.g. -30 (the default)")
-    p.add_argument("--start", help="window start: Unix seconds, ISO 8601, or negative seconds from now")
+    p.add_argument("--start", help="window start: Unix seconds (from 2001 on), ISO 8601 (the recorder's local time "
+                                   "without an offset), or negative seconds back from now")
     p.add_argument("--end", help="window end (exclusive), same forms")
     p.add_argument("--json", action="store_true", help="print {key: [samples]} as JSON")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the recorder (default 3)")

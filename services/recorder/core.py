@@ -72,6 +72,7 @@ class RecorderConfig:
     chunk_bytes: int = 1 << 20
     history_s: float = 300.0
     history_key_bytes: int = 2_000_000
+    history_bytes: int = 64_000_000  # all keys: the lab's ~20 recorded keys need ~40 MB at 2 MB each
     autostart: str | None = None
     foxglove: bool = True
     foxglove_hz: float = 50.0  # Foxglove copies per pose key at most this often (0: every pose)
@@ -105,6 +106,8 @@ class RecorderConfig:
             history_s=env_float(env, "RECORDER_HISTORY_S", 300.0, lo=1.0, hi=86400.0, doc="history ring length per key, seconds"),
             history_key_bytes=int(env_float(env, "RECORDER_HISTORY_KEY_MB", 2.0, lo=0.01, hi=1024.0,
                 doc="history ring size per key, MB (10⁶ bytes)") * 1e6),
+            history_bytes=int(env_float(env, "RECORDER_HISTORY_MB", 64.0, lo=0.1, hi=65536.0,
+                doc="history of all keys together, MB (10⁶ bytes); past it the largest key drops its oldest") * 1e6),
             autostart=autostart,
             foxglove=env_bool(env, "RECORDER_FOXGLOVE", True, doc="write the Foxglove pose copies"),
             foxglove_hz=env_float(env, "RECORDER_FOXGLOVE_HZ", 50.0, lo=0.0, hi=1e6,
@@ -471,7 +474,7 @@ class Recorder:
         self.prefix = prefix
         self.host = host or socket.gethostname()
         self.rotation = Rotation(config.rotate_bytes, config.rotate_s)
-        self.history = HistoryBuffer(config.history_s, config.history_key_bytes)
+        self.history = HistoryBuffer(config.history_s, config.history_key_bytes, config.history_bytes)
         self.gaps = SequenceGaps()  # since the service started, for its status
         self.latched: dict[str, bytes] = {}
         self.session: Session | None = None

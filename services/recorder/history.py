@@ -1,6 +1,8 @@
 """The recorder's per-key ring buffer (DataTurbine's "give me the last 30 s"): every received
-payload of a subscribed key is kept, in arrival order, until it is older than `max_age_s` or the
-key holds more than `max_bytes` (oldest dropped first), and a time window of it can be asked for.
+payload of a subscribed key is kept, in arrival order, until it is older than `max_age_s`, or the
+key holds more than `max_bytes`, or all keys together hold more than `max_total_bytes` (then the
+largest key gives up its oldest first: a flooding key pays, not the quiet ones), and a time
+window of it can be asked for.
 
 Also the parsing of a history selector's parameters (`since=-30`, `start=…;end=…`) and the
 building of the reply message. Pure: no bus, no files, no clock of its own (callers pass the
@@ -26,6 +28,12 @@ SAMPLE_OVERHEAD_BYTES = 120
 REPLY_BUDGET_BYTES = 900_000
 REPLY_SAMPLE_BYTES = 40  # {"received_t":…,"message":…}, around each sample's payload
 PARAMETERS = ("since", "start", "end")
+RING_OVERHEAD_BYTES = 1_000  # a key's ring itself (dict slot, deque blocks): many keys cost memory too
+# A non-negative number in start= or end= is Unix seconds, and must look like one: `start=5`
+# meant 1970 silently, when "5 s back" (start=-5) was meant.
+EARLIEST_UNIX_S = 1e9  # 2001-09-09
+SELECTOR_HELP = ("Unix seconds (e.g. 1797000000.5), an ISO 8601 time (e.g. 2026-12-17T11:30:00+00:00; "
+                 "without an offset, the recorder's local time), or negative seconds back from now (e.g. -30)")
 
 
 class WindowError(ValueError):
@@ -40,20 +48,22 @@ class Window:
 
 def _time_value(name: str, text: str, now: float) -> float:
     """Unix seconds, ISO 8601 (local time unless it says otherwise), or a negative number of
-    seconds back from ``now``."""
+    seconds back from ``now``; WindowError for anything else."""
     try:
         value = float(text)
     except ValueError:
         try:
-            stamp = datetime.fromisoformat(text)
-        except ValueError:
-            raise WindowError(
-                f"{name}={text!r}: use Unix seconds, an ISO 8601 time, or negative seconds back from now"
-            ) from None
-        return stamp.timestamp()
+            return datetime.fromisoformat(text).timestamp()
+        except (ValueError, OverflowError, OSError):  # not ISO 8601, or a year the clock cannot hold
+            raise WindowError(f"{name}={text!r}: not a time; use {SELECTOR_HELP}") from None
     if not math.isfinite(value):
-        raise WindowError(f"{name}={text!r}: not a finite number")
-    return now + value if value < 0 else value
+        raise WindowError(f"{name}={text!r}: not a finite number; use {SELECTOR_HELP}")
+    if value < 0:
+        return now + value
+    if value < EARLIEST_UNIX_S:
+        raise WindowError(f"{name}={text!r}: as Unix seconds that is before 2001; for seconds back from now "
+                          f"write {name}=-{text}; use {SELECTOR_HELP}")
+    return value
 
 
 def parse_window(params: Mapping[str, str], now: float) -> Window:
@@ -90,40 +100,54 @@ class _Ring:
 
 
 class HistoryBuffer:
-    """Recent payloads per key, bounded in age and in bytes per key."""
+    """Recent payloads per key, bounded in age, in bytes per key and in bytes overall."""
 
-    def __init__(self, max_age_s: float, max_bytes_per_key: int) -> None:
-        if max_age_s <= 0 or max_bytes_per_key <= 0:
+    def __init__(self, max_age_s: float, max_bytes_per_key: int, max_total_bytes: int | None = None) -> None:
+        if max_age_s <= 0 or max_bytes_per_key <= 0 or (max_total_bytes is not None and max_total_bytes <= 0):
             raise ValueError("history bounds must be positive")
         self.max_age_s = max_age_s
         self.max_bytes = max_bytes_per_key
+        self.max_total_bytes = max_total_bytes
         self._rings: dict[str, _Ring] = {}
+        self.nbytes = 0  # every ring's bytes, and RING_OVERHEAD_BYTES a key
         self.evicted = 0
 
     def add(self, key: str, received_t: float, payload: bytes) -> None:
         ring = self._rings.get(key)
         if ring is None:
             ring = self._rings[key] = _Ring()
+            self.nbytes += RING_OVERHEAD_BYTES
         ring.samples.append((received_t, payload))
-        ring.nbytes += len(payload) + SAMPLE_OVERHEAD_BYTES
-        samples = ring.samples
-        while ring.nbytes > self.max_bytes and len(samples) > 1:
-            _t, old = samples.popleft()
-            ring.nbytes -= len(old) + SAMPLE_OVERHEAD_BYTES
-            self.evicted += 1
+        size = len(payload) + SAMPLE_OVERHEAD_BYTES
+        ring.nbytes += size
+        self.nbytes += size
+        while ring.nbytes > self.max_bytes and len(ring.samples) > 1:
+            self._drop_oldest(key, ring)
+        if self.max_total_bytes is not None:
+            while self.nbytes > self.max_total_bytes:
+                largest_key = max(self._rings, key=lambda k: self._rings[k].nbytes)
+                largest = self._rings[largest_key]
+                if largest is ring and len(ring.samples) == 1:
+                    break  # the newest sample stays: a bound smaller than one sample keeps one
+                self._drop_oldest(largest_key, largest)
+
+    def _drop_oldest(self, key: str, ring: _Ring) -> None:
+        _t, old = ring.samples.popleft()
+        size = len(old) + SAMPLE_OVERHEAD_BYTES
+        ring.nbytes -= size
+        self.nbytes -= size
+        self.evicted += 1
+        if not ring.samples:
+            del self._rings[key]
+            self.nbytes -= RING_OVERHEAD_BYTES
 
     def expire(self, now: float) -> None:
         """Drop what is older than the age bound (call it from a periodic tick)."""
         horizon = now - self.max_age_s
         for key in list(self._rings):
             ring = self._rings[key]
-            samples = ring.samples
-            while samples and samples[0][0] < horizon:
-                _t, old = samples.popleft()
-                ring.nbytes -= len(old) + SAMPLE_OVERHEAD_BYTES
-                self.evicted += 1
-            if not samples:
-                del self._rings[key]
+            while key in self._rings and ring.samples[0][0] < horizon:
+                self._drop_oldest(key, ring)
 
     def keys(self) -> list[str]:
         return sorted(self._rings)
@@ -152,7 +176,8 @@ class HistoryBuffer:
         return {
             "keys": len(self._rings),
             "samples": sum(len(r.samples) for r in self._rings.values()),
-            "bytes": sum(r.nbytes for r in self._rings.values()),
+            "bytes": self.nbytes,
+            "max_bytes": self.max_total_bytes,
             "evicted": self.evicted,
         }
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from datetime import datetime, timezone
 from pathlib import Path
 
 import jsonschema
@@ -16,6 +17,7 @@ from schemas.messages import History
 from services.recorder import foxglove
 from services.recorder.gaps import SequenceGaps
 from services.recorder.history import (
+    RING_OVERHEAD_BYTES,
     SAMPLE_OVERHEAD_BYTES,
     HistoryBuffer,
     Window,
@@ -138,7 +140,7 @@ def test_history_is_bounded_in_bytes_and_in_age():
     for i in range(12):
         h.add("k", float(i), payload)
     assert [t for t, _ in h.window("k", Window(-math.inf, math.inf))] == [7.0, 8.0, 9.0, 10.0, 11.0]
-    assert h.stats()["bytes"] == per_sample * 5 and h.evicted == 7
+    assert h.stats()["bytes"] == per_sample * 5 + RING_OVERHEAD_BYTES and h.evicted == 7
     h.expire(now=19.5)  # older than 9.5 goes
     assert [t for t, _ in h.window("k", Window(-math.inf, math.inf))] == [10.0, 11.0]
     h.expire(now=100.0)
@@ -146,18 +148,36 @@ def test_history_is_bounded_in_bytes_and_in_age():
 
 
 def test_history_selector_parsing():
-    now = 1000.0
-    assert parse_window({"since": "-30"}, now) == Window(970.0, math.inf)
-    assert parse_window({"start": "900", "end": "950"}, now) == Window(900.0, 950.0)
-    assert parse_window({"start": "-20", "end": "-10"}, now) == Window(980.0, 990.0)
+    now = 1_797_000_000.0
+    assert parse_window({"since": "-30"}, now) == Window(now - 30, math.inf)
+    assert parse_window({"start": "1796999900", "end": "1796999950"}, now) == Window(now - 100, now - 50)
+    assert parse_window({"start": "-20", "end": "-10"}, now) == Window(now - 20, now - 10)
     assert parse_window({}, now) == Window(-math.inf, math.inf)
-    assert parse_window({"start": "1970-01-01T00:15:00+00:00"}, now).start_t == 900.0
-    assert parse_window({"_time": "whatever", "since": "-1"}, now).start_t == 999.0  # zenoh's own
+    assert parse_window({"start": "2026-12-12T05:20:00+00:00"}, now).start_t == \
+        datetime(2026, 12, 12, 5, 20, tzinfo=timezone.utc).timestamp()
+    assert parse_window({"_time": "whatever", "since": "-1"}, now).start_t == now - 1  # zenoh's own
     for bad, text in [({"since": "30"}, "negative"), ({"since": "abc"}, "negative"), ({"start": "yesterday"}, "ISO"),
-                      ({"start": "10", "end": "5"}, "before start"), ({"limit": "3"}, "unknown parameter"),
-                      ({"since": "-5", "start": "1"}, "not both"), ({"end": "nan"}, "finite")]:
+                      ({"start": "1797000010", "end": "1797000005"}, "before start"), ({"limit": "3"}, "unknown parameter"),
+                      ({"since": "-5", "start": "1"}, "not both"), ({"end": "nan"}, "finite"),
+                      # before: "internal error", and the Unix epoch
+                      ({"start": "0001-01-01T00:00:00"}, "not a time"), ({"start": "5"}, "write start=-5"),
+                      ({"end": "0"}, "before 2001"), ({"start": ""}, "not a time"), ({"start": "1e400"}, "finite")]:
         with pytest.raises(WindowError, match=text):
             parse_window(bad, now)
+
+
+def test_history_has_an_overall_bound_and_the_largest_key_pays():
+    per_sample = 100 + SAMPLE_OVERHEAD_BYTES
+    h = HistoryBuffer(max_age_s=60, max_bytes_per_key=1_000_000, max_total_bytes=2 * RING_OVERHEAD_BYTES + 30 * per_sample)
+    for i in range(5):
+        h.add("force/robot1", float(i), b"q" * 100)  # a quiet key
+    for i in range(100):
+        h.add("uwb/tag/flood/raw", float(i), b"f" * 100)  # a flood
+    assert h.stats()["bytes"] <= h.max_total_bytes
+    assert len(h.window("force/robot1", Window(0, 1e9))) == 5  # untouched
+    flood = h.window("uwb/tag/flood/raw", Window(0, 1e9))
+    assert len(flood) == 25 and flood[0][0] == 75.0  # the newest 25, oldest dropped first
+    assert h.evicted == 75
 
 
 def test_history_reply_is_a_valid_message_and_is_cut_to_its_budget():

@@ -204,6 +204,11 @@ def test_history_answers_since_and_start_end(recorder, poses):
         client.get("history/pose/box?since=30", History)
     with pytest.raises(QueryError, match="keeps no history"):
         client.get("history/not/recorded", History)
+    # before: "internal error", and start=5 meant the Unix epoch
+    with pytest.raises(QueryError, match="start='0001-01-01T00:00:00': not a time"):
+        client.get("history/pose/box?start=0001-01-01T00:00:00", History)
+    with pytest.raises(QueryError, match="write start=-5"):
+        client.get("history/pose/box?start=5", History)
 
 
 def test_a_session_asks_the_controller_for_the_path_it_holds(recorder, lab):
