@@ -41,7 +41,7 @@ def render_sessions(sessions: list[dict]) -> str:
     rows = [head]
     for s in sessions:
         started = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(s["started_t"]))
-        rows.append((s["name"], s["state"] + (f" ({s['reason']})" if s["state"] == "failed" else ""),
+        rows.append((s["name"], s["state"] + (f" ({s['reason']})" if s["state"] in ("failed", "waiting") else ""),
                      str(s["messages"]), str(s["lost"]), f"{s['bytes'] / 1e6:.2f}", started, ", ".join(s["files"])))
     widths = [max(len(r[i]) for r in rows) for i in range(len(head) - 1)]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r[:-1], widths)) + "  " + r[-1] for r in rows)
@@ -74,6 +74,11 @@ def cmd_stop(args: argparse.Namespace) -> int:
             print(f"{what}: " + ", ".join(f"{k}={v}" for k, v in s[what].items()))
     if s.get("replayed"):
         print(f"replayed: {s['replayed']} messages, filed apart (replay/<key>)")
+    if s.get("write_errors"):
+        print(f"write errors: {s['write_errors']}; {s.get('unwritten', 0)} messages arrived but are in no file "
+              f"(the counts above are what the files hold)" + (f": {s['reason']}" if s["state"] == "failed" else ""))
+    if s.get("arrival_logged"):
+        print(f"logged at arrival: {s['arrival_logged']} messages carried no router timestamp")
     return 0
 
 

@@ -270,6 +270,31 @@ def test_a_truncated_recording_replays_what_it_holds(lab, cli, recording, tmp_pa
     assert sorted(p for _k, p, _t in catcher.got) == sorted(m.data for m in readable)
 
 
+def test_a_bad_chunk_is_skipped_and_the_replay_says_which(lab, cli, tmp_path):
+    """Before: one bad chunk of a finished file ended the replay there."""
+    rec = Recorder(RecorderConfig(recordings_dir=tmp_path, chunk_bytes=4096, foxglove=False), prefix="lab")
+    rec.start(T0, "chunky")
+    for i in range(240):
+        t = T0 + i / 50
+        rec.on_message("uwb/tag/0021F7B1/raw", codec.encode(TagFix(t=t, tag="0021F7B1", x_m=1.0, y_m=2.0, z_m=0.5,
+                                                                   header="T"), i), ns(t))
+    path = rec.stop(T0 + 5).files[0]
+    first = open_recording(path)
+    assert len(first.chunks) >= 4
+    bad = first.chunks[1]
+    data = bytearray(path.read_bytes())
+    data[bad.chunk_start_offset + bad.chunk_length // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    readable = [m.sequence for m in open_recording(path).messages()]
+    catcher = Catcher(lab.client())
+    out = cli("replay", str(path), "--rate", "20")
+    assert out.returncode == 0, out.stderr
+    catcher.settle()
+    assert "skipped 1 corrupt chunk" in out.stderr and f"bytes {bad.chunk_start_offset}-" in out.stderr
+    assert len(catcher.got) == len(readable) and 200 < len(readable) < 240  # every chunk but the bad one
+    assert readable[-1] == 239
+
+
 @pytest.mark.parametrize("make, words", [
     (lambda p: p.write_text("x,y\n1,2\n"), "is not an MCAP file"),
     (lambda p: None, "no such file"),
