@@ -3,11 +3,11 @@
 #   docker compose up            (or `docker-compose up`: Compose v1 1.29 and the v2 plugin)
 #
 # router, recorder, sim (the devices: UWB hub, force modem and radio link over TCP), uwb, force,
-# radio and controller, each a container of the one image (definitions in
-# ops/deploy/services.yaml), started in dependency order as each becomes healthy; then `path`
-# puts experiment 1's path and the cluster pushes the box. Recordings land in ./recordings
-# (LAB_RECORDINGS). The router is published on 127.0.0.1:7447 (LAB_ROUTER_BIND,
-# LAB_ROUTER_PORT), so `lab status` and the zenoh CLI on the host see every service.
+# radio, controller and foxglove (the live view, wss://127.0.0.1:8765), each a container of the
+# one image (definitions in ops/deploy/services.yaml), started in dependency order as each
+# becomes healthy; then `path` puts experiment 1's path and the cluster pushes the box.
+# Recordings land in ./recordings (LAB_RECORDINGS). The router is published on 127.0.0.1:7447
+# (LAB_ROUTER_BIND, LAB_ROUTER_PORT), so `lab status` and the zenoh CLI on the host see every service.
 # `docker compose down` stops the services in reverse order with SIGTERM; the recorder
 # finalizes its file. The three lab computers: ops/deploy/computerN.yaml (docs/deploy.md).
 #
@@ -72,6 +72,11 @@ services:
       uwb: {condition: service_healthy}
       force: {condition: service_healthy}
       radio: {condition: service_healthy}
+
+  foxglove:
+    extends: {file: ops/deploy/services.yaml, service: foxglove}
+    depends_on:
+      router: {condition: service_healthy}
 
   path:
     extends: {file: ops/deploy/services.yaml, service: path}

@@ -38,7 +38,7 @@ def _mode(path: Path) -> int:
 
 def test_each_computer_runs_what_its_compose_file_says():
     assert lab_computers() == {"computer1": ["router", "uwb"],
-                               "computer2": ["router", "force", "controller", "recorder"],
+                               "computer2": ["router", "force", "controller", "recorder", "foxglove"],
                                "computer3": ["router", "radio"]}
     # one-shots have no identity; a service's name counts only from an `extends` of services.yaml
     text = (DEPLOY / "computer2.yaml").read_text()
@@ -143,6 +143,6 @@ def test_the_command_says_what_it_needs(ca, tmp_path, capsys, monkeypatch):
     assert "the bundle has no router" in capsys.readouterr().err
     assert main(["certs", "bundle", "computer2", "--host", "lab-pc2", "--out", str(tmp_path / "pc2")]) == 0
     printed = capsys.readouterr().out
-    assert "bundled router, force, controller, recorder, operator, viewer" in printed and "PRIVATE KEY" not in printed
-    assert sorted(p.stem for p in (tmp_path / "pc2").glob("*.key")) == ["controller", "force", "operator", "recorder",
-                                                                        "router", "viewer"]
+    assert "bundled router, force, controller, recorder, foxglove, operator, viewer" in printed and "PRIVATE KEY" not in printed
+    assert sorted(p.stem for p in (tmp_path / "pc2").glob("*.key")) == ["controller", "force", "foxglove", "operator",
+                                                                        "recorder", "router", "viewer"]

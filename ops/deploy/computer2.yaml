@@ -1,5 +1,6 @@
-# Lab computer 2: its router, force (the XBee base modem on a USB serial port), the controller
-# and the recorder (recordings in the checkout's ./recordings unless LAB_RECORDINGS says).
+# Lab computer 2: its router, force (the XBee base modem on a USB serial port), the controller,
+# the recorder (recordings in the checkout's ./recordings unless LAB_RECORDINGS says) and the
+# foxglove live view (wss:// on this computer's loopback, port 8765, unless LAB_FOXGLOVE_BIND).
 #
 #   docker compose -f ops/deploy/computer2.yaml --env-file ops/deploy/computer2.env up -d
 #
@@ -55,6 +56,12 @@ services:
     depends_on:
       router: {condition: service_started}
       recordings: {condition: service_completed_successfully}
+
+  foxglove:
+    extends: {file: services.yaml, service: foxglove}
+    volumes: [*certs]
+    depends_on:
+      router: {condition: service_started}
 
 volumes:
   force-state:

@@ -107,6 +107,22 @@ services:
       LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
       LAB_CERTS_DIR: /certs
 
+  # The live view (docs/services/foxglove.md): Foxglove's WebSocket protocol on port 8765 of
+  # its container, published on the host's loopback unless LAB_FOXGLOVE_BIND opens it wider.
+  # Reads the bus, writes nothing on it.
+  foxglove:
+    <<: *client
+    environment:
+      LAB_SERVICE: foxglove
+      ZENOH_CONNECT: tcp/router:7447
+      LAB_PREFIX: ${LAB_PREFIX:-lab}
+      LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
+      FOXGLOVE_HOST: 0.0.0.0   # inside the container: the port mapping below decides who reaches it
+    ports:
+      - "${LAB_FOXGLOVE_BIND:-127.0.0.1}:${LAB_FOXGLOVE_PORT:-8765}:8765"
+
   recorder:
     <<: *client
     # Writes the bind-mounted recordings directory as LAB_UID:LAB_GID (the image's user, 1000,

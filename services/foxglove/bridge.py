@@ -48,20 +48,21 @@ class Bridge:
         self.prefix = prefix
         self._make = make_channel
         self._channels: dict[str, Channel | None] = {}  # topic -> channel; None: a key no topic names
-        self._schema_of: dict[str, str | None] = {}  # relative key -> its schema, None: not bridged
+        self._route: dict[str, tuple[str, str, bool] | None] = {}  # relative key -> (topic, schema, drawn); None: not bridged
         self.scene = Scene()
         self.counts = {"bridged": 0, "unknown_key": 0, "bad_payload": 0, "scene_updates": 0}
         self.scene_wanted()  # the scene's channel is advertised from the start
 
-    def topic_schema(self, rel_key: str) -> str | None:
-        """The schema of the most specific topic matching ``rel_key`` (`force/*/raw` over
-        `force/*`), or None."""
-        if rel_key not in self._schema_of:
+    def route(self, rel_key: str) -> tuple[str, str, bool] | None:
+        """(channel topic, schema, whether the scene is drawn from it) of ``rel_key``, worked
+        out once per key: this runs for every sample."""
+        if rel_key not in self._route:
             matches = [t for t in self.topics if key_matches(t.key, rel_key)]
             # a key with fewer wildcards names the key more closely
             best = min(matches, key=lambda t: (t.key.count("*"), -len(t.key)), default=None)
-            self._schema_of[rel_key] = best.schema if best else None
-        return self._schema_of[rel_key]
+            self._route[rel_key] = None if best is None else (
+                f"{self.prefix}/{rel_key}", best.schema, any(key_matches(k, rel_key) for k in SCENE_KEYS))
+        return self._route[rel_key]
 
     def channel(self, topic: str, schema: str, text: str) -> Channel:
         ch = self._channels.get(topic)
@@ -72,13 +73,14 @@ class Bridge:
     def on_sample(self, rel_key: str, payload: bytes, now_ns: int) -> None:
         """One message off the bus: onto its key's channel, and into the scene (whose derived
         messages, a pose's frames, go out at once)."""
-        schema = self.topic_schema(rel_key)
-        if schema is None:
+        route = self.route(rel_key)
+        if route is None:
             self.counts["unknown_key"] += 1
             return
-        self.channel(f"{self.prefix}/{rel_key}", schema, schema_text(schema)).log(payload, log_time=now_ns)
+        topic, schema, drawn = route
+        self.channel(topic, schema, schema_text(schema)).log(payload, log_time=now_ns)
         self.counts["bridged"] += 1
-        if any(key_matches(k, rel_key) for k in SCENE_KEYS):
+        if drawn:
             try:
                 msg = orjson.loads(payload)
                 derived = self.scene.update(rel_key, msg, now_ns) if isinstance(msg, dict) else None
@@ -88,7 +90,9 @@ class Bridge:
                 self.counts["bad_payload"] += 1
                 return
             for topic, name, out in derived:
-                self.channel(topic, name, SCHEMAS[name]).log(orjson.dumps(out), log_time=now_ns)
+                ch = self.channel(topic, name, SCHEMAS[name])
+                if ch.has_sinks():  # encoding for nobody is the idle bridge's biggest cost
+                    ch.log(orjson.dumps(out), log_time=now_ns)
 
     def scene_wanted(self) -> bool:
         """Whether a client subscribes to `foxglove/scene` (else drawing it is wasted work)."""

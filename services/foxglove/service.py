@@ -42,7 +42,7 @@ class FoxgloveConfig:
     host: str = "127.0.0.1"
     port: int = 8765
     tls: str = "auto"
-    backlog: int = 1024
+    backlog: int = 256  # ~1 s of every channel; at most 256 × ~20 kB (a scene update) held per client
     scene_hz: float = 10.0
 
     @classmethod
@@ -53,7 +53,7 @@ class FoxgloveConfig:
             port=env_int(env, "FOXGLOVE_PORT", 8765, lo=1, hi=65535, doc="the WebSocket server's port"),
             tls=env_choice(env, "FOXGLOVE_TLS", ("auto", "off"), "auto",
                            doc="`auto`: wss:// with the bridge's lab certificate when the bus is secure; `off`: ws:// always"),
-            backlog=env_int(env, "FOXGLOVE_BACKLOG", 1024, lo=16, hi=100_000,
+            backlog=env_int(env, "FOXGLOVE_BACKLOG", 256, lo=16, hi=100_000,
                             doc="messages queued per client; a client that does not read loses its oldest beyond this"),
             scene_hz=env_float(env, "FOXGLOVE_SCENE_HZ", 10.0, lo=0.5, hi=50.0, doc="how often the 3D scene is sent"),
         )

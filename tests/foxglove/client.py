@@ -16,11 +16,11 @@ SUBPROTOCOL = "foxglove.sdk.v1"
 MESSAGE_DATA = 0x01
 
 
-def open_client(url: str, ca_file: Path | None = None, **kwargs) -> ClientConnection:
+def open_client(url: str, ca_file: Path | None = None, *, open_timeout: float = 5.0, **kwargs) -> ClientConnection:
     context = None
     if url.startswith("wss://"):
         context = ssl.create_default_context(cafile=str(ca_file))
-    return connect(url, subprotocols=[SUBPROTOCOL], ssl=context, open_timeout=5, max_size=None, **kwargs)
+    return connect(url, subprotocols=[SUBPROTOCOL], ssl=context, open_timeout=open_timeout, max_size=None, **kwargs)
 
 
 class FoxgloveClient:
@@ -79,6 +79,10 @@ class FoxgloveClient:
         self.ws.send(json.dumps({"op": "subscribe", "subscriptions": [
             {"id": sub_id, "channelId": self.channels[topic]["id"]} for topic, sub_id in subs.items()]}))
         return subs
+
+    def frames_of(self, topic: str) -> list[tuple[int, bytes, float]]:
+        """(log time, payload, received) of every frame of the subscription to ``topic``."""
+        return next((self.frames.get(i, []) for i, t in self._subs.items() if t == topic), [])
 
     def messages(self, sub_id: int) -> list[dict]:
         return [json.loads(payload) for _t, payload, _r in self.frames.get(sub_id, [])]

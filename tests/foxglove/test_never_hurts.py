@@ -1,0 +1,196 @@
+"""Foxglove clients never hurt the lab: during a simulated live run (`lab up --sim`, the real
+router and services, tests/load/live.py), one WebSocket client that subscribes to every channel
+and stops reading (a 4 KiB receive buffer, full at once), twenty that connect at the same moment
+and read for a while, and one that reads the box's pose throughout. The run is held against
+the quiet run of the same seed with the bridge idle (check_unharmed: metrics within 5 %, no
+later, no stale stop, command age p99); the reading client keeps receiving at the bus's rate;
+the stalled client loses its own oldest messages (sequence gaps once it reads again), and the
+bridge's memory stays bounded by its per-client backlog (FOXGLOVE_BACKLOG messages)."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import ssl
+import threading
+import time
+from pathlib import Path
+
+import websockets
+
+from ops.launcher import free_port
+from tests.foxglove.client import SUBPROTOCOL, FoxgloveClient, open_client
+from tests.load.live import check_unharmed, run_live
+
+RCVBUF = 4096
+CROWD = 20
+POSE_HZ = 12.0
+STALL_S = 10.0  # the stalled client reads nothing this long, then reads on while the run goes on
+
+
+def bridge_pid(port: int) -> int | None:
+    for entry in Path("/proc").iterdir():
+        try:
+            if b"services.foxglove" in (entry / "cmdline").read_bytes() and \
+                    f"FOXGLOVE_PORT={port}".encode() in (entry / "environ").read_bytes().split(b"\0"):
+                return int(entry.name)
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU time of a process, seconds."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def stalled_client(url: str, ca: Path) -> FoxgloveClient:
+    """Subscribes to every channel advertised once the poses flow, then reads nothing: a
+    narrow receive buffer and a one-frame queue, so the TCP window closes at once."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+    sock.connect(("127.0.0.1", int(url.rsplit(":", 1)[1])))
+    ws = websockets.sync.client.connect(url, sock=sock, subprotocols=[SUBPROTOCOL], max_size=None, max_queue=1,
+                                        ssl=ssl.create_default_context(cafile=str(ca)), server_hostname="127.0.0.1")
+    client = FoxgloveClient(ws)
+    client.read_until(lambda: "lab/pose/box" in client.channels, 30)
+    client.read_for(1.0)
+    client.subscribe(*client.channels)
+    return client
+
+
+class Clients:
+    """Every client of the test, run from a thread once the bridge listens."""
+
+    def __init__(self, port: int, ca: Path) -> None:
+        self.url, self.ca = f"wss://127.0.0.1:{port}", ca
+        self.port = port
+        self.stop = threading.Event()
+        self.errors: list[str] = []
+        self.reader_times: list[float] = []
+        self.reader_lost: int | None = None
+        self.crowd_frames: list[int] = []
+        self.rss: list[float] = []
+        self.cpu: list[tuple[float, float]] = []  # (monotonic, the bridge's CPU seconds)
+        self.stalled: FoxgloveClient | None = None
+        self.resumed_at: float | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _wait_port(self) -> None:
+        while not self.stop.is_set():
+            try:
+                socket.create_connection(("127.0.0.1", self.port), timeout=0.2).close()
+                return
+            except OSError:
+                time.sleep(0.2)
+
+    def _run(self) -> None:
+        try:
+            self._wait_port()
+            self.stalled = stalled_client(self.url, self.ca)
+            pid = bridge_pid(self.port)
+            helpers = [threading.Thread(target=self._read_on, daemon=True), threading.Thread(target=self._stall, daemon=True)]
+            helpers += [threading.Thread(target=self._crowd_member, daemon=True) for _ in range(CROWD)]
+            for t in helpers:
+                t.start()
+            while pid is not None and not self.stop.wait(1.0):
+                try:
+                    self.rss.append(rss_mb(pid))
+                    self.cpu.append((time.monotonic(), cpu_s(pid)))
+                except OSError:  # the lab stopped, the bridge with it
+                    break
+            for t in helpers:
+                t.join(5)
+        except Exception as exc:  # reported by the test
+            self.errors.append(repr(exc))
+
+    def _read_on(self) -> None:
+        """Reads the box's pose until the lab stops (and the bridge with it)."""
+        with open_client(self.url, self.ca) as ws:
+            client = FoxgloveClient(ws)
+            client.read_until(lambda: "lab/pose/box" in client.channels, 20)
+            sub = client.subscribe("lab/pose/box")["lab/pose/box"]
+            try:
+                while not self.stop.is_set():
+                    client.read_for(0.5)
+            except websockets.exceptions.ConnectionClosed:
+                pass
+            self.reader_times = [r for _t, _p, r in client.frames.get(sub, [])]
+            self.reader_lost = pose_gaps(client)[1]
+
+    def _stall(self) -> None:
+        """The stalled client reads nothing for STALL_S, then reads on until the lab stops."""
+        if self.stop.wait(STALL_S):
+            return
+        self.resumed_at = time.monotonic()
+        try:
+            while not self.stop.is_set():
+                self.stalled.read_for(0.5)
+        except websockets.exceptions.ConnectionClosed:
+            pass
+
+    def _crowd_member(self) -> None:
+        try:
+            # twenty TLS handshakes at once, in this one Python process on a busy 2-core machine
+            with open_client(self.url, self.ca, open_timeout=30.0) as ws:
+                client = FoxgloveClient(ws)
+                client.read_until(lambda: {"lab/pose/box", "foxglove/scene"} <= set(client.channels), 20)
+                subs = client.subscribe("lab/pose/box", "foxglove/scene")
+                client.read_for(3.0)
+                self.crowd_frames.append(sum(len(client.frames.get(s, [])) for s in subs.values()))
+        except Exception as exc:
+            self.errors.append(f"crowd: {exc!r}")
+
+
+def pose_gaps(client: FoxgloveClient) -> tuple[int, int]:
+    """(received, lost by seq gaps) of lab/pose/box on a client subscribed to it."""
+    seqs = [json.loads(p)["seq"] for _t, p, _r in client.frames_of("lab/pose/box")]
+    return len(seqs), (seqs[-1] - seqs[0] + 1 - len(seqs)) if seqs else 0
+
+
+def test_a_stalled_client_and_twenty_at_once_hurt_nobody(quiet, tmp_path, monkeypatch):
+    port = free_port()
+    monkeypatch.setenv("FOXGLOVE_PORT", str(port))
+    clients = Clients(port, Path(os.environ["LAB_CERTS_DIR"]) / "ca.pem")
+    try:
+        run = run_live(tmp_path)
+    finally:
+        clients.stop.set()
+        clients.thread.join(30)
+    assert not clients.errors, clients.errors
+    check_unharmed(run, quiet)
+    assert run.recorder_lost == 0, run.recorder_gaps
+
+    assert len(clients.crowd_frames) == CROWD and min(clients.crowd_frames) >= 2 * POSE_HZ, clients.crowd_frames
+    times = clients.reader_times
+    assert times, "the reading client received no pose"
+    span = times[-1] - times[0]
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    (t0, c0), (t1, c1) = clients.cpu[0], clients.cpu[-1]
+    print(f"\nbridge CPU {100 * (c1 - c0) / (t1 - t0):.1f} % of a core beside {CROWD + 2} clients; "
+          f"reader: {len(times)} poses in {span:.1f} s ({len(times) / span:.1f} Hz), longest gap {max(gaps):.3f} s; "
+          f"crowd frames {min(clients.crowd_frames)}–{max(clients.crowd_frames)}; bridge RSS {clients.rss[:1]} → "
+          f"max {max(clients.rss, default=0):.1f} MB")
+    assert len(times) / span >= 0.8 * POSE_HZ and max(gaps) < 1.0 and clients.reader_lost == 0
+
+    stalled = clients.stalled
+    assert stalled is not None and clients.resumed_at is not None, "the run ended before the stall did"
+    received, lost = pose_gaps(stalled)
+    after = sum(1 for _t, _p, r in stalled.frames_of("lab/pose/box") if r > clients.resumed_at + 1.0)
+    print(f"stalled client: {received} poses received, {lost} lost by sequence gaps, {after} received once it read again")
+    # its own loss: what its queue (FOXGLOVE_BACKLOG messages) and the sockets' buffers could not hold
+    assert lost >= POSE_HZ * STALL_S / 4, (received, lost)
+    assert after > 0  # and it is served again once it reads
+    # memory: bounded by the backlog (256 messages of at most ~20 kB a client, twice with the
+    # control queue), not by how long the client stalls
+    assert max(clients.rss) - clients.rss[0] < 16, clients.rss
