@@ -161,6 +161,16 @@ class Stack:
                     raise CommandError(f"not alive after {timeout_s:.0f} s: {', '.join(missing)}")
                 time.sleep(0.1)
 
+    def say_foxglove(self) -> None:
+        """Where Foxglove connects, as the bridge's own status says (or why it cannot serve)."""
+        from schemas.messages import ServiceStatus
+
+        with Node("launcher", self.client_settings(), announce=False, handle_signals=False, connect_timeout_s=5) as node:
+            answers = node.get("service/foxglove/status", ServiceStatus, timeout=2.0)
+        detail = answers[0][1].detail if answers else {}
+        where = detail.get("url") or detail.get("problem") or "no answer from the bridge"
+        self.say("lab", f"Foxglove: {where} (docs/services/foxglove.md)")
+
     # --- watching and stopping ----------------------------------------------------------------
 
     def dead_child(self) -> Child | None:
@@ -239,6 +249,8 @@ def cmd_up(args: argparse.Namespace) -> int:
             stack.start(name)
         stack.wait_alive(["router", *names])
         stack.say("lab", f"up: router on {stack.endpoint} + {', '.join(names) or 'no services yet'}; Ctrl-C stops")
+        if "foxglove" in names:
+            stack.say_foxglove()
         status = stack.watch(stop)
     except CommandError as exc:
         stack.say("lab", f"failed to start: {exc}")

@@ -2,14 +2,16 @@
 publisher on the lab's real keys and a real WebSocket client: wss:// with the lab's CA,
 subprotocol foxglove.sdk.v1, serverInfo, an advertisement for every key that has data (JSON, the
 message's schema from schemas/) and for the scene, then binary message frames with the live
-data at the bus's rate, the payloads byte for byte what was published; and the bridge itself
-publishes nothing."""
+data at the bus's rate, every pose valid and in sequence; the bridge itself publishes nothing;
+and `lab up` says where Foxglove connects."""
 
 from __future__ import annotations
 
 import json
 import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -127,3 +129,20 @@ def test_a_port_in_use_leaves_the_bridge_degraded_until_it_is_free(lab):
     with open_client(f"wss://127.0.0.1:{port}", Path(os.environ["LAB_CERTS_DIR"]) / "ca.pem") as ws:
         client = FoxgloveClient(ws)
         assert client.read_until(lambda: client.server_info is not None, 5)
+
+
+def test_lab_up_says_where_foxglove_connects():
+    port, ws_port = free_port(), free_port()
+    env = {**os.environ, "FOXGLOVE_PORT": str(ws_port)}
+    up = subprocess.Popen([sys.executable, "-m", "ops.cli", "up", "--port", str(port), "--only", "foxglove"], env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in up.stdout:
+            lines.append(line)
+            if "Foxglove:" in line or "stopped" in line:
+                break
+        assert f"lab       | Foxglove: wss://127.0.0.1:{ws_port} (docs/services/foxglove.md)\n" in lines, "".join(lines)
+    finally:
+        up.terminate()
+        up.communicate(timeout=15)
