@@ -15,6 +15,7 @@ SERVICES: dict[str, str] = {
     "sim": "services.sim.service",
     "recorder": "services.recorder.service",
     "foxglove": "services.foxglove.service",
+    "console": "services.console.service",
 }
 
 # What `lab up` starts after the router, in this order (sensors before the consumers that need

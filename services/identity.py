@@ -197,8 +197,8 @@ def router_hosts(hostname: str, extra: Iterable[str] = ()) -> list[str]:
 
 
 # Services that other programs dial, beside the router: their certificates name this machine too,
-# so a browser's wss://127.0.0.1 or wss://HOST checks (the foxglove bridge).
-DIALLED_SERVICES = ("foxglove",)
+# so a browser's wss://127.0.0.1 or https://HOST checks (the foxglove bridge, the console).
+DIALLED_SERVICES = ("console", "foxglove")
 
 
 def identity_hosts(name: str, hostname: str, hosts: Iterable[str] = ()) -> list[str]:

@@ -31,6 +31,9 @@ from schemas import EVERYONE, OPERATOR, SELF, Topic, key_matches
 VIEWER = "viewer"
 ROUTERS = "routers"  # the subject of the routers' own certificates
 EVERY_IDENTITY = "everyone"  # the rules every subject gets
+# Services that write an operator's keys on behalf of a person logged in to them as an operator
+# (topics.toml lists them beside `operator`); docs/services/console.md says why.
+OPERATOR_AGENTS = ("console",)
 
 MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
             "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -176,10 +179,12 @@ def may_ask(topics: Iterable[Topic], key: str, name: str, role: str) -> bool:
 
 
 def writers_of(topics: Iterable[Topic], key: str) -> list[str]:
-    """Who may put the concrete relative ``key``, as topics.toml says (for a refusal's message)."""
+    """Who may put the concrete relative ``key``, as topics.toml says (for a refusal's message).
+    An operator's agent (the console) is left out: it puts only for a logged-in operator, and a
+    refusal names whom the refused could be instead."""
     shown = {EVERYONE: "every identity", SELF: "the service it names"}
     return list(dict.fromkeys(shown.get(w, w) for t in topics if t.kind != "liveliness" and key_matches(t.key, key)
-                              for w in t.writers))
+                              for w in t.writers if w not in OPERATOR_AGENTS))
 
 
 def writers_table(topics: Iterable[Topic], prefix: str = "lab") -> str:
