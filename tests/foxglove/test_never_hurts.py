@@ -5,7 +5,8 @@ and read for a while, and one that reads the box's pose throughout. The run is h
 the quiet run of the same seed with the bridge idle (check_unharmed: metrics within 5 %, no
 later, no stale stop, command age p99); the reading client keeps receiving at the bus's rate;
 the stalled client loses its own oldest messages (sequence gaps once it reads again), and the
-bridge's memory stays bounded by its per-client backlog (FOXGLOVE_BACKLOG messages)."""
+bridge's memory stays bounded by its per-client backlog (FOXGLOVE_BACKLOG messages). The scene
+the reading client last saw validates against Foxglove's official schema and holds the run."""
 
 from __future__ import annotations
 
@@ -17,12 +18,14 @@ import threading
 import time
 from pathlib import Path
 
+import jsonschema
 import websockets
 
 from ops.launcher import free_port
 from tests.foxglove.client import SUBPROTOCOL, FoxgloveClient, open_client
 from tests.load.live import check_unharmed, run_live
 
+SCENE_SCHEMA = Path(__file__).parent / "data" / "foxglove.SceneUpdate.json"
 RCVBUF = 4096
 CROWD = 20
 POSE_HZ = 12.0
@@ -78,6 +81,7 @@ class Clients:
         self.errors: list[str] = []
         self.reader_times: list[float] = []
         self.reader_lost: int | None = None
+        self.last_scene: dict | None = None
         self.crowd_frames: list[int] = []
         self.rss: list[float] = []
         self.cpu: list[tuple[float, float]] = []  # (monotonic, the bridge's CPU seconds)
@@ -115,18 +119,20 @@ class Clients:
             self.errors.append(repr(exc))
 
     def _read_on(self) -> None:
-        """Reads the box's pose until the lab stops (and the bridge with it)."""
+        """Reads the box's pose and the scene until the lab stops (and the bridge with it)."""
         with open_client(self.url, self.ca) as ws:
             client = FoxgloveClient(ws)
-            client.read_until(lambda: "lab/pose/box" in client.channels, 20)
-            sub = client.subscribe("lab/pose/box")["lab/pose/box"]
+            client.read_until(lambda: {"lab/pose/box", "foxglove/scene"} <= set(client.channels), 20)
+            client.subscribe("lab/pose/box", "foxglove/scene")
             try:
                 while not self.stop.is_set():
                     client.read_for(0.5)
             except websockets.exceptions.ConnectionClosed:
                 pass
-            self.reader_times = [r for _t, _p, r in client.frames.get(sub, [])]
+            self.reader_times = [r for _t, _p, r in client.frames_of("lab/pose/box")]
             self.reader_lost = pose_gaps(client)[1]
+            scenes = client.frames_of("foxglove/scene")
+            self.last_scene = json.loads(scenes[-1][1]) if scenes else None
 
     def _stall(self) -> None:
         """The stalled client reads nothing for STALL_S, then reads on until the lab stops."""
@@ -182,6 +188,14 @@ def test_a_stalled_client_and_twenty_at_once_hurt_nobody(quiet, tmp_path, monkey
           f"crowd frames {min(clients.crowd_frames)}–{max(clients.crowd_frames)}; bridge RSS {clients.rss[:1]} → "
           f"max {max(clients.rss, default=0):.1f} MB")
     assert len(times) / span >= 0.8 * POSE_HZ and max(gaps) < 1.0 and clients.reader_lost == 0
+
+    # the scene of a simulated run, as the reading client last saw it
+    jsonschema.Draft202012Validator(json.loads(SCENE_SCHEMA.read_text())).validate(clients.last_scene)
+    ids = {e["id"] for e in clients.last_scene["entities"]}
+    assert {"box", "robot1", "robot2", "robot1/plate", "robot2/plate", "path", "truth/box", "geofence"} <= ids, ids
+    assert any(i.startswith("tag/") for i in ids), ids
+    plates = [e for e in clients.last_scene["entities"] if e["id"].endswith("/plate")]
+    assert all(len(p["arrows"]) == 1 for p in plates)  # the measured force, pushing
 
     stalled = clients.stalled
     assert stalled is not None and clients.resumed_at is not None, "the run ended before the stall did"
