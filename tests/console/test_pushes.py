@@ -1,0 +1,128 @@
+"""The console's pushes, read by a plain WebSocket client beside the live lab of conftest.py:
+their rate (at least 10 Hz), how long a box pose takes from the bus to a page (the test's own
+subscriber on the bus beside it), and that a page that stops reading, a 10 MB body and a burst
+of requests leave every other page served on time."""
+
+from __future__ import annotations
+
+import json
+import socket
+import ssl
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+from websockets.sync.client import connect
+
+from schemas.messages import Pose2D, ServiceStatus
+
+
+def open_page(live, **kwargs):
+    url = live.url.replace("https://", "wss://") + "/ws"
+    return connect(url, ssl=live.ssl_context(), open_timeout=10, max_size=None, **kwargs)
+
+
+def read_pushes(ws, seconds: float) -> list[tuple[float, dict]]:
+    out = []
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            raw = ws.recv(timeout=left)
+        except TimeoutError:
+            break
+        msg = json.loads(raw)
+        if msg.get("type") == "frame":
+            out.append((time.time(), msg))
+    return out
+
+
+def push_rate(pushes: list[tuple[float, dict]]) -> float:
+    return (len(pushes) - 1) / (pushes[-1][0] - pushes[0][0])
+
+
+def test_pages_get_pushes_at_20_hz_and_a_pose_within_a_push_or_two(live):
+    poses: dict[tuple[float, float], float] = {}
+    lock = threading.Lock()
+
+    def on_pose(msg: Pose2D, _key: str) -> None:
+        with lock:
+            poses.setdefault((round(msg.x_m, 3), round(msg.y_m, 3)), time.time())
+
+    live.node.subscribe("pose/box", Pose2D, on_pose)
+    with open_page(live) as ws:
+        hello = json.loads(ws.recv(timeout=5))
+        assert hello["type"] == "hello" and hello["push_hz"] == 20.0 and "crosstrack_m" in hello["series"]
+        pushes = read_pushes(ws, 5.0)
+    rate = push_rate(pushes)
+    gaps = np.diff([t for t, _ in pushes])
+    latencies = []
+    with lock:
+        for at, msg in pushes:
+            box = msg["map"]["bodies"].get("box")
+            seen = poses.get((box["x"], box["y"])) if box else None
+            if seen is not None:
+                latencies.append(at - seen)
+    lat = np.array(sorted(set(latencies)))
+    print(f"\npushes {rate:.1f} Hz (gap p50 {np.median(gaps) * 1000:.0f} ms, max {gaps.max() * 1000:.0f} ms); "
+          f"bus to page, box pose: p50 {np.median(lat) * 1000:.0f} ms, p99 {np.percentile(lat, 99) * 1000:.0f} ms, n {len(lat)}")
+    assert rate >= 10.0
+    assert pushes[0][1]["charts"]["reset"] and not pushes[-1][1]["charts"]["reset"]  # the window first, then what is new
+    assert len(lat) > 20 and np.percentile(lat, 50) <= 0.1
+
+
+def console_status(live) -> dict:
+    (_key, status), = live.node.get("service/console/status", ServiceStatus, timeout=3.0)
+    return status.detail
+
+
+def test_a_page_that_never_reads_is_cut_off_and_others_are_served_meanwhile(live):
+    before = console_status(live)["pages_cut_off"]
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connecting: the window it offers stays small
+    sock.connect(("127.0.0.1", int(live.url.rsplit(":", 1)[1])))
+    with open_page(live, sock=sock, server_hostname="127.0.0.1", max_queue=1, close_timeout=1):
+        with open_page(live) as ws:
+            pushes = read_pushes(ws, 14.0)  # beyond the console's 10 s send timeout
+        assert push_rate(pushes) >= 10.0
+        assert max(np.diff([t for t, _ in pushes])) < 1.0
+        deadline = time.monotonic() + 20
+        while console_status(live)["pages_cut_off"] == before and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert console_status(live)["pages_cut_off"] > before
+
+
+def post(live, path: str, body: bytes, timeout: float = 10.0) -> tuple[int, bytes]:
+    request = urllib.request.Request(live.url + path, data=body, method="POST", headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(request, context=live.ssl_context(), timeout=timeout) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.read()
+
+
+def test_a_huge_body_and_a_burst_of_requests_are_refused_or_answered_and_pages_go_on(live):
+    started = time.monotonic()
+    try:
+        status, _ = post(live, "/api/login", b"{" + b" " * 10_000_000 + b"}")
+        assert status == 413
+    except (ConnectionError, urllib.error.URLError, ssl.SSLError):
+        pass  # the console may close the connection on the body it refuses, before the client finished sending
+    assert time.monotonic() - started < 10
+    statuses = []
+
+    def burst() -> None:
+        for _ in range(100):
+            statuses.append(post(live, "/api/release", b"{}")[0])
+
+    with open_page(live) as ws:
+        threads = [threading.Thread(target=burst) for _ in range(4)]
+        for t in threads:
+            t.start()
+        pushes = read_pushes(ws, 3.0)
+        for t in threads:
+            t.join(60)
+    assert statuses and set(statuses) == {401}  # not logged in: every one refused
+    assert push_rate(pushes) >= 10.0
+    assert post(live, "/api/estop", b"{}", timeout=5)[0] == 200  # and anyone may still stop the robots
