@@ -177,6 +177,7 @@ def run(args: argparse.Namespace) -> dict:
         "p99_ratio": round(bus["p99_ms"] / bare["p99_ms"], 2),
         "bare_rate_hz": round(bare["rate_hz"]),
         "bus_rate_hz": round(bus["rate_hz"]),
+        "rate_ratio": round(bus["rate_hz"] / bare["rate_hz"], 3),
         "bare_send_rate_hz": round(sent["bare"]["send_rate_hz"]),
         "bus_send_rate_hz": round(sent["bus"]["send_rate_hz"]),
         "bare_lost": bare["lost"],
@@ -184,7 +185,8 @@ def run(args: argparse.Namespace) -> dict:
         "flood_messages": count_flood,
         "bus_payload_bytes": len(codec.encode(probe(time.time()), 123456)),
     }
-    result["targets_met"] = bool(result["p99_ratio"] <= 1.5 and result["bus_rate_hz"] >= 30_000 and result["bus_lost"] == 0)
+    # issue 17: at least half bare zenoh's rate flat out, and a p99 at 100 Hz within 1.3x bare's
+    result["targets_met"] = bool(result["p99_ratio"] <= 1.3 and result["rate_ratio"] >= 0.5 and result["bus_lost"] == 0)
     result.update(_secure(args.rate, count_lat, count_flood, bus))
     return result
 

@@ -28,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
+import orjson
 import zenoh
 
 import services
@@ -93,7 +94,9 @@ class Publisher(Generic[M]):
     def __init__(self, node: "Node", key: str, msg_cls: type[M], zpub: zenoh.Publisher) -> None:
         self.key, self._node, self._zpub = key, node, zpub
         self._numbered = codec.type_of(msg_cls).has_seq
+        self._id = zpub.id  # a getter into zenoh on every call: read once
         self._seq = 0
+        self._failed = 0  # puts that raised: `Node.counters` counts _seq - _failed as published
         self._seq_lock = threading.Lock()
 
     def put(self, msg: M) -> int:
@@ -104,8 +107,13 @@ class Publisher(Generic[M]):
             self._seq += 1
         # The source info names this publisher (session and entity), so a subscriber tells two
         # publishers of one key apart and counts each one's sequence on its own.
-        self._zpub.put(codec.encode(msg, seq if self._numbered else None), source_info=zenoh.SourceInfo(self._zpub.id, seq))
-        self._node.count("published")
+        try:
+            self._zpub.put(codec.encode(msg, seq if self._numbered else None),
+                           source_info=zenoh.SourceInfo(self._id, seq))
+        except BaseException:
+            with self._seq_lock:
+                self._failed += 1
+            raise
         return seq
 
 
@@ -143,6 +151,9 @@ class Node:
         self.session: zenoh.Session | None = None
         self._counters = {c: 0 for c in STANDARD_COUNTERS}
         self._count_lock = threading.Lock()
+        # per message, each publisher and subscription counts on its own, without a lock
+        self._publishers: list[Publisher] = []
+        self._receipts: list[list[int]] = []  # one [received] per subscription, bumped by its one thread
         self._declared: list[Any] = []
         self._handle_signals = handle_signals
         self._announce = announce
@@ -337,7 +348,10 @@ class Node:
 
     def counters(self) -> dict[str, int]:
         with self._count_lock:
-            return dict(self._counters)
+            out = dict(self._counters)
+        out["published"] += sum(p._seq - p._failed for p in self._publishers)
+        out["received"] += sum(r[0] for r in self._receipts)
+        return out
 
     def on_status(self, refresh: Callable[[], None]) -> None:
         """``refresh()`` brings ``health`` and ``detail`` up to date; it runs under the node lock
@@ -383,7 +397,9 @@ class Node:
             qos = dataclasses.replace(qos, express=express)
         zpub = self._session().declare_publisher(self.key(rel_key), encoding=JSON, **qos.zenoh_options())
         self._declared.append(zpub)
-        return Publisher(self, rel_key, msg_cls, zpub)
+        pub = Publisher(self, rel_key, msg_cls, zpub)
+        self._publishers.append(pub)
+        return pub
 
     def subscribe(self, rel_key: str, msg_cls: type[M], handler: Callable[..., None], *,
                   deferred: bool = False, stamped: bool = False) -> None:
@@ -395,8 +411,19 @@ class Node:
         turning it into a frame. ``stamped=True`` passes a third argument: the sample's router
         timestamp as text (one put has the same one on every receiver), or None."""
         prefix_len = len(self.settings.prefix) + 1
+        mt = codec.type_of(msg_cls)
+        loads, check_schema, build = orjson.loads, mt.check, mt.build
 
         def check(key: str, payload: bytes) -> M | None:
+            # codec.decode's own path for a payload it accepts, without its calls per message;
+            # anything else goes to the codec itself, which gives the same verdict and says why
+            if len(payload) <= codec.MAX_PAYLOAD_BYTES:
+                try:
+                    d = loads(payload)
+                    check_schema(d)
+                    return build(d)
+                except Exception:
+                    pass
             try:
                 return codec.decode(msg_cls, payload)
             except codec.MessageError as exc:
@@ -421,9 +448,12 @@ class Node:
         full_key = self.key(rel_key)
         fixed_key = None if any(c in full_key for c in "*$") else full_key  # no wildcard: every sample's key
         put_kind = zenoh.SampleKind.PUT
+        received = [0]  # zenoh calls on_sample from one thread per subscription
+        self._receipts.append(received)
+        lock, stop_event, deferred_work = self.lock, self.stop_event, self._deferred
 
         def on_sample(sample: zenoh.Sample) -> None:
-            self.count("received")
+            received[0] += 1
             key = fixed_key or str(sample.key_expr)
             if sample.kind != put_kind:
                 self.count("rejected")
@@ -434,13 +464,14 @@ class Node:
                 msg = check(key, payload)  # before taking the lock: garbage never waits for it
                 if msg is None:
                     return
-            with self.lock:
-                if self.stop_event.is_set():
+            with lock:
+                if stop_event.is_set():
                     self.count("dropped")
                 elif deferred:
                     self.defer(lambda: handle_deferred(key, payload, stamp))
                 else:
-                    self.run_deferred()
+                    if deferred_work:
+                        self.run_deferred()
                     call(msg, key, stamp)
 
         self._declared.append(self._session().declare_subscriber(full_key, on_sample))
