@@ -76,7 +76,8 @@ class ConsoleConfig:
             port=env_int(env, "CONSOLE_PORT", 8080, lo=1, hi=65535, doc="the web server's port"),
             tls=env_choice(env, "CONSOLE_TLS", ("auto", "off"), "auto",
                            doc="`auto`: https:// with the console's lab certificate when the bus is secure; `off`: http:// always"),
-            push_hz=env_float(env, "CONSOLE_PUSH_HZ", 20.0, lo=10.0, hi=50.0, doc="how often each page is sent the lab's state"),
+            push_hz=env_float(env, "CONSOLE_PUSH_HZ", 20.0, lo=10.0, hi=50.0,
+                              doc="each page is sent the lab's state at least this often, and at once on each box pose"),
             passwords=passwords,
             session_h=env_float(env, "CONSOLE_SESSION_H", 8.0, lo=0.01, hi=168.0, doc="how long a login lasts, hours"),
             recordings_dir=env_path(env, "RECORDINGS_DIR", Path("recordings"),
@@ -133,6 +134,7 @@ class ConsoleBus:
         self.summaries: dict[str, dict] = {}
         self._summary_stamp: dict[str, tuple[int, int]] = {}
         self.present: set[str] = set()
+        self.on_box = None  # called from zenoh's thread on each box pose: the web side pushes it at once
 
     # --- what comes in ---------------------------------------------------------------------------
 
@@ -148,6 +150,8 @@ class ConsoleBus:
         if isinstance(msg, dict):
             self.node.count("received")
             self.inbox.append(("sample", rel, msg, time.time()))
+            if rel == "pose/box" and self.on_box is not None:
+                self.on_box()
 
     def on_token(self, sample: zenoh.Sample) -> None:
         self.inbox.append(("token", str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT))
@@ -322,6 +326,7 @@ def serve(node: Node, config: ConsoleConfig) -> None:
 
     bus = ConsoleBus(node, config)
     web = WebServer(bus, config, Passwords(config.passwords), ssl_files(node, config))
+    bus.on_box = web.poke
     stop = threading.Event()
     subscriber = node.session.declare_subscriber(node.key("**"), bus.on_sample)
     tokens = node.session.liveliness().declare_subscriber(node.key("alive/*"), bus.on_token, history=True)

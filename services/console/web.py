@@ -42,6 +42,7 @@ COOKIE = "clusterbus_console"
 MAX_BODY = 64 * 1024
 SEND_TIMEOUT_S = 10.0
 HEALTH_EVERY_S = 0.25
+MIN_GAP_S = 0.02  # pushes at most 50 a second, however fast poses come
 RECORDINGS_EVERY_S = 1.0
 BIND_RETRY_S = 5.0
 REPORT_TIMEOUT_S = 300.0
@@ -72,6 +73,7 @@ class WebServer:
         self.url: str | None = None
         self._frame = b'{"type":"frame"}'
         self._wakers: set[asyncio.Event] = set()
+        self._poke = asyncio.Event()  # set on the loop only (`poke`)
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="console-web", daemon=True)
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="console-act")
@@ -173,28 +175,36 @@ class WebServer:
                 self.view.holders(item[1])
 
     async def _push(self) -> None:
-        """Every 1/CONSOLE_PUSH_HZ: take in what came, build the push once, wake every page."""
+        """Take in what came, build the push once, wake every page: at once when a box pose
+        arrives (what the map is watched for; at most every MIN_GAP_S), and every
+        1/CONSOLE_PUSH_HZ in any case."""
         period = 1.0 / self.config.push_hz
-        next_at = time.monotonic()
         health_at = recordings_at = 0.0
         while True:
+            pushed = time.monotonic()
             now = time.time()
             self._drain(now)
             frame = self.view.frame(now)
-            if time.monotonic() >= health_at:
-                health_at = time.monotonic() + HEALTH_EVERY_S
+            if pushed >= health_at:
+                health_at = pushed + HEALTH_EVERY_S
                 frame["health"] = self.health.rows(now)
-            if time.monotonic() >= recordings_at:
-                recordings_at = time.monotonic() + RECORDINGS_EVERY_S
+            if pushed >= recordings_at:
+                recordings_at = pushed + RECORDINGS_EVERY_S
                 frame["recordings"] = self.bus.recording_rows()
             self._frame = orjson.dumps(frame)
             self.counts["pushes"] += 1
             for wake in self._wakers:
                 wake.set()
-            next_at += period
-            await asyncio.sleep(max(0.0, next_at - time.monotonic()))
-            if next_at < time.monotonic() - 1.0:  # far behind (a stalled machine): start afresh
-                next_at = time.monotonic()
+            self._poke.clear()
+            try:
+                await asyncio.wait_for(self._poke.wait(), max(0.0, pushed + period - time.monotonic()))
+            except (asyncio.TimeoutError, TimeoutError):
+                continue
+            await asyncio.sleep(max(0.0, pushed + MIN_GAP_S - time.monotonic()))
+
+    def poke(self) -> None:
+        """From any thread: a box pose came, push it now."""
+        self._loop.call_soon_threadsafe(self._poke.set)
 
     @web.middleware
     async def _guard(self, request: web.Request, handler):
@@ -215,6 +225,9 @@ class WebServer:
         return web.Response(body=(STATIC / name).read_bytes(), content_type=kind, charset="utf-8" if kind != "image/svg+xml" else None)
 
     async def _ws(self, request: web.Request) -> web.StreamResponse:
+        origin = request.headers.get("Origin")
+        if origin is not None and origin != f"{self.scheme}://{request.host}":  # a page of another site reading the lab
+            return _json({"ok": False, "error": f"refused: a page from {origin}, not this one"}, 403)
         ws = web.WebSocketResponse(max_msg_size=4096, compress=False)
         await ws.prepare(request)
         wake = asyncio.Event()

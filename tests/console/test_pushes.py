@@ -1,5 +1,5 @@
 """The console's pushes, read by a plain WebSocket client beside the live lab of conftest.py:
-their rate (at least 10 Hz), how long a box pose takes from the bus to a page (the test's own
+their rate (at least 10 Hz; 20 Hz and at each box pose here), how long a box pose takes from the bus to a page (the test's own
 subscriber on the bus beside it), and that a page that stops reading, a 10 MB body and a burst
 of requests leave every other page served on time."""
 
@@ -14,6 +14,8 @@ import urllib.error
 import urllib.request
 
 import numpy as np
+import pytest
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from schemas.messages import Pose2D, ServiceStatus
@@ -42,7 +44,7 @@ def push_rate(pushes: list[tuple[float, dict]]) -> float:
     return (len(pushes) - 1) / (pushes[-1][0] - pushes[0][0])
 
 
-def test_pages_get_pushes_at_20_hz_and_a_pose_within_a_push_or_two(live):
+def test_pages_get_at_least_10_pushes_a_second_and_each_box_pose_at_once(live):
     poses: dict[tuple[float, float], float] = {}
     lock = threading.Lock()
 
@@ -70,6 +72,8 @@ def test_pages_get_pushes_at_20_hz_and_a_pose_within_a_push_or_two(live):
     assert rate >= 10.0
     assert pushes[0][1]["charts"]["reset"] and not pushes[-1][1]["charts"]["reset"]  # the window first, then what is new
     assert len(lat) > 20 and np.percentile(lat, 50) <= 0.1
+    with pytest.raises(InvalidStatus, match="403"):  # another site's page may not read the lab through a visitor
+        open_page(live, origin="https://elsewhere.example")
 
 
 def console_status(live) -> dict:
