@@ -6,6 +6,7 @@ of requests leave every other page served on time."""
 from __future__ import annotations
 
 import json
+import os
 import socket
 import ssl
 import threading
@@ -40,6 +41,12 @@ def read_pushes(ws, seconds: float) -> list[tuple[float, dict]]:
     return out
 
 
+def cpu_s(pid: int) -> float:
+    """A process's CPU time so far (user + system), seconds."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def push_rate(pushes: list[tuple[float, dict]]) -> float:
     return (len(pushes) - 1) / (pushes[-1][0] - pushes[0][0])
 
@@ -53,10 +60,15 @@ def test_pages_get_at_least_10_pushes_a_second_and_each_box_pose_at_once(live):
             poses.setdefault((round(msg.x_m, 3), round(msg.y_m, 3)), time.time())
 
     live.node.subscribe("pose/box", Pose2D, on_pose)
-    with open_page(live) as ws:
+    with open_page(live) as ws, open_page(live) as other:  # two pages open, as the issue's CPU figure has it
         hello = json.loads(ws.recv(timeout=5))
         assert hello["type"] == "hello" and hello["push_hz"] == 20.0 and "crosstrack_m" in hello["series"]
+        reader = threading.Thread(target=read_pushes, args=(other, 5.0))
+        reader.start()
+        cpu_before, wall_before = cpu_s(live.console.pid), time.monotonic()
         pushes = read_pushes(ws, 5.0)
+        cpu = (cpu_s(live.console.pid) - cpu_before) / (time.monotonic() - wall_before)
+        reader.join()
     rate = push_rate(pushes)
     gaps = np.diff([t for t, _ in pushes])
     latencies = []
@@ -67,7 +79,8 @@ def test_pages_get_at_least_10_pushes_a_second_and_each_box_pose_at_once(live):
             if seen is not None:
                 latencies.append(at - seen)
     lat = np.array(sorted(set(latencies)))
-    print(f"\npushes {rate:.1f} Hz (gap p50 {np.median(gaps) * 1000:.0f} ms, max {gaps.max() * 1000:.0f} ms); "
+    print(f"\nconsole CPU {cpu * 100:.0f} % of a core with two pages open;"
+          f" pushes {rate:.1f} Hz (gap p50 {np.median(gaps) * 1000:.0f} ms, max {gaps.max() * 1000:.0f} ms); "
           f"bus to page, box pose: p50 {np.median(lat) * 1000:.0f} ms, p99 {np.percentile(lat, 99) * 1000:.0f} ms, n {len(lat)}")
     assert rate >= 10.0
     assert pushes[0][1]["charts"]["reset"] and not pushes[-1][1]["charts"]["reset"]  # the window first, then what is new
