@@ -157,7 +157,7 @@ def test_docker_compose_up_runs_the_lab(compose, image, tmp_path):
     project = docker.Project(
         compose, docker.unique_name("lab"), [docker.ROOT / "compose.yaml"],
         env={"LAB_IMAGE": image, "LAB_ROUTER_PORT": str(port), "LAB_RECORDINGS": str(recordings),
-             "LAB_SESSION": "ci", "LAB_HOST_CERTS": str(people)},
+             "LAB_SESSION": "ci", "LAB_HOST_CERTS": str(people), "LAB_FOXGLOVE_PORT": str(free_port())},
     )
     print(f"\n{' '.join(compose)} {docker.compose_version(compose)}; project {project.name}; router on 127.0.0.1:{port}")
     try:

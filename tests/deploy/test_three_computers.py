@@ -12,8 +12,9 @@ modem on computer 2's USB, the radio modem on computer 3's) and follows the circ
 experiment 2, which never ends, so the robots push for the whole test.
 
 Measured and printed (FAULT-TIMES line), each on the test's monotonic clock:
-- computer 3 cut off the LAN -> the radio's stop frames (command TTL 0.5 s); healed -> moving
-  frames again;
+- computer 3 cut off the LAN for 16 s (past zenoh's 10 s lease) -> the radio's stop frames
+  (command TTL 0.5 s), and its router degraded naming both missing peers; healed -> moving
+  frames again, and the router ok;
 - the controller container killed -> stop frames; started again -> moving frames (it follows
   CONTROL_PATH from its start);
 - computer 2's router killed and started -> how long after it listens again each of computer
@@ -40,6 +41,7 @@ from tests.support.poll import wait_for
 
 DEPLOY = docker.ROOT / "ops" / "deploy"
 TTL_S = 0.5  # the controller's default command TTL (CONTROL_TTL_S)
+CUT_S = 16.0  # computer 3's time off the LAN: past zenoh's 10 s lease, so its links close and must come back
 CIRCLE = {"kind": "circle", "center": [0.0, 0.0], "radius_m": 2.5, "clockwise": True}
 COMPUTERS = {
     1: ("router", "uwb"),
@@ -160,6 +162,20 @@ def statuses(node: Node, selector: str, timeout_s: float) -> list[ServiceStatus]
     return out
 
 
+def router_peers(node: Node, host: str, lacking: str | None) -> str | bool:
+    """The peers line of the router in container ``host`` once it contains ``lacking``
+    (degraded), or True once that router is ok with no such line (``lacking`` None)."""
+    for status in statuses(node, "service/router/status", 1.0):
+        if status.detail.get("host") != host:
+            continue
+        line = status.detail.get("peers")
+        if lacking is None and status.health == "ok" and line is None:
+            return True
+        if lacking is not None and status.health == "degraded" and line and lacking in line:
+            return line
+    return False
+
+
 def answer_times(node: Node, hosts: dict[str, str], t0: float, timeout_s: float) -> dict[str, float]:
     """Seconds from ``t0`` until each service (name -> its container's host name) answers its
     status query through ``node``'s router."""
@@ -192,6 +208,7 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         "FORCE_MODEM_DEVICE": "/dev/null", "FORCE_SERIAL_URL": "socket://devices:5118",
         "RADIO_MODEM_DEVICE": "/dev/null", "RADIO_SERIAL_URL": "socket://devices:5119",
         "LAB_RECORDINGS": str(tmp_path / "recordings"),
+        "LAB_FOXGLOVE_PORT": str(free_port()),  # computer 2's live view, on the host's loopback
         "LAB_SESSION": "faults",
         "CONTROL_PATH": json.dumps(CIRCLE),
     }
@@ -244,15 +261,23 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         wait_mode(node2, "pushing", timeout_s=120)
         radio.first_after(time.monotonic(), moving=True, timeout_s=10)
 
-        # 1. computer 3 loses the LAN: no commands reach the radio, which stops both robots.
+        # 1. computer 3 loses the LAN for longer than zenoh's 10 s lease: no commands reach the
+        # radio, which stops both robots; its router says it lacks both peers; healed, the
+        # lab resumes by itself.
         t_cut = time.monotonic()
         docker.run(["docker", "network", "disconnect", lan, routers[3]], timeout=60)
         times["cut_to_stop_s"] = radio.first_after(t_cut, moving=False, timeout_s=10)
         watchdog["cut"] = radio.first_stops(t_cut)
-        time.sleep(3.0)
+        host3 = projects[3].inspect("router")[0]["Config"]["Hostname"]
+        lacking = wait_for(lambda: router_peers(node3, host3, "linked to 0 of 2"), 30, "router 3 saying it lacks both peers", 0.5)
+        times["cut_to_router3_degraded_s"] = time.monotonic() - t_cut
+        print(f"computer 3's router while cut off: {lacking}")
+        time.sleep(max(0.0, CUT_S - (time.monotonic() - t_cut)))
         t_heal = time.monotonic()
         docker.run(["docker", "network", "connect", "--alias", "computer3", lan, routers[3]], timeout=60)
-        times["heal_to_moving_s"] = radio.first_after(t_heal, moving=True, timeout_s=30)
+        times["heal_to_moving_s"] = radio.first_after(t_heal, moving=True, timeout_s=60)
+        wait_for(lambda: router_peers(node3, host3, None), 60, "computer 3's router linked again", 0.5)
+        times["heal_to_router3_ok_s"] = time.monotonic() - t_heal
 
         # 2. the controller dies: the radio's TTL stops the robots; started again, it resumes.
         controller = projects[2].container("controller")
