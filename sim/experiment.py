@@ -159,15 +159,13 @@ class _Run:
     def next_due_s(self) -> float:
         """The next time the loop acts on (a control, plate, radio or sample time, the end):
         lines falling due before it stop the world's advance by themselves."""
-        deadlines = [self.next_plate_tick, self.next_control, self.radio_due_s,
-                     *(p.next_send_s() for p in self.pacers.values())]
+        due = min(self.next_plate_tick, self.next_control, self.radio_due_s)  # once per step: no list built
+        for pacer in self.pacers.values():
+            due = min(due, pacer.next_send_s())
         if self.t_path is None:
-            deadlines.append(MAX_WARMUP_S)
-        else:
-            deadlines += [self.next_sample, self.t_path + self.scenario.duration_s]
-            if self.done_at is not None:
-                deadlines.append(self.t_path + self.done_at + DONE_TAIL_S)
-        return min(deadlines)
+            return min(due, MAX_WARMUP_S)
+        due = min(due, self.next_sample, self.t_path + self.scenario.duration_s)
+        return due if self.done_at is None else min(due, self.t_path + self.done_at + DONE_TAIL_S)
 
     def finished(self, now: float) -> bool:
         """A second after an open path's end, or once the geofence has stopped the cluster and

@@ -1,6 +1,7 @@
 """`lab bench experiments`: the thesis's two experiments, headless, over several seeds, for both
 control laws in the same run — the thesis law is the baseline the targets are measured against
-— plus the headless real-time factor on one core.
+— plus the headless real-time factor on one core, each run's against the simulated world alone
+(physics and devices, a fixed command, no services) measured right after it in its process.
 
 Per experiment and law it reports the mean and the worst over the seeds of the settle time
 (experiment 1), the RMS crosstrack after settling (experiment 1) and over the whole run
@@ -28,7 +29,8 @@ from ops.bench import progress
 
 # the thesis's published results (Chin 2017, §4.1–4.2) and this project's targets
 THESIS = {"line_settle_s": 100.0, "line_rms_settled_m": 0.3, "circle_rms_m": 1.6}
-TARGETS = {"line_settle_s": 40.0, "line_rms_settled_m": 0.05, "circle_rms_m": 0.25, "realtime_factor": 50.0}
+TARGETS = {"line_settle_s": 40.0, "line_rms_settled_m": 0.05, "circle_rms_m": 0.25, "realtime_factor": 50.0,
+           "realtime_factor_to_world": 0.5}  # issue 17: the closed loop at least half the world's speed
 # UwbParams fields that `--noise-free` zeroes
 NOISE_FREE_UWB = {"sigma_m": 0.0, "sigma_z_m": 0.0, "outlier_prob": 0.0, "dropout_prob": 0.0,
                   "burst_rate_hz": 0.0, "bias_sigma_m": 0.0}
@@ -59,9 +61,12 @@ def _one(job: tuple[str, str, int, dict, bool]) -> dict:
     from sim.experiment import run_experiment
 
     m = run_experiment(job_scenario(*job), keep_series=False).metrics
-    return {k: m[k] for k in ("scenario", "controller", "seed", "settle_time_s", "rms_crosstrack_m",
-                              "rms_crosstrack_settled_m", "completed", "realtime_factor_cpu", "max_force_n",
-                              "pushing_from_s", "formation_breaks", "reforming_s")}
+    out = {k: m[k] for k in ("scenario", "controller", "seed", "settle_time_s", "rms_crosstrack_m",
+                             "rms_crosstrack_settled_m", "completed", "realtime_factor_cpu", "max_force_n",
+                             "pushing_from_s", "formation_breaks", "reforming_s")}
+    # the baseline in the same process, just after: the machine's speed varies between them less
+    out["world_only_realtime_factor_cpu"] = _world_only_rtf(15.0)
+    return out
 
 
 def _world_only_rtf(seconds: float = 30.0) -> float:
@@ -133,6 +138,11 @@ def run(args: argparse.Namespace) -> dict:
     rtf = [r["realtime_factor_cpu"] for r in results if r["realtime_factor_cpu"]]
     out["realtime_factor_cpu_mean"] = round(statistics.fmean(rtf), 1) if rtf else None
     out["realtime_factor_cpu_min"] = round(min(rtf), 1) if rtf else None
+    # each run's real-time factor against the world alone, measured right after it in its process
+    to_world = [r["realtime_factor_cpu"] / r["world_only_realtime_factor_cpu"] for r in results
+                if r["realtime_factor_cpu"] and r["world_only_realtime_factor_cpu"]]
+    out["realtime_factor_to_world_mean"] = round(statistics.fmean(to_world), 3) if to_world else None
+    out["realtime_factor_to_world_min"] = round(min(to_world), 3) if to_world else None
     out.update({f"thesis_published_{k}": v for k, v in THESIS.items()})
     if "best" in laws and not args.noise_free:  # the targets are for the specified sensors
         def le(value, target):
@@ -143,6 +153,7 @@ def run(args: argparse.Namespace) -> dict:
             "line_rms_settled_m": le(out["best_line_rms_settled_m_worst"], TARGETS["line_rms_settled_m"]),
             "circle_rms_m": le(out["best_circle_rms_m_worst"], TARGETS["circle_rms_m"]),
             "realtime_factor": (out["realtime_factor_cpu_min"] or 0) >= TARGETS["realtime_factor"],
+            "realtime_factor_to_world": (out["realtime_factor_to_world_mean"] or 0) >= TARGETS["realtime_factor_to_world"],
         }
     out["per_run"] = results if args.json else len(results)
     return out

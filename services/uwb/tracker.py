@@ -45,6 +45,7 @@ ACCEPTED = "accepted"
 GATED = "gated"
 SEEDED = "seeded"  # first fix, or first after the track went stale
 REINIT = "reinit"  # re-seeded after reinit_after gated fixes in a row
+BODY_COUNTS = {v: f"body_{v}" for v in (ACCEPTED, GATED, SEEDED, REINIT)}  # a body's verdicts, as counted
 MAX_PREDICT_STEP_S = 0.1  # the unicycle model is integrated in steps no longer than this
 
 
@@ -605,7 +606,8 @@ class Tracker:
         """A velocity command for ``robot``, in force for ``ttl_s`` from ``now``. False if it is
         not a robot of the body map or its numbers are not finite."""
         bf = self.bodies.get(robot)
-        if not isinstance(bf, RobotFilter) or not all(math.isfinite(v) for v in (v_m_s, omega_rad_s, ttl_s)) or ttl_s <= 0:
+        finite = math.isfinite(v_m_s) and math.isfinite(omega_rad_s) and math.isfinite(ttl_s)
+        if not isinstance(bf, RobotFilter) or not finite or ttl_s <= 0:
             self.counts["commands_refused"] += 1
             return False
         now = float(now)  # the body filters compute on floats: a numpy scalar would make every product a numpy call
@@ -649,7 +651,7 @@ class Tracker:
                 fix.update_track()
                 if not self._seed(bf, now):
                     body_verdict = GATED
-        self.counts[f"body_{body_verdict}"] += 1
+        self.counts[BODY_COUNTS[body_verdict]] += 1
         fix.body_verdict = body_verdict
         if body_verdict != GATED:
             fix.body = bf.state(now)
