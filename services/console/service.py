@@ -49,6 +49,7 @@ LATCH_EVERY_S = 0.5
 SESSIONS_EVERY_S = 2.0
 ASK_TIMEOUT_S = 0.8
 CONFIRM_S = 3.0
+INBOX_MAX = 20_000
 REPEATS, REPEAT_GAP_S = 3, 0.05  # an engage is put three times, as `lab estop` does
 
 
@@ -129,7 +130,9 @@ class ConsoleBus:
         self.topics = schemas.topics()
         self.identity = node.settings.identity or node.name
         self.cannot = auth.console_refusal(self.topics, self.identity) if node.settings.secure else {}
-        self.inbox: deque[tuple] = deque()  # (kind, ...) from zenoh's threads to the web loop
+        # (kind, ...) from zenoh's threads to the web loop; a loop that stalls loses the oldest
+        # (~50 s of the lab's samples), never the process its memory
+        self.inbox: deque[tuple] = deque(maxlen=INBOX_MAX)
         self.sessions_answer: dict | None = None
         self.summaries: dict[str, dict] = {}
         self._summary_stamp: dict[str, tuple[int, int]] = {}
