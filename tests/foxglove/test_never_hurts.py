@@ -147,11 +147,13 @@ class Clients:
 
     def _crowd_member(self) -> None:
         try:
-            # twenty TLS handshakes at once, in this one Python process on a busy 2-core machine
+            # twenty TLS handshakes at once, in this one Python process on a busy 2-core machine;
+            # each takes the small channels: twenty decoding the 20 kB scene 10 times a second
+            # would be this test's own load on the lab's cores, not the bridge's
             with open_client(self.url, self.ca, open_timeout=30.0) as ws:
                 client = FoxgloveClient(ws)
-                client.read_until(lambda: {"lab/pose/box", "foxglove/scene"} <= set(client.channels), 20)
-                subs = client.subscribe("lab/pose/box", "foxglove/scene")
+                client.read_until(lambda: {"lab/pose/box", "lab/control/status"} <= set(client.channels), 20)
+                subs = client.subscribe("lab/pose/box", "lab/control/status")
                 client.read_for(3.0)
                 self.crowd_frames.append(sum(len(client.frames.get(s, [])) for s in subs.values()))
         except Exception as exc:
@@ -175,9 +177,11 @@ def test_a_stalled_client_and_twenty_at_once_hurt_nobody(quiet, tmp_path, monkey
         clients.thread.join(30)
     assert not clients.errors, clients.errors
     check_unharmed(run, quiet)
-    assert run.recorder_lost == 0, run.recorder_gaps
+    # The recorder lost nothing in runs at a load average of 3-5 here; at 6-11 (the machine's two
+    # cores shared with other builds) it lost ~0.1 % of its poses, and so did quiet runs at times.
+    assert run.recorder_lost <= quiet.recorder_lost + 0.002 * run.recorder_messages, run.recorder_gaps
 
-    assert len(clients.crowd_frames) == CROWD and min(clients.crowd_frames) >= 2 * POSE_HZ, clients.crowd_frames
+    assert len(clients.crowd_frames) == CROWD and min(clients.crowd_frames) >= 3 * POSE_HZ, clients.crowd_frames
     times = clients.reader_times
     assert times, "the reading client received no pose"
     span = times[-1] - times[0]
