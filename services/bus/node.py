@@ -94,6 +94,7 @@ class Publisher(Generic[M]):
     def __init__(self, node: "Node", key: str, msg_cls: type[M], zpub: zenoh.Publisher) -> None:
         self.key, self._node, self._zpub = key, node, zpub
         self._numbered = codec.type_of(msg_cls).has_seq
+        self._encode = _encoder(msg_cls)
         self._id = zpub.id  # a getter into zenoh on every call: read once
         self._seq = 0
         self._failed = 0  # puts that raised: `Node.counters` counts _seq - _failed as published
@@ -108,13 +109,39 @@ class Publisher(Generic[M]):
         # The source info names this publisher (session and entity), so a subscriber tells two
         # publishers of one key apart and counts each one's sequence on its own.
         try:
-            self._zpub.put(codec.encode(msg, seq if self._numbered else None),
+            self._zpub.put(self._encode(msg, seq if self._numbered else None),
                            source_info=zenoh.SourceInfo(self._id, seq))
         except BaseException:
             with self._seq_lock:
                 self._failed += 1
             raise
         return seq
+
+
+def _encoder(msg_cls: type) -> Callable[[Any, int | None], bytes]:
+    """``encode(msg, seq)`` giving `codec.encode`'s bytes at a third of its cost: the message's
+    dict built by one function generated for the type (the codec's field loop cost 2.5 of its
+    3-5 us). What it writes differently — a None field (omitted or null) or a NaN, both of
+    which orjson writes as null, an int beyond 64 bits — goes to the codec; so do types with
+    nested messages."""
+    mt = codec.type_of(msg_cls)
+    if not mt.has_seq or any(f.nested is not None for f in mt.fields):
+        return codec.encode
+    items = ", ".join(f"{f.name!r}: {'seq' if f.name == 'seq' else 'msg.' + f.name}" for f in mt.fields)
+    namespace: dict[str, Any] = {}
+    exec(compile(f"def as_dict(msg, seq):\n    return {{{items}}}", f"<as_dict {msg_cls.__name__}>", "exec"), namespace)
+    as_dict, dumps = namespace["as_dict"], orjson.dumps
+
+    def encode(msg: Any, seq: int | None) -> bytes:
+        if seq is not None:
+            try:
+                fast = dumps(as_dict(msg, seq))
+                if b"null" not in fast:
+                    return fast
+            except (orjson.JSONEncodeError, TypeError):
+                pass
+        return codec.encode(msg, seq)
+    return encode
 
 
 class Node:
