@@ -1,7 +1,9 @@
 """The console's pushes, read by a plain WebSocket client beside the live lab of conftest.py:
-their rate (at least 10 Hz; 20 Hz and at each box pose here), how long a box pose takes from the bus to a page (the test's own
-subscriber on the bus beside it), and that a page that stops reading, a 10 MB body and a burst
-of requests leave every other page served on time."""
+their rate (at least 10 Hz; 20 Hz and at each box pose here), how long a box pose takes from the
+bus to a page (the test's own subscriber on the bus beside it), and that a page that stops
+reading, a 10 MB body and a burst of requests leave every other page served on time — and the
+lab's run unharmed: no robot stopped on a stale command, no controller stop on a stale input,
+command ages as the radio reports them."""
 
 from __future__ import annotations
 
@@ -19,7 +21,36 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from schemas.messages import Pose2D, ServiceStatus
+from schemas.messages import ControlStatus, Pose2D, RadioFrame, ServiceStatus
+
+
+class LabWatch:
+    """What would show a console hurting the run: the radio's stale stops and command ages, the
+    controller's stops on a stale input."""
+
+    def __init__(self, node) -> None:
+        self.lock = threading.Lock()
+        self.stale: list[str] = []
+        self.ages: list[float] = []
+        node.subscribe("radio/*/sent", RadioFrame, self.on_frame)
+        node.subscribe("control/status", ControlStatus, self.on_status)
+
+    def on_frame(self, msg: RadioFrame, key: str) -> None:
+        with self.lock:
+            if msg.reason == "stale":
+                self.stale.append(f"{key}: a stop on a stale command")
+            if msg.cmd_age_s is not None:  # a fresh command, or the one in force repeated (keepalive)
+                self.ages.append(msg.cmd_age_s)
+
+    def on_status(self, msg: ControlStatus, _key: str) -> None:
+        if "stale" in msg.reason:
+            with self.lock:
+                self.stale.append(f"controller: {msg.reason}")
+
+
+@pytest.fixture(scope="module")
+def watch(live) -> LabWatch:
+    return LabWatch(live.node)
 
 
 def open_page(live, **kwargs):
@@ -51,7 +82,7 @@ def push_rate(pushes: list[tuple[float, dict]]) -> float:
     return (len(pushes) - 1) / (pushes[-1][0] - pushes[0][0])
 
 
-def test_pages_get_at_least_10_pushes_a_second_and_each_box_pose_at_once(live):
+def test_pages_get_at_least_10_pushes_a_second_and_each_box_pose_at_once(live, watch):
     poses: dict[tuple[float, float], float] = {}
     lock = threading.Lock()
 
@@ -121,7 +152,7 @@ def post(live, path: str, body: bytes, timeout: float = 10.0) -> tuple[int, byte
         return exc.code, exc.read()
 
 
-def test_a_huge_body_and_a_burst_of_requests_are_refused_or_answered_and_pages_go_on(live):
+def test_a_huge_body_and_a_burst_of_requests_leave_pages_and_the_lab_unharmed(live, watch):
     started = time.monotonic()
     try:
         status, _ = post(live, "/api/login", b"{" + b" " * 10_000_000 + b"}")
@@ -144,4 +175,11 @@ def test_a_huge_body_and_a_burst_of_requests_are_refused_or_answered_and_pages_g
             t.join(60)
     assert statuses and set(statuses) == {401}  # not logged in: every one refused
     assert push_rate(pushes) >= 10.0
+    with watch.lock:
+        stale, ages = list(watch.stale), np.array(watch.ages)
+    print(f"\nthe lab meanwhile: {len(ages)} frames of a command, its age p99 {np.percentile(ages, 99) * 1000:.1f} ms, "
+          f"{len(stale)} stale stops")
+    assert len(ages) > 100 and not stale, stale[:5]
+    # a quiet run's p99 is one keepalive period (0.1 s, tests/load/live.py): the commands kept coming
+    assert np.percentile(ages, 99) < 0.25
     assert post(live, "/api/estop", b"{}", timeout=5)[0] == 200  # and anyone may still stop the robots
