@@ -1,9 +1,11 @@
 """services.serial_link: the pure line framer against hand-made byte streams, and the link
-against real pyserial URLs (the device stand-in for socket://, and loop://): lines arrive,
-an overlong line is dropped, a vanished socket is reopened with backoff."""
+against real pyserial URLs (the device stand-in for socket://, loop://, real ptys behind a
+by-id style link): lines arrive, an overlong line is dropped, a vanished socket is reopened
+with backoff, a device plugged in late or back under another name is found by itself."""
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -89,6 +91,43 @@ def test_link_keeps_retrying_with_backoff_while_nothing_listens():
     finally:
         stop.set()
         thread.join(2)
+    assert not thread.is_alive()
+
+
+def test_a_device_plugged_in_late_and_back_under_another_name_is_found(tmp_path):
+    # what /dev/serial/by-id holds: a name that stays, linked to whichever node the adapter got
+    by_id = tmp_path / "usb-FTDI_FT231X_USB_UART_D30A1B2C-if00-port0"
+    stop = threading.Event()
+    lines: list[bytes] = []
+    states: list[bool] = []
+    link = SerialLink(str(by_id), backoff=Backoff(0.05, 0.2), name="late")
+    thread = link.start_reader(stop, lines.append, lambda up, _text: states.append(up))
+    ptys: list[int] = []
+    try:
+        assert _wait(lambda: link.failures >= 2)  # not plugged in: the service is up, retrying
+        master, node = os.openpty()
+        ptys += [master, node]
+        by_id.symlink_to(os.ttyname(node))
+        assert _wait(lambda: link.connected)
+        os.write(master, b"one\n")
+        assert _wait(lambda: lines == [b"one"])
+        for fd in ptys:  # unplugged: the node goes ...
+            os.close(fd)
+        ptys.clear()
+        by_id.unlink()
+        assert _wait(lambda: states[-1:] == [False])
+        master, node = os.openpty()  # ... and the adapter comes back as another one
+        ptys += [master, node]
+        by_id.symlink_to(os.ttyname(node))
+        assert _wait(lambda: link.connected and link.opens == 2, 5.0)
+        os.write(master, b"two\n")
+        assert _wait(lambda: lines[-1:] == [b"two"])
+        assert states == [True, False, True]
+    finally:
+        stop.set()
+        thread.join(3)
+        for fd in ptys:
+            os.close(fd)
     assert not thread.is_alive()
 
 

@@ -17,9 +17,9 @@ def computer(compose, n: int, **env: str) -> docker.Project:
                           env=env, env_file=DEPLOY / f"computer{n}.env")
 
 
-@pytest.mark.parametrize("n, variable", [(1, "COMPUTER2_HOST"), (1, "UWB_SERIAL_URL"), (2, "FORCE_MODEM_DEVICE"),
-                                         (2, "COMPUTER3_HOST"), (3, "RADIO_MODEM_DEVICE"), (3, "COMPUTER1_HOST"),
-                                         (2, "LAB_CERTS")])
+@pytest.mark.parametrize("n, variable", [(1, "COMPUTER2_HOST"), (1, "UWB_SERIAL_URL"), (2, "FORCE_SERIAL_URL"),
+                                         (2, "COMPUTER3_HOST"), (3, "RADIO_SERIAL_URL"), (3, "COMPUTER1_HOST"),
+                                         (2, "LAB_CERTS"), (3, "DIALOUT_GID")])
 def test_a_missing_value_stops_up_naming_it(compose, n, variable):
     project = computer(compose, n, **{variable: ""})  # the shell's empty value wins over the file's
     result = project("up", "--no-start", timeout=120, check=False)
@@ -39,7 +39,7 @@ def test_the_env_files_as_shipped_are_complete(compose):
 
 @pytest.mark.parametrize("service, env, variable", [
     ("router", {"COMPUTER1_HOST": "lab pc1"}, "ZENOH_CONNECT"),
-    ("force", {"FORCE_SERIAL_URL": "ttyUSB0", "FORCE_MODEM_DEVICE": "/dev/null"}, "FORCE_SERIAL_URL"),
+    ("force", {"FORCE_SERIAL_URL": "ttyUSB0"}, "FORCE_SERIAL_URL"),
 ])
 def test_a_malformed_value_stops_its_service_naming_it(compose, image, tmp_path, service, env, variable):
     certs = tmp_path / "computer2-certs"  # a real bundle, so the start gets past the certificates
@@ -60,8 +60,7 @@ def test_a_bundle_without_the_services_certificate_stops_it_naming_the_file(comp
     docker.lab_certs("init", "--dir", str(tmp_path / "ca"))
     docker.lab_certs("bundle", "computer1", "--host", "lab-pc3", "--dir", str(tmp_path / "ca"), "--out", str(certs))
     docker.give_to_image_user(certs)
-    project = computer(compose, 3, LAB_IMAGE=image, LAB_ROUTER_PORT="0", LAB_CERTS=str(certs),
-                       RADIO_MODEM_DEVICE="/dev/null")
+    project = computer(compose, 3, LAB_IMAGE=image, LAB_ROUTER_PORT="0", LAB_CERTS=str(certs))
     try:
         result = project("run", "--rm", "--no-deps", "-T", "radio", timeout=120, check=False)
         assert result.returncode == 2, result.stdout + result.stderr

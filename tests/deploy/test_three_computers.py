@@ -203,10 +203,8 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         "LAB_ROUTER_BIND": "127.0.0.1",
         "COMPUTER1_HOST": "computer1", "COMPUTER2_HOST": "computer2", "COMPUTER3_HOST": "computer3",
         "UWB_SERIAL_URL": "socket://devices:5117",
-        # the modems' device nodes must exist on the host: /dev/null stands in, the URLs point
-        # at the simulator instead
-        "FORCE_MODEM_DEVICE": "/dev/null", "FORCE_SERIAL_URL": "socket://devices:5118",
-        "RADIO_MODEM_DEVICE": "/dev/null", "RADIO_SERIAL_URL": "socket://devices:5119",
+        # the modems' URLs point at the simulator instead of /host/dev/serial/by-id/...
+        "FORCE_SERIAL_URL": "socket://devices:5118", "RADIO_SERIAL_URL": "socket://devices:5119",
         "LAB_RECORDINGS": str(tmp_path / "recordings"),
         "LAB_FOXGLOVE_PORT": str(free_port()),  # computer 2's live view, on the host's loopback
         "LAB_SESSION": "faults",
