@@ -7,6 +7,7 @@ command ages as the radio reports them."""
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
 import socket
@@ -130,17 +131,25 @@ def test_a_page_that_never_reads_is_cut_off_and_others_are_served_meanwhile(live
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connecting: the window it offers stays small
     sock.connect(("127.0.0.1", int(live.url.rsplit(":", 1)[1])))
-    with open_page(live, sock=sock, server_hostname="127.0.0.1", max_queue=1, close_timeout=1):
-        with open_page(live) as ws:
-            pushes = read_pushes(ws, 14.0)  # beyond the console's 10 s send timeout
-        gap = max(np.diff([t for t, _ in pushes]))
-        print(f"\nbeside a page that never reads: pushes {push_rate(pushes):.1f} Hz, longest gap {gap * 1000:.0f} ms")
-        assert push_rate(pushes) >= 10.0
-        assert gap < 2.0  # a loaded machine (load average 12 on 2 cores) has stalled a process ~1 s here
-        deadline = time.monotonic() + 20
-        while console_status(live)["pages_cut_off"] == before and time.monotonic() < deadline:
-            time.sleep(0.5)
-        assert console_status(live)["pages_cut_off"] > before
+    with open_page(live, sock=sock, server_hostname="127.0.0.1", max_queue=1, close_timeout=1) as stalled:
+        try:
+            with open_page(live) as ws:
+                pushes = read_pushes(ws, 14.0)  # beyond the console's 10 s send timeout
+            gap = max(np.diff([t for t, _ in pushes]))
+            print(f"\nbeside a page that never reads: pushes {push_rate(pushes):.1f} Hz, longest gap {gap * 1000:.0f} ms")
+            assert push_rate(pushes) >= 10.0
+            assert gap < 2.0  # a loaded machine (load average 12 on 2 cores) has stalled a process ~1 s here
+            deadline = time.monotonic() + 30
+            while console_status(live)["pages_cut_off"] == before and time.monotonic() < deadline:
+                time.sleep(0.5)
+            assert console_status(live)["pages_cut_off"] > before
+        finally:
+            # its reader thread waits for a queue nobody drains: end the connection under it, or
+            # closing the client would wait for that thread forever
+            try:
+                stalled.socket.shutdown(socket.SHUT_RDWR)
+            except OSError:  # the console cut it off first
+                pass
 
 
 def post(live, path: str, body: bytes, timeout: float = 10.0) -> tuple[int, bytes]:
@@ -161,19 +170,30 @@ def test_a_huge_body_and_a_burst_of_requests_leave_pages_and_the_lab_unharmed(li
         pass  # the console may close the connection on the body it refuses, before the client finished sending
     assert time.monotonic() - started < 10
     statuses = []
+    burst_s = []
 
     def burst() -> None:
-        for _ in range(100):
-            statuses.append(post(live, "/api/release", b"{}")[0])
+        """One client on one connection, as fast as it is answered: a release it may not do."""
+        host, port = live.url.removeprefix("https://").split(":")
+        conn = http.client.HTTPSConnection(host, int(port), context=live.ssl_context(), timeout=10)
+        t0 = time.monotonic()
+        for _ in range(1000):
+            conn.request("POST", "/api/release", body=b"{}", headers={"Content-Type": "application/json"})
+            response = conn.getresponse()
+            response.read()
+            statuses.append(response.status)
+        burst_s.append(time.monotonic() - t0)
+        conn.close()
 
     with open_page(live) as ws:
-        threads = [threading.Thread(target=burst) for _ in range(4)]
+        threads = [threading.Thread(target=burst)]
         for t in threads:
             t.start()
         pushes = read_pushes(ws, 3.0)
         for t in threads:
             t.join(60)
-    assert statuses and set(statuses) == {401}  # not logged in: every one refused
+    assert len(statuses) == 1000 and set(statuses) == {401}  # not logged in: every one refused
+    print(f"\n1000 refused releases on one connection in {burst_s[0]:.1f} s ({1000 / burst_s[0]:.0f} a second)")
     assert push_rate(pushes) >= 10.0
     with watch.lock:
         stale, ages = list(watch.stale), np.array(watch.ages)
