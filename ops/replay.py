@@ -75,7 +75,7 @@ class Selection:
         if not ch.derived:
             self.recorded.add(ch.topic)
         if ch.derived:
-            return None  # Foxglove copies: computed by the recorder, not bus traffic
+            return None  # the Foxglove scene (services/scene.py): computed by the recorder, not bus traffic
         if ch.replayed:
             self.skipped[ch.topic] = "messages of an earlier replay, filed apart by the recorder"
             return None

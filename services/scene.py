@@ -1,17 +1,18 @@
 """The lab as a Foxglove 3D scene, built from the lab's own messages: the frame tree (`world` →
 `box`, `robot1`, `robot2`, `truth/*` in simulation, and each robot → its plate) as
-`foxglove.FrameTransform`, the drawn entities as one `foxglove.SceneUpdate` (the 4 × 0.21 m box,
-the robots' footprints, each plate with an arrow as long as its measured force, the path, the
-workspace and the geofence, the last second of raw UWB fixes per tag and the tag estimates),
-and the controller's mode and its reason as `foxglove.Log`.
+`foxglove.FrameTransform`, each pose as `foxglove.PoseInFrame`, the drawn entities as one
+`foxglove.SceneUpdate` (the 4 × 0.21 m box, the robots' footprints, each plate with an arrow as
+long as its measured force, the path, the workspace and the geofence, the last second of raw UWB
+fixes per tag and the tag estimates), and the controller's mode and its reason as `foxglove.Log`.
 
 One module for every place that shows the scene: the foxglove bridge live, and the recorder in
 its files, so a recording opened in Foxglove looks like the live view. Feed every message to
-`Scene.update` (it returns what follows from that message at once: a pose's transforms, a mode
-change's log line), and call `Scene.scene_update` at the rate the scene is drawn. Pure: dicts in,
-dicts out, every time passed in (integer nanoseconds, the caller's receive clock); no I/O, no
-clock, no threads. The schema texts are written here from Foxglove's published field lists; the
-tests hold the messages to the official schema files.
+`Scene.update` (it returns what follows from that message at once: a pose as
+`foxglove.PoseInFrame` and its transforms, a mode change's log line), and call
+`Scene.scene_update` at the rate the scene is drawn. Pure: dicts in, dicts out, every time passed
+in (integer nanoseconds, the caller's receive clock); no I/O, no clock, no threads. The schema
+texts are written here from Foxglove's published field lists; the tests hold the messages to the
+official schema files.
 """
 
 from __future__ import annotations
@@ -20,17 +21,11 @@ import json
 import math
 from collections import deque
 
-from services.recorder.foxglove import SCHEMAS as POSE_SCHEMAS
-from services.recorder.foxglove import (
-    TRANSFORM_SCHEMA,
-    WORLD_FRAME,
-    foxglove_time,
-    frame_name,
-    frame_transform,
-    yaw_quaternion,
-)
 from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 
+WORLD_FRAME = "world"  # the lab's global frame (origin at the workspace centre, z up)
+POSE_SCHEMA = "foxglove.PoseInFrame"
+TRANSFORM_SCHEMA = "foxglove.FrameTransform"
 SCENE_SCHEMA = "foxglove.SceneUpdate"
 LOG_SCHEMA = "foxglove.Log"
 SCENE_TOPIC = "foxglove/scene"
@@ -44,6 +39,8 @@ PLATE_MOUNT_X_M = 0.284  # plate centre, robot frame
 ROBOTS = ("robot1", "robot2")
 GEOFENCE_M = 0.5  # the controller's default `geofence_m`, until its parameters say otherwise
 RAW_FIX_WINDOW_NS = 1_000_000_000  # raw UWB fixes shown: the last second per tag
+# ...at most this many (12 Hz a tag): a flooded tag must not make each scene megabytes
+RAW_FIXES_MAX = 48
 CIRCLE_SEGMENTS = 72
 LOG_LEVEL = {"idle": 2, "approaching": 2, "pushing": 2, "done": 2, "stopped": 3}  # INFO; stopped WARNING
 
@@ -53,6 +50,45 @@ _COLOR = {
     "path": (0.1, 0.7, 0.2, 1.0), "workspace": (0.6, 0.6, 0.6, 1.0), "geofence": (0.9, 0.2, 0.2, 0.8),
     "raw": (0.6, 0.2, 0.8, 0.6), "estimate": (0.1, 0.1, 0.1, 1.0),
 }
+
+
+def foxglove_time(t_ns: int) -> dict:
+    """{sec, nsec} of a time in integer nanoseconds (negative clamps to 0: Foxglove times are
+    unsigned)."""
+    ns = max(0, int(t_ns))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def yaw_quaternion(theta_rad: float) -> dict:
+    """The rotation by ``theta_rad`` about +z (counter-clockwise seen from above)."""
+    half = 0.5 * theta_rad
+    return {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)}
+
+
+def frame_name(rel_key: str) -> str:
+    """The Foxglove frame of a pose key: `pose/box` → `box`, `sim/truth/box` → `truth/box`."""
+    if rel_key.startswith("pose/"):
+        return rel_key[len("pose/"):]
+    if rel_key.startswith("sim/truth/"):
+        return "truth/" + rel_key[len("sim/truth/"):]
+    return rel_key
+
+
+def pose_in_frame(pose: dict, stamp_ns: int) -> dict:
+    """A `clusterbus.Pose2D.v1` dict as a `foxglove.PoseInFrame` in the world frame, stamped
+    ``stamp_ns`` (the receive time, not the message's `t`: a simulator's `t` may count from 0,
+    and Foxglove looks transforms up on the playback clock)."""
+    return {"timestamp": foxglove_time(stamp_ns), "frame_id": WORLD_FRAME,
+            "pose": {"position": {"x": float(pose["x_m"]), "y": float(pose["y_m"]), "z": 0.0},
+                     "orientation": yaw_quaternion(float(pose["theta_rad"]))}}
+
+
+def frame_transform(pose: dict, child_frame: str, stamp_ns: int) -> dict:
+    """A `clusterbus.Pose2D.v1` dict as the `foxglove.FrameTransform` world → ``child_frame``,
+    stamped ``stamp_ns``."""
+    return {"timestamp": foxglove_time(stamp_ns), "parent_frame_id": WORLD_FRAME, "child_frame_id": child_frame,
+            "translation": {"x": float(pose["x_m"]), "y": float(pose["y_m"]), "z": 0.0},
+            "rotation": yaw_quaternion(float(pose["theta_rad"]))}
 
 
 def plate_frame(robot: str) -> str:
@@ -128,6 +164,17 @@ def log_message(status: dict, stamp_ns: int) -> dict:
             "message": f"{mode}: {reason}" if reason else mode, "name": "controller", "file": "", "line": 0}
 
 
+def _kind(rel_key: str) -> str:
+    """What a key is to the scene: pose, force, raw, estimate, path, params, status, or "" (not drawn)."""
+    if rel_key.startswith(("pose/", "sim/truth/")):
+        return "pose"
+    if rel_key.startswith("force/") and rel_key.count("/") == 1:
+        return "force"
+    if rel_key.startswith("uwb/tag/") and rel_key.endswith(("/raw", "/est")):
+        return "raw" if rel_key.endswith("/raw") else "estimate"
+    return {"control/path": "path", "control/params": "params", "control/status": "status"}.get(rel_key, "")
+
+
 class Scene:
     """The latest of what the scene shows, from the messages fed to ``update``."""
 
@@ -137,38 +184,50 @@ class Scene:
         self.path: dict | None = None
         self.geofence_m = GEOFENCE_M
         self.estimates: dict[str, dict] = {}  # tag -> TagEstimate
-        self.raw: dict[str, deque[tuple[int, float, float]]] = {}  # tag -> (stamp, x, y), last second
+        self.raw: dict[str, deque[tuple[int, float, float]]] = {}  # tag -> (stamp, x, y), the newest
         self._mode: tuple[str, str] | None = None
+        self.fed = False  # whether any message it draws from came (a file of other keys holds no scene)
+        self._kinds: dict[str, str] = {}  # relative key -> what it is to the scene, worked out once
 
     def update(self, rel_key: str, msg: dict, stamp_ns: int) -> list[tuple[str, str, dict]]:
         """Take in one message on ``rel_key`` (relative to the prefix), received at ``stamp_ns``;
-        returns the (topic, schema name, message) it gives rise to at once: world → body for a
-        pose (and robot → plate for a robot's), a log line when the mode or its reason changes."""
+        returns the (topic, schema name, message) it gives rise to at once: for a pose the body's
+        `foxglove.PoseInFrame` and world → body (and robot → plate for a robot's), a log line
+        when the mode or its reason changes."""
+        kind = self._kinds.get(rel_key)
+        if kind is None:
+            kind = self._kinds[rel_key] = _kind(rel_key)
         out: list[tuple[str, str, dict]] = []
-        if rel_key.startswith(("pose/", "sim/truth/")) and "x_m" in msg and "theta_rad" in msg:
+        if kind == "pose" and "x_m" in msg and "theta_rad" in msg:
             frame = frame_name(rel_key)
             self.poses[frame] = msg
+            out.append((f"foxglove/{rel_key}", POSE_SCHEMA, pose_in_frame(msg, stamp_ns)))
             out.append((f"foxglove/tf/{rel_key}", TRANSFORM_SCHEMA, frame_transform(msg, frame, stamp_ns)))
             if frame in ROBOTS:
                 out.append((f"foxglove/tf/{plate_frame(frame)}", TRANSFORM_SCHEMA, self.plate_transform(frame, stamp_ns)))
-        elif rel_key.startswith("force/") and rel_key.count("/") == 1 and "force_n" in msg:
+        elif kind == "force" and "force_n" in msg:
             self.forces[rel_key[len("force/"):]] = float(msg["force_n"])
-        elif rel_key.startswith("uwb/tag/") and rel_key.endswith("/raw"):
-            fixes = self.raw.setdefault(str(msg["tag"]), deque())
+        elif kind == "raw":
+            # bounded by RAW_FIXES_MAX; scene_update keeps the last second (this runs for every fix)
+            tag = msg["tag"]
+            fixes = self.raw.get(tag)
+            if fixes is None:
+                fixes = self.raw[str(tag)] = deque(maxlen=RAW_FIXES_MAX)
             fixes.append((stamp_ns, float(msg["x_m"]), float(msg["y_m"])))
-            while fixes and fixes[0][0] < stamp_ns - RAW_FIX_WINDOW_NS:
-                fixes.popleft()
-        elif rel_key.startswith("uwb/tag/") and rel_key.endswith("/est"):
+        elif kind == "estimate":
             self.estimates[str(msg["tag"])] = msg
-        elif rel_key == "control/path":
+        elif kind == "path":
             self.path = msg
-        elif rel_key == "control/params":
+        elif kind == "params":
             self.geofence_m = float(msg.get("values", {}).get("geofence_m", self.geofence_m))
-        elif rel_key == "control/status" and "mode" in msg:
+        elif kind == "status" and "mode" in msg:
             mode = (str(msg["mode"]), str(msg.get("reason", "")))
             if mode != self._mode:
                 self._mode = mode
                 out.append((LOG_TOPIC, LOG_SCHEMA, log_message(msg, stamp_ns)))
+        else:
+            return out
+        self.fed = True
         return out
 
     @staticmethod
@@ -223,12 +282,13 @@ def _obj(title: str, props: dict, required: list[str] | None = None) -> dict:
 
 
 _NUM = {"type": "number"}
-_TIME = json.loads(POSE_SCHEMAS[TRANSFORM_SCHEMA])["properties"]["timestamp"]
+_TIME = _obj("time", {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}})
 _DURATION = _obj("duration", {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}})
 _VEC3 = _obj("foxglove.Vector3", {c: _NUM for c in "xyz"})
 _POINT3 = _obj("foxglove.Point3", {c: _NUM for c in "xyz"})
 _COLOR_SCHEMA = _obj("foxglove.Color", {c: _NUM for c in "rgba"})
-_POSE_SCHEMA = _obj("foxglove.Pose", {"position": _VEC3, "orientation": _obj("foxglove.Quaternion", {c: _NUM for c in "xyzw"})})
+_QUATERNION = _obj("foxglove.Quaternion", {c: _NUM for c in "xyzw"})
+_POSE_SCHEMA = _obj("foxglove.Pose", {"position": _VEC3, "orientation": _QUATERNION})
 _SHAPE = {"pose": _POSE_SCHEMA, "size": _VEC3, "color": _COLOR_SCHEMA}
 
 
@@ -255,7 +315,15 @@ _ENTITY = _obj("foxglove.SceneEntity", {
 })
 
 SCHEMAS: dict[str, str] = {
-    **POSE_SCHEMAS,
+    POSE_SCHEMA: json.dumps({
+        "title": POSE_SCHEMA, "description": "A timestamped pose for an object or reference frame in 3D space",
+        **_obj(POSE_SCHEMA, {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE_SCHEMA}),
+    }, indent=2),
+    TRANSFORM_SCHEMA: json.dumps({
+        "title": TRANSFORM_SCHEMA, "description": "A transform between two reference frames in 3D space",
+        **_obj(TRANSFORM_SCHEMA, {"timestamp": _TIME, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
+                                  "translation": _VEC3, "rotation": _QUATERNION}),
+    }, indent=2),
     SCENE_SCHEMA: json.dumps({
         "title": SCENE_SCHEMA, "description": "An update to the entities displayed in a 3D scene",
         **_obj(SCENE_SCHEMA, {

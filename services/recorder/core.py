@@ -1,7 +1,8 @@
 """The recorder without the bus: what to do with each received payload (check it against its
 key's schema, count sequence gaps, keep it in the history ring, write it to the session's MCAP
-file with Foxglove copies of poses), sessions started and stopped on request, a flush at least
-once a second, rotation by size or age, and the status and session lists the bus shows.
+file with the Foxglove scene services/scene.py derives from it), sessions started and stopped on
+request, a flush at least once a second, rotation by size or age, and the status and session
+lists the bus shows.
 
 It writes files under the recordings directory and nothing else: no zenoh, no threads, no clock
 of its own (callers pass receive times and `now`; it only times its own fsyncs), so the tests
@@ -27,11 +28,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Callable
 
+import orjson
+
 import services
 from schemas import Topic, codec, key_matches, schema_text, topic_for_key, topics
 from schemas.messages import RecorderSessions
+from services import scene
 from services.bus.settings import SettingsError, env_bool, env_float, env_int, env_path, env_str
-from services.recorder import foxglove
 from services.recorder.gaps import SequenceGaps
 from services.recorder.history import HistoryBuffer
 from services.recorder.mcapfile import RecordingWriter
@@ -39,7 +42,7 @@ from services.recorder.naming import Rotation, check_name, default_name, next_pa
 from services.recordings import REPLAY_TOPIC_PREFIX
 
 log = logging.getLogger("clusterbus.recorder")
-POSE_SCHEMA = "clusterbus.Pose2D.v1"
+SCENE_PERIOD_NS = 100_000_000  # a whole foxglove.SceneUpdate every 0.1 s of log time, as the bridge draws it
 SESSIONS_KEPT = 100  # finished sessions listed on lab/recorder/sessions
 ON_DISK_LISTED = 200  # files of the recordings directory listed there too
 RETRY_S = 1.0  # a waiting session tries a new part this often
@@ -128,7 +131,6 @@ class Route:
     topic: Topic | None
     check: Callable[[Any], None] | None
     has_seq: bool
-    is_pose: bool
     latched: bool  # a put (path, params, e-stop): the last value goes into every new file
 
 
@@ -148,7 +150,6 @@ def _route(key: str, patterns: tuple[str, ...]) -> Route:
         topic=topic,
         check=check,
         has_seq=has_seq,
-        is_pose=topic is not None and topic.schema == POSE_SCHEMA,
         latched=topic is not None and topic.kind == "put",
     )
 
@@ -181,7 +182,9 @@ class Session:
         self._pending = (0, 0)  # (messages, replayed) written since the last successful flush
         self._flushed_bytes = 0
         self._retry_t = now
-        self._derived_channels: dict[str, tuple[int, int]] = {}
+        self._derived_channels: dict[str, list[int]] = {}  # topic -> [channel id, messages written]
+        self.scene = scene.Scene()
+        self._scene_last_ns = -SCENE_PERIOD_NS
         self._channel_ids: dict[tuple[str, str | None], int] = {}
         self._derived_last_ns: dict[str, int] = {}
         self._stream: IO[bytes] | None = None
@@ -222,6 +225,9 @@ class Session:
         self._pending = (0, 0)
         self._derived_channels.clear()
         self._derived_last_ns.clear()
+        # each part draws its own scene from what it holds (its first messages: the puts in force)
+        self.scene = scene.Scene()
+        self._scene_last_ns = -SCENE_PERIOD_NS
         self._channel_ids.clear()
         self._writer = RecordingWriter(stream, {
             "name": self.name,
@@ -240,7 +246,8 @@ class Session:
             "keys": list(rec.config.keys),
             "recorder": {"flush_s": rec.config.flush_s, "rotate_bytes": rec.config.rotate_bytes,
                          "rotate_s": rec.config.rotate_s, "foxglove": rec.config.foxglove,
-                         "foxglove_hz": rec.config.foxglove_hz, "fsync_s": rec.config.fsync_s},
+                         "foxglove_hz": rec.config.foxglove_hz, "scene_hz": 1e9 / SCENE_PERIOD_NS,
+                         "fsync_s": rec.config.fsync_s},
         }, chunk_bytes=rec.config.chunk_bytes)
         self._flush()  # the header on disk now: a disk that is still full fails here, not later
         rec.sync_directory()  # the new name survives a power cut
@@ -322,33 +329,42 @@ class Session:
         t = message.get("t")
         publish_ns = int(t * 1e9) if isinstance(t, (int, float)) and math.isfinite(t) and t > 0 else log_ns
         writer.write(channel, log_ns, publish_ns, seq or 0, payload)
-        if replay is None and route.is_pose and rec.config.foxglove:
-            self._write_foxglove(writer, route, message, log_ns, seq or 0, topic)
+        if replay is None and rec.config.foxglove:
+            self._write_scene(writer, route.key, message, log_ns, topic)
 
-    def _write_foxglove(self, writer: RecordingWriter, route: Route, pose: dict, log_ns: int, seq: int, source: str) -> None:
+    def _write_scene(self, writer: RecordingWriter, key: str, message: dict, log_ns: int, source: str) -> None:
+        """What services/scene.py derives from a message (a pose's PoseInFrame and frames, at
+        most `foxglove_hz` a key; a mode change's log line), then the whole SceneUpdate every
+        SCENE_PERIOD_NS of log time: the scene the bridge shows live."""
+        try:
+            derived = self.scene.update(key, message, log_ns)
+        except (KeyError, TypeError, ValueError):  # a key no schema checks (RECORDER_KEYS) that the scene cannot read
+            derived = []
         hz = self.recorder.config.foxglove_hz
-        if hz > 0:
+        if derived and hz > 0 and derived[0][1] != scene.LOG_SCHEMA:
             # A view needs no more than a few tens of frames a second; a flood of poses must not
             # triple the recorder's work.
-            last = self._derived_last_ns.get(route.key)
+            last = self._derived_last_ns.get(key)
             if last is not None and log_ns - last < 1e9 / hz:
-                return
-            self._derived_last_ns[route.key] = log_ns
-        ids = self._derived_channels.get(route.key)
+                derived = []
+            else:
+                self._derived_last_ns[key] = log_ns
+        for topic, schema, msg in derived:
+            self._write_derived(writer, topic, schema, msg, log_ns, source)
+        if self.scene.fed and log_ns - self._scene_last_ns >= SCENE_PERIOD_NS:
+            self._scene_last_ns = log_ns
+            self._write_derived(writer, scene.SCENE_TOPIC, scene.SCENE_SCHEMA, self.scene.scene_update(log_ns), log_ns,
+                                f"{self.recorder.prefix}/**")
+
+    def _write_derived(self, writer: RecordingWriter, topic: str, schema: str, msg: dict, log_ns: int, source: str) -> None:
+        ids = self._derived_channels.get(topic)
         if ids is None:
-            pose_topic, tf_topic = foxglove.pose_topics(route.key)
-            meta = {"derived_from": source}
-            ids = self._derived_channels[route.key] = (
-                writer.channel(pose_topic, foxglove.POSE_SCHEMA, foxglove.SCHEMAS[foxglove.POSE_SCHEMA], meta),
-                writer.channel(tf_topic, foxglove.TRANSFORM_SCHEMA, foxglove.SCHEMAS[foxglove.TRANSFORM_SCHEMA], meta),
-            )
-        pid, tid = ids
-        stamp = log_ns
-        dumps = json.dumps
-        writer.write(pid, log_ns, log_ns, seq, dumps(foxglove.pose_in_frame(pose, stamp)).encode())
-        writer.write(tid, log_ns, log_ns, seq,
-                     dumps(foxglove.frame_transform(pose, foxglove.frame_name(route.key), stamp)).encode())
-        self.derived += 2
+            # derived_from: `lab replay` and `lab report` leave the channel out
+            ids = self._derived_channels[topic] = [
+                writer.channel(topic, schema, scene.SCHEMAS[schema], {"derived_from": source}), 0]
+        writer.write(ids[0], log_ns, log_ns, ids[1], orjson.dumps(msg))
+        ids[1] += 1
+        self.derived += 1
 
     # --- time ---------------------------------------------------------------------------------
 

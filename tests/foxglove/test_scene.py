@@ -18,11 +18,12 @@ from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 from sim.physics import BoxParams, PlateParams, RobotParams
 
 DATA = Path(__file__).parent / "data"
-SHARED = Path(__file__).parents[1] / "data" / "foxglove"  # the recorder's official schema copies
+SHARED = Path(__file__).parents[1] / "data" / "foxglove"  # the pose and frame schemas, shared with the recorder's tests
 OFFICIAL = {name: jsonschema.Draft202012Validator(json.loads(path.read_text()))
             for name, path in [("foxglove.SceneUpdate", DATA / "foxglove.SceneUpdate.json"),
                                ("foxglove.Log", DATA / "foxglove.Log.json"),
-                               ("foxglove.FrameTransform", SHARED / "foxglove.FrameTransform.json")]}
+                               ("foxglove.FrameTransform", SHARED / "foxglove.FrameTransform.json"),
+                               ("foxglove.PoseInFrame", SHARED / "foxglove.PoseInFrame.json")]}
 OURS = {name: jsonschema.Draft202012Validator(json.loads(text)) for name, text in scene.SCHEMAS.items()}
 S = 1_000_000_000
 
@@ -149,3 +150,60 @@ def test_a_mode_change_is_one_log_line():
     (stop,) = [m for _t, _n, m in s.update("control/status", {**status, "mode": "stopped", "reason": "e-stop engaged"}, 9 * S)]
     check("foxglove.Log", stop)
     assert stop["level"] == 3 and stop["timestamp"] == {"sec": 9, "nsec": 0}
+
+
+# --- a pose as PoseInFrame and FrameTransform (the recorder writes them too) -------------------
+
+POSE = {"t": 1797000000.25, "seq": 3, "body": "box", "x_m": -4.0, "y_m": -7.5, "theta_rad": 2.0, "vx_m_s": 0.0,
+        "vy_m_s": 0.0, "omega_rad_s": 0.0, "cov": [0.0] * 9, "stale": False}
+
+
+def test_pose_in_frame_matches_the_official_foxglove_schema():
+    msg = scene.pose_in_frame(POSE, 1797000000_250000000)
+    OFFICIAL["foxglove.PoseInFrame"].validate(msg)
+    assert msg["timestamp"] == {"sec": 1797000000, "nsec": 250_000_000}
+    assert msg["frame_id"] == "world"
+    assert msg["pose"]["position"] == {"x": -4.0, "y": -7.5, "z": 0.0}
+    q = msg["pose"]["orientation"]
+    assert math.isclose(2 * math.atan2(q["z"], q["w"]), 2.0) and q["x"] == q["y"] == 0.0
+    assert math.isclose(q["z"] ** 2 + q["w"] ** 2, 1.0)
+
+
+def test_frame_transform_matches_the_official_foxglove_schema():
+    msg = scene.frame_transform(POSE, "box", 12_500_000_000)
+    OFFICIAL["foxglove.FrameTransform"].validate(msg)
+    assert msg["parent_frame_id"] == "world" and msg["child_frame_id"] == "box"
+    assert msg["timestamp"] == {"sec": 12, "nsec": 500_000_000}
+    assert scene.frame_name("sim/truth/robot2") == "truth/robot2" and scene.frame_name("pose/robot1") == "robot1"
+
+
+def test_our_registered_foxglove_schemas_agree_with_the_official_ones():
+    """The schema text the bridge and the recorder register names the same type, fields and requirements."""
+    for name in (scene.POSE_SCHEMA, scene.TRANSFORM_SCHEMA):
+        ours = json.loads(scene.SCHEMAS[name])
+        official = json.loads((SHARED / f"{name}.json").read_text())
+        assert ours["title"] == official["title"] == name
+        assert set(ours["required"]) == set(official["required"])
+
+        def walk(a: dict, b: dict, path: str) -> None:
+            assert a.get("type") == b.get("type"), path
+            for field, sub in a.get("properties", {}).items():
+                assert field in b["properties"], f"{path}.{field} is not in Foxglove's schema"
+                walk(sub, b["properties"][field], f"{path}.{field}")
+
+        walk(ours, official, name)
+    msg = scene.pose_in_frame(POSE, 1)
+    jsonschema.Draft202012Validator(json.loads(scene.SCHEMAS[scene.POSE_SCHEMA])).validate(msg)
+
+
+def test_foxglove_time_is_unsigned():
+    assert scene.foxglove_time(-3) == {"sec": 0, "nsec": 0}
+    assert scene.foxglove_time(1_999_999_999) == {"sec": 1, "nsec": 999_999_999}
+
+
+def test_a_flooded_tag_shows_at_most_its_cap_of_raw_fixes():
+    s = scene.Scene()
+    for i in range(1000):  # 1 kHz for a second: far past the tag's 12 Hz
+        s.update("uwb/tag/0021F7B1/raw", {"t": 0.0, "seq": i, "tag": "0021F7B1", "x_m": 0.0, "y_m": 0.0, "z_m": 1.5,
+                                          "header": "T"}, i * S // 1000)
+    assert len(entity(s.scene_update(S), "tag/0021F7B1")["spheres"]) == scene.RAW_FIXES_MAX

@@ -1,6 +1,6 @@
 """Recordings written by the recorder core and read back: the MCAP layout docs/services/recorder.md promises
 (chunked zstd, CRCs, JSON + jsonschema channels with the schema unchanged, times, sequence,
-metadata), rotation, Foxglove copies against the official schemas, and every kind of bad file
+metadata), rotation, the Foxglove scene against the official schemas, and every kind of bad file
 the reader must turn into a clear error or a partial read."""
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from services.recorder.history import Window
 from services.recordings import RecordingError, open_recording
 
 DATA = Path(__file__).resolve().parent.parent / "data"
+SCENE_DATA = DATA.parent / "foxglove" / "data"  # Foxglove's SceneUpdate and Log schemas
 T0 = 1_797_000_000.0
 
 
@@ -110,16 +111,22 @@ def test_a_put_from_before_the_session_opens_the_file(tmp_path):
     assert first.log_time_ns == ns(T0)  # written when the file began
 
 
-def test_foxglove_copies_follow_the_official_schemas(tmp_path):
+def test_the_scene_follows_the_official_schemas(tmp_path):
     _rec, files = record(tmp_path)
-    validators = {name: jsonschema.Draft202012Validator(json.loads((DATA / "foxglove" / f"{name}.json").read_text()))
-                  for name in ("foxglove.PoseInFrame", "foxglove.FrameTransform")}
-    seen = {}
+    validators = {path.stem: jsonschema.Draft202012Validator(json.loads(path.read_text()))
+                  for path in [DATA / "foxglove" / "foxglove.PoseInFrame.json", DATA / "foxglove" / "foxglove.FrameTransform.json",
+                               SCENE_DATA / "foxglove.SceneUpdate.json"]}
+    seen: dict[str, list[int]] = {}
     for m in open_recording(files[0]).messages(lambda ch: ch.derived):
         validators[m.channel.schema_name].validate(json.loads(m.data))
-        seen[m.channel.topic] = seen.get(m.channel.topic, 0) + 1
-        assert m.channel.metadata["derived_from"] == "lab/pose/box"
-    assert seen == {"foxglove/pose/box": 47, "foxglove/tf/pose/box": 47}
+        seen.setdefault(m.channel.topic, []).append(m.log_time_ns)
+        assert m.channel.metadata["derived_from"] == ("lab/**" if m.channel.topic == "foxglove/scene" else "lab/pose/box")
+    assert len(seen["foxglove/pose/box"]) == len(seen["foxglove/tf/pose/box"]) == 47
+    # about 10 Hz of log time: one for the path at the start, then one every 0.1-0.2 s but the lost 0.3 s
+    scenes = seen["foxglove/scene"]
+    gaps = sorted(b - a for a, b in zip(scenes, scenes[1:]))
+    assert 40 <= len(scenes) <= 47 and gaps[0] >= ns(0.1) - 1 and gaps[-2] <= ns(0.2) and gaps[-1] <= ns(0.41)
+    assert set(seen) == {"foxglove/pose/box", "foxglove/tf/pose/box", "foxglove/scene"}
 
 
 def test_foxglove_copies_are_thinned_in_a_flood(tmp_path):
@@ -280,7 +287,7 @@ def test_a_stale_part_name_never_breaks_rotation(tmp_path):
     assert stopped.state == "finished" and len(stopped.files) >= 3
     assert stopped.files[:2] == [tmp_path / "run1.mcap", tmp_path / "run1.part3.mcap"]
     assert stale.read_bytes() == b"an earlier run's part"
-    seqs = [m.sequence for f in stopped.files for m in open_recording(f).messages()]
+    seqs = [m.sequence for f in stopped.files for m in open_recording(f).messages(lambda ch: not ch.derived)]
     assert seqs == list(range(300))
     assert [open_recording(f).session["part"] for f in stopped.files[:2]] == [1, 3]
 
@@ -308,7 +315,7 @@ def test_parts_are_fsynced_on_close_and_every_fsync_s(tmp_path):
 
 
 def test_a_truncated_file_reads_up_to_its_last_whole_chunk(tmp_path):
-    rec = Recorder(RecorderConfig(recordings_dir=tmp_path, chunk_bytes=4096))
+    rec = Recorder(RecorderConfig(recordings_dir=tmp_path, chunk_bytes=4096, foxglove=False))  # the fixes alone
     rec.start(T0, "cut")
     for i in range(600):
         rec.on_message("uwb/tag/0021F7B1/raw", fix(i, T0 + i * 0.01), ns(T0 + i * 0.01))
@@ -325,7 +332,7 @@ def test_a_truncated_file_reads_up_to_its_last_whole_chunk(tmp_path):
 
 def _flip_chunk(tmp_path: Path, name: str, which: int, finish: bool = True) -> tuple[Path, list, int]:
     """A 600-fix file with 64 zero bytes in the middle of chunk ``which``: (copy, chunk indexes, total)."""
-    rec = Recorder(RecorderConfig(recordings_dir=tmp_path, chunk_bytes=4096))
+    rec = Recorder(RecorderConfig(recordings_dir=tmp_path, chunk_bytes=4096, foxglove=False))  # the fixes alone
     rec.start(T0, name)
     for i in range(600):
         rec.on_message("uwb/tag/0021F7B1/raw", fix(i, T0 + i * 0.01), ns(T0 + i * 0.01))

@@ -1,6 +1,6 @@
 """The recorder's pure parts against answers worked out by hand: sequence gaps, the history
-ring and its selector, session names and rotation, and the Foxglove pose conversion checked
-against Foxglove's official JSON schemas (tests/data/foxglove/)."""
+ring and its selector, session names and rotation (the Foxglove scene it writes is
+services/scene.py's: tests/foxglove/test_scene.py)."""
 
 from __future__ import annotations
 
@@ -9,12 +9,10 @@ import math
 from datetime import datetime, timezone
 from pathlib import Path
 
-import jsonschema
 import pytest
 
 from schemas import codec
 from schemas.messages import History
-from services.recorder import foxglove
 from services.recorder.gaps import SequenceGaps
 from services.recorder.history import (
     RING_OVERHEAD_BYTES,
@@ -212,58 +210,3 @@ def test_rotation_by_size_or_age():
     assert not r.due(999, 59.9)
     assert r.due(1000, 0) and r.due(0, 60)
     assert not Rotation(0, 0).due(10**12, 1e9)
-
-
-# --- Foxglove --------------------------------------------------------------------------------
-
-
-def _official(name: str) -> jsonschema.Draft202012Validator:
-    schema = json.loads((DATA / "foxglove" / f"{name}.json").read_text())
-    return jsonschema.Draft202012Validator(schema)
-
-
-POSE = {"t": 1797000000.25, "seq": 3, "body": "box", "x_m": -4.0, "y_m": -7.5, "theta_rad": 2.0, "vx_m_s": 0.0,
-        "vy_m_s": 0.0, "omega_rad_s": 0.0, "cov": [0.0] * 9, "stale": False}
-
-
-def test_pose_in_frame_matches_the_official_foxglove_schema():
-    msg = foxglove.pose_in_frame(POSE, 1797000000_250000000)
-    _official("foxglove.PoseInFrame").validate(msg)
-    assert msg["timestamp"] == {"sec": 1797000000, "nsec": 250_000_000}
-    assert msg["frame_id"] == "world"
-    assert msg["pose"]["position"] == {"x": -4.0, "y": -7.5, "z": 0.0}
-    q = msg["pose"]["orientation"]
-    assert math.isclose(2 * math.atan2(q["z"], q["w"]), 2.0) and q["x"] == q["y"] == 0.0
-    assert math.isclose(q["z"] ** 2 + q["w"] ** 2, 1.0)
-
-
-def test_frame_transform_matches_the_official_foxglove_schema():
-    msg = foxglove.frame_transform(POSE, "box", 12_500_000_000)
-    _official("foxglove.FrameTransform").validate(msg)
-    assert msg["parent_frame_id"] == "world" and msg["child_frame_id"] == "box"
-    assert msg["timestamp"] == {"sec": 12, "nsec": 500_000_000}
-    assert foxglove.frame_name("sim/truth/robot2") == "truth/robot2" and foxglove.frame_name("pose/robot1") == "robot1"
-
-
-def test_our_registered_foxglove_schemas_agree_with_the_official_ones():
-    """The schema text the recorder registers names the same type, fields and requirements."""
-    for name in (foxglove.POSE_SCHEMA, foxglove.TRANSFORM_SCHEMA):
-        ours = json.loads(foxglove.SCHEMAS[name])
-        official = json.loads((DATA / "foxglove" / f"{name}.json").read_text())
-        assert ours["title"] == official["title"] == name
-        assert set(ours["required"]) == set(official["required"])
-
-        def walk(a: dict, b: dict, path: str) -> None:
-            assert a.get("type") == b.get("type"), path
-            for field, sub in a.get("properties", {}).items():
-                assert field in b["properties"], f"{path}.{field} is not in Foxglove's schema"
-                walk(sub, b["properties"][field], f"{path}.{field}")
-
-        walk(ours, official, name)
-    msg = foxglove.pose_in_frame(POSE, 1)
-    jsonschema.Draft202012Validator(json.loads(foxglove.SCHEMAS[foxglove.POSE_SCHEMA])).validate(msg)
-
-
-def test_foxglove_time_is_unsigned():
-    assert foxglove.foxglove_time(-3) == {"sec": 0, "nsec": 0}
-    assert foxglove.foxglove_time(1_999_999_999) == {"sec": 1, "nsec": 999_999_999}

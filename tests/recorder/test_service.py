@@ -1,6 +1,7 @@
 """The recorder as a process on a real router: sessions over lab/recorder/control, the files it
 leaves after SIGTERM and after kill -9, loss in its status and metadata, the history queryable,
-and the path asked from the controller's queryable when a session starts."""
+the path asked from the controller's queryable when a session starts, and the Foxglove scene in
+the file: valid against Foxglove's schemas and the very scene the bridge shows."""
 
 from __future__ import annotations
 
@@ -8,16 +9,35 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path as Pathlib
 
+import jsonschema
 import pytest
 import zenoh
 
-from schemas import codec
-from schemas.messages import ControlParams, History, Path, Pose2D, RecorderControl, RecorderSessions, ServiceStatus
+from ops.replay import Selection
+from schemas import codec, topics
+from schemas.messages import (
+    ControlParams,
+    ControlStatus,
+    Force,
+    History,
+    Path,
+    Pose2D,
+    RecorderControl,
+    RecorderSessions,
+    ServiceStatus,
+    TagFix,
+)
 from services.bus import QueryError
 from services.bus.qos import Qos
+from services.foxglove.bridge import Bridge
 from services.recordings import open_recording
 from tests.support.poll import wait_for
+
+FOXGLOVE_SCHEMAS = {p.stem: jsonschema.Draft202012Validator(json.loads(p.read_text())) for p in [
+    *(Pathlib(__file__).parents[1] / "data" / "foxglove").glob("*.json"),
+    *(Pathlib(__file__).parents[1] / "foxglove" / "data").glob("*.json")]}
 
 
 def _pose(body: str = "box", x: float = 0.0) -> Pose2D:
@@ -346,3 +366,68 @@ def test_the_path_and_gains_in_force_are_in_a_file_begun_before_the_controller(l
     messages = {m.channel.topic: json.loads(m.data) for m in open_recording(tmp_path / "early.mcap").messages()}
     assert messages["lab/control/path"] == codec.to_dict(held_path)
     assert messages["lab/control/params"] == codec.to_dict(held_params)
+
+
+class _Collected:
+    """A bridge channel that keeps what it is given (the SDK's would hand it to clients)."""
+
+    def __init__(self) -> None:
+        self.logged: list[bytes] = []
+
+    def log(self, msg: bytes, *, log_time: int | None = None) -> None:
+        self.logged.append(msg)
+
+    def has_sinks(self) -> bool:
+        return True
+
+
+def test_a_recording_holds_the_scene_the_bridge_shows(recorder, poses, lab):
+    """#18 item 2: the recorder draws services/scene.py into every file; each message valid
+    against Foxglove's official schemas, and the bridge fed the file's bus messages at their log
+    times gives the same frames, poses, log lines and scenes."""
+    _child, client, tmp_path = recorder
+    _control(client, "start", "scene")
+    plates = lab.client("force", who="force").publisher("force/robot1", Force, qos=LOSSLESS)
+    status = lab.client("controller", who="controller").publisher("control/status", ControlStatus, qos=LOSSLESS)
+    box, robot1 = (poses.publisher(f"pose/{body}", Pose2D, qos=LOSSLESS) for body in ("box", "robot1"))
+    fixes = poses.publisher("uwb/tag/0021F7B1/raw", TagFix, qos=LOSSLESS)
+    n = 40
+    for i in range(n):  # 2 s at 20 Hz
+        box.put(_pose("box", 0.05 * i))
+        robot1.put(_pose("robot1", 0.05 * i - 0.4))
+        fixes.put(TagFix(t=time.time(), tag="0021F7B1", x_m=0.05 * i, y_m=-5.1, z_m=0.4, header="T"))
+        plates.put(Force(t=time.time(), robot="robot1", force_n=2.0 * i, tare_n=0.0, stale=False))
+        if i % 20 == 0:
+            mode = "approaching" if i < 20 else "pushing"
+            status.put(ControlStatus(t=time.time(), mode=mode, reason=f"{mode} the box", law="best", desired=None,
+                                     measured=None, theta_d_rad=None, crosstrack_m=None, torque_nm=None, segment=0,
+                                     force_desired_n=[0.0, 0.0], force_measured_n=[0.0, 0.0], integrators={}, overruns=0))
+        time.sleep(0.05)
+    wait_for(lambda: _status(client).detail["session_messages"] >= 4 * n + 2, what="every message recorded")
+    stopped = _control(client, "stop")
+    assert stopped["lost"] == 0
+
+    bridge = Bridge(topics(), "lab", lambda _topic, _schema, _text: _Collected())
+    recorded: dict[str, list[bytes]] = {}
+    recording = open_recording(tmp_path / "scene.mcap")
+    replayed = Selection("lab", None, include_commands=True)
+    on_the_bus = {ch.topic for ch in recording.channels_in_summary if replayed.key_of(ch) is not None}
+    assert on_the_bus == {"lab/pose/box", "lab/pose/robot1", "lab/uwb/tag/0021F7B1/raw", "lab/force/robot1",
+                          "lab/control/status"} and not replayed.skipped  # `lab replay` never sends the scene
+    for m in recording.messages():
+        if not m.channel.derived:
+            bridge.on_sample(m.channel.topic[len("lab/"):], m.data, m.log_time_ns)
+            continue
+        FOXGLOVE_SCHEMAS[m.channel.schema_name].validate(json.loads(m.data))
+        recorded.setdefault(m.channel.topic, []).append(m.data)
+        if m.channel.topic == "foxglove/scene":  # drawn from what came before it, at its log time
+            assert json.loads(m.data) == bridge.scene.scene_update(m.log_time_ns)
+    assert 15 <= len(recorded["foxglove/scene"]) <= 21  # about 10 Hz over the 2 s
+    scene = json.loads(recorded["foxglove/scene"][-1])
+    assert {"box", "robot1", "robot1/plate", "tag/0021F7B1", "workspace", "geofence"} <= {e["id"] for e in scene["entities"]}
+    assert [json.loads(m)["message"] for m in recorded["foxglove/log"]] == ["approaching: approaching the box",
+                                                                            "pushing: pushing the box"]
+    for topic in ("foxglove/pose/box", "foxglove/tf/pose/box", "foxglove/pose/robot1", "foxglove/tf/pose/robot1",
+                  "foxglove/tf/robot1/plate", "foxglove/log"):
+        assert len(recorded[topic]) == (2 if topic == "foxglove/log" else n), topic
+        assert [json.loads(m) for m in recorded[topic]] == [json.loads(m) for m in bridge.channel(topic, "", "").logged]
