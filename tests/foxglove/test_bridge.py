@@ -2,7 +2,8 @@
 publisher on the lab's real keys and a real WebSocket client: wss:// with the lab's CA,
 subprotocol foxglove.sdk.v1, serverInfo, an advertisement for every key that has data (JSON, the
 message's schema from schemas/) and for the scene, then binary message frames with the live
-data at the bus's rate, every pose valid and in sequence; the bridge itself publishes nothing;
+data at the bus's rate, every pose valid and in sequence, and as foxglove.PoseInFrame valid
+against Foxglove's official schema; the bridge itself publishes nothing;
 and `lab up` says where Foxglove connects."""
 
 from __future__ import annotations
@@ -67,8 +68,8 @@ def test_a_real_client_sees_the_lab_live(bridge):
     with open_client(f"wss://127.0.0.1:{port}", ca) as ws:
         assert ws.subprotocol == "foxglove.sdk.v1"
         client = FoxgloveClient(ws)
-        wanted = ("lab/pose/box", "lab/force/robot1", "lab/force/robot2", "foxglove/tf/pose/box", "foxglove/tf/robot1/plate",
-                  "foxglove/scene")
+        wanted = ("lab/pose/box", "lab/force/robot1", "lab/force/robot2", "foxglove/pose/box", "foxglove/tf/pose/box",
+                  "foxglove/tf/robot1/plate", "foxglove/scene")
         assert client.read_until(lambda: client.server_info and all(t in client.channels for t in wanted), 10), client.channels
         assert client.server_info["name"] == "clusterbus lab"
         pose = client.channels["lab/pose/box"]
@@ -76,10 +77,12 @@ def test_a_real_client_sees_the_lab_live(bridge):
         assert json.loads(pose["schema"]) == json.loads(schema_text("clusterbus.Pose2D.v1"))
         assert client.channels["lab/force/robot1"]["schemaName"] == "clusterbus.Force.v1"
         assert client.channels["foxglove/scene"]["schemaName"] == "foxglove.SceneUpdate"
+        assert client.channels["foxglove/pose/box"]["schemaName"] == "foxglove.PoseInFrame"
         # only keys with data, never a status or a key nobody put
         assert not [t for t in client.channels if t.startswith(("lab/service/", "lab/alive/", "lab/cmd/", "lab/history/"))]
 
-        subs = client.subscribe("lab/pose/box", "foxglove/tf/pose/box", "foxglove/scene", "lab/force/robot1")
+        subs = client.subscribe("lab/pose/box", "foxglove/pose/box", "foxglove/tf/pose/box", "foxglove/scene",
+                                "lab/force/robot1")
         client.read_for(3.0)
     poses = client.messages(subs["lab/pose/box"])
     assert 2.5 * RATE_HZ <= len(poses) <= 3.5 * RATE_HZ, len(poses)  # the bus's rate
@@ -95,6 +98,12 @@ def test_a_real_client_sees_the_lab_live(bridge):
     for tf in tfs:
         frame.validate(tf)
     assert [tf["translation"]["x"] for tf in tfs[-3:]] == pytest.approx([p["x_m"] for p in poses[-3:]], abs=0.11)
+    in_frame = jsonschema.Draft202012Validator(json.loads((OFFICIAL / "foxglove.PoseInFrame.json").read_text()))
+    boxes = client.messages(subs["foxglove/pose/box"])
+    assert 2.5 * RATE_HZ <= len(boxes) <= 3.5 * RATE_HZ and abs(len(boxes) - len(poses)) <= 1, len(boxes)  # the bus's rate
+    for box in boxes:
+        in_frame.validate(box)
+    assert [b["pose"]["position"]["x"] for b in boxes[-3:]] == pytest.approx([p["x_m"] for p in poses[-3:]], abs=0.11)
     scene_schema = jsonschema.Draft202012Validator(json.loads((DATA / "foxglove.SceneUpdate.json").read_text()))
     scenes = client.messages(subs["foxglove/scene"])
     assert 20 <= len(scenes) <= 40, len(scenes)  # FOXGLOVE_SCENE_HZ 10

@@ -1,7 +1,8 @@
 """Foxglove clients never hurt the lab: during a simulated live run (`lab up --sim`, the real
 router and services, tests/load/live.py), one WebSocket client that subscribes to every channel
 and stops reading (a 4 KiB receive buffer, full at once), twenty that connect at the same moment
-and read for a while, and one that reads the box's pose throughout. The run is held against
+and read for a while, and one that reads the box's pose throughout (as published and as
+foxglove.PoseInFrame, held to Foxglove's official schema). The run is held against
 the quiet run of the same seed with the bridge idle (check_unharmed: metrics within 5 %, no
 later, no stale stop, command age p99); the reading client keeps receiving at the bus's rate;
 the stalled client loses its own oldest messages (sequence gaps once it reads again), and the
@@ -26,6 +27,7 @@ from tests.foxglove.client import SUBPROTOCOL, FoxgloveClient, open_client
 from tests.load.live import check_unharmed, run_live
 
 SCENE_SCHEMA = Path(__file__).parent / "data" / "foxglove.SceneUpdate.json"
+POSE_IN_FRAME_SCHEMA = Path(__file__).parents[1] / "data" / "foxglove" / "foxglove.PoseInFrame.json"
 RCVBUF = 4096
 CROWD = 20
 POSE_HZ = 12.0
@@ -81,6 +83,8 @@ class Clients:
         self.errors: list[str] = []
         self.reader_times: list[float] = []
         self.reader_lost: int | None = None
+        self.reader_poses: list[dict] = []
+        self.reader_in_frame: list[tuple[float, dict]] = []  # (received, foxglove.PoseInFrame)
         self.last_scene: dict | None = None
         self.crowd_frames: list[int] = []
         self.rss: list[float] = []
@@ -122,8 +126,8 @@ class Clients:
         """Reads the box's pose and the scene until the lab stops (and the bridge with it)."""
         with open_client(self.url, self.ca) as ws:
             client = FoxgloveClient(ws)
-            client.read_until(lambda: {"lab/pose/box", "foxglove/scene"} <= set(client.channels), 20)
-            client.subscribe("lab/pose/box", "foxglove/scene")
+            client.read_until(lambda: {"lab/pose/box", "foxglove/scene", "foxglove/pose/box"} <= set(client.channels), 20)
+            client.subscribe("lab/pose/box", "foxglove/scene", "foxglove/pose/box")
             try:
                 while not self.stop.is_set():
                     client.read_for(0.5)
@@ -131,6 +135,8 @@ class Clients:
                 pass
             self.reader_times = [r for _t, _p, r in client.frames_of("lab/pose/box")]
             self.reader_lost = pose_gaps(client)[1]
+            self.reader_poses = [json.loads(p) for _t, p, _r in client.frames_of("lab/pose/box")]
+            self.reader_in_frame = [(r, json.loads(p)) for _t, p, r in client.frames_of("foxglove/pose/box")]
             scenes = client.frames_of("foxglove/scene")
             self.last_scene = json.loads(scenes[-1][1]) if scenes else None
 
@@ -192,6 +198,17 @@ def test_a_stalled_client_and_twenty_at_once_hurt_nobody(quiet, tmp_path, monkey
           f"crowd frames {min(clients.crowd_frames)}–{max(clients.crowd_frames)}; bridge RSS {clients.rss[:1]} → "
           f"max {max(clients.rss, default=0):.1f} MB")
     assert len(times) / span >= 0.8 * POSE_HZ and max(gaps) < 1.0 and clients.reader_lost == 0
+
+    # the box's pose as Foxglove's own type, at the bus's rate, one for each clusterbus pose
+    in_frame = clients.reader_in_frame
+    official = jsonschema.Draft202012Validator(json.loads(POSE_IN_FRAME_SCHEMA.read_text()))
+    for _r, msg in in_frame:
+        official.validate(msg)
+    received = [r for r, _m in in_frame]
+    assert len(in_frame) / (received[-1] - received[0]) >= 0.8 * POSE_HZ, len(in_frame)
+    assert max(b - a for a, b in zip(received, received[1:])) < 1.0 and abs(len(in_frame) - len(times)) <= 2
+    position = in_frame[-1][1]["pose"]["position"]
+    assert (position["x"], position["y"]) in [(p["x_m"], p["y_m"]) for p in clients.reader_poses[-3:]]  # the lab's own
 
     # the scene of a simulated run, as the reading client last saw it
     jsonschema.Draft202012Validator(json.loads(SCENE_SCHEMA.read_text())).validate(clients.last_scene)
