@@ -6,7 +6,7 @@
 #   ops/docker/fetch-wheels.sh [DIR]     default DIR: build/wheels
 #
 # Wheels are for CPython 3.11 on this host's platform (the image's Python and architecture);
-# pip's cache makes a second run fast. Needs a Python with pip (PYTHON, default python3) and PyPI.
+# pip's cache makes a second run fast. Needs a Python 3.8+ with pip (PYTHON, default python3) and PyPI.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 dest="${1:-$root/build/wheels}"
@@ -16,9 +16,15 @@ log() { echo "fetch-wheels: $*" >&2; }
 mkdir -p "$dest"
 reqs="$dest/requirements.txt"
 "$py" - "$root/pyproject.toml" >"$reqs" <<'PY'
-import sys, tomllib
-with open(sys.argv[1], "rb") as f:
-    print("\n".join(tomllib.load(f)["project"]["dependencies"]))
+import re, sys
+text = open(sys.argv[1], encoding="utf-8").read()
+try:
+    import tomllib  # Python 3.11+
+    deps = tomllib.loads(text)["project"]["dependencies"]
+except ImportError:  # an older host Python (Ubuntu 22.04's 3.10): the list is plain quoted strings
+    block = re.search(r"^dependencies = \[(.*?)^\]", text, re.M | re.S).group(1)
+    deps = re.findall(r'"([^"]+)"', block)
+print("\n".join(deps))
 PY
 # Binary wheels only, for the image's interpreter whatever the host's Python is.
 log "pip download $(paste -sd' ' "$reqs") -c constraints.txt -> $dest"

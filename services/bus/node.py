@@ -654,6 +654,9 @@ def run_service(
     env = os.environ if env is None else env
     with exit_on_bad_settings(name):
         logging.basicConfig(level=env_log_level(env), format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    # zenoh's own warnings (a router refusing us, a certificate rejected) reach the service's
+    # log, which is the container's; RUST_LOG overrides
+    zenoh.init_log_from_env_or("warn")
     _die_with_launcher(env)
     with exit_on_bad_settings(name):
         bus = bus if bus is not None else BusSettings.from_env(env)

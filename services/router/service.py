@@ -93,8 +93,7 @@ def _resolves(host: str) -> bool:
 
 def main(env=None) -> int:
     env = os.environ if env is None else env
-    # zenoh's own warnings (a peer refused, a certificate rejected) reach the log; RUST_LOG overrides
-    zenoh.init_log_from_env_or("warn")
+    zenoh.init_log_from_env_or("warn")  # as run_service does, before the router's own session opens
     with exit_on_bad_settings("router"):
         router_bus = router_settings(env)
         router_bus.check_identity("router")

@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-IMAGE = os.environ.get("LAB_IMAGE", "clusterbus:latest")
+IMAGE = os.environ.get("LAB_IMAGE", "clusterbus-test:latest")  # never the lab's own clusterbus:* images
 
 
 class DockerError(AssertionError):

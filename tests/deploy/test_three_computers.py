@@ -11,6 +11,10 @@ sits on each computer's network as `devices` (the DART hub on the LAN for comput
 modem on computer 2's USB, the radio modem on computer 3's) and follows the circle of
 experiment 2, which never ends, so the robots push for the whole test.
 
+Computer 3 starts 30 s after the other two: meanwhile their routers say computer 3's name does
+not resolve (it has no container yet), and the rest of their services run; once it is up the
+lab comes together with no second `up`.
+
 Measured and printed (FAULT-TIMES line), each on the test's monotonic clock:
 - computer 3 cut off the LAN for 16 s (past zenoh's 10 s lease) -> the radio's stop frames
   (command TTL 0.5 s), and its router degraded naming both missing peers; healed -> moving
@@ -27,7 +31,6 @@ import json
 import socket
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 import zenoh
@@ -41,6 +44,7 @@ from tests.support.poll import wait_for
 
 DEPLOY = docker.ROOT / "ops" / "deploy"
 TTL_S = 0.5  # the controller's default command TTL (CONTROL_TTL_S)
+LATE_S = 30.0  # computer 3 is started this long after the other two
 CUT_S = 16.0  # computer 3's time off the LAN: past zenoh's 10 s lease, so its links close and must come back
 CIRCLE = {"kind": "circle", "center": [0.0, 0.0], "radius_m": 2.5, "clockwise": True}
 COMPUTERS = {
@@ -162,13 +166,23 @@ def statuses(node: Node, selector: str, timeout_s: float) -> list[ServiceStatus]
     return out
 
 
-def router_peers(node: Node, host: str, lacking: str | None) -> str | bool:
+def join_lan(project: docker.Project, n: int, lan: str) -> str:
+    """Computer ``n``'s router onto the LAN, as the name the others dial; its container."""
+    router = wait_for(lambda: project.containers("router"), 120, f"computer {n}'s router container", 0.2)[0]
+    docker.run(["docker", "network", "connect", "--alias", f"computer{n}", lan, router], timeout=60)
+    return router
+
+
+def router_peers(node: Node, host: str, lacking: str | None, said: list[str] | None = None) -> str | bool:
     """The peers line of the router in container ``host`` once it contains ``lacking``
-    (degraded), or True once that router is ok with no such line (``lacking`` None)."""
+    (degraded), or True once that router is ok with no such line (``lacking`` None). What it
+    said each time goes into ``said``."""
     for status in statuses(node, "service/router/status", 1.0):
         if status.detail.get("host") != host:
             continue
         line = status.detail.get("peers")
+        if said is not None:
+            said.append(f"{status.health}, {status.detail.get('linked_routers')} linked: {line}")
         if lacking is None and status.health == "ok" and line is None:
             return True
         if lacking is not None and status.health == "degraded" and line and lacking in line:
@@ -222,35 +236,49 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
     try:
         docker.run(["docker", "network", "create", "--label", f"clusterbus.test={base}", lan], timeout=60)
         started = time.monotonic()
-        # `up` waits for each dependency to be healthy, and the drivers are healthy only once
-        # their devices answer: so the LAN and the devices are wired in while the ups run.
-        # (`up --no-start` first would be simpler, but Compose v1 then waits forever on the
-        # one-shot `recordings` that it does not start.)
-        with ThreadPoolExecutor(3) as pool:
-            ups = [pool.submit(p, "up", "-d", timeout=420) for p in projects.values()]
-            routers = {n: wait_for(lambda n=n: projects[n].containers("router"), 120, f"computer {n}'s router container", 0.2)[0]
-                       for n in COMPUTERS}
-            for n, router in routers.items():
-                docker.run(["docker", "network", "connect", "--alias", f"computer{n}", lan, router], timeout=60)
-            # the simulator joins the bus through computer 2's router, by the LAN name its
-            # certificate carries (`router` would be ambiguous on three networks)
-            docker.run(["docker", "run", "-d", "--name", devices, "--init", "--label", f"clusterbus.test={base}",
-                        "--network", f"{base}2_default", "--network-alias", "devices",
-                        "-v", f"{bundles['devices']}:/certs:ro",
-                        "-e", "LAB_SERVICE=sim", "-e", "SIM_HOST=0.0.0.0", "-e", "SIM_SCENARIO=circle",
-                        "-e", "SIM_SEED=1", "-e", "ZENOH_CONNECT=tcp/computer2:7447", image], timeout=60)
-            for n in (1, 3):
-                docker.run(["docker", "network", "connect", "--alias", "devices", f"{base}{n}_default", devices],
-                           timeout=60)
-            docker.run(["docker", "network", "connect", lan, devices], timeout=60)
-            for up in ups:
-                up.result()
+        # Computers 1 and 2 first, computer 3 LATE_S later. Nothing waits for another
+        # container's health, so `up` returns once the containers run; the LAN and the
+        # devices are wired in after.
+        routers = {}
+        for n in (1, 2):
+            projects[n]("up", "-d", timeout=420)
+            routers[n] = join_lan(projects[n], n, lan)
+        # the simulator joins the bus through computer 2's router, by the LAN name its
+        # certificate carries (`router` would be ambiguous on three networks)
+        docker.run(["docker", "run", "-d", "--name", devices, "--init", "--label", f"clusterbus.test={base}",
+                    "--network", f"{base}2_default", "--network-alias", "devices",
+                    "-v", f"{bundles['devices']}:/certs:ro",
+                    "-e", "LAB_SERVICE=sim", "-e", "SIM_HOST=0.0.0.0", "-e", "SIM_SCENARIO=circle",
+                    "-e", "SIM_SEED=1", "-e", "ZENOH_CONNECT=tcp/computer2:7447", image], timeout=60)
+        docker.run(["docker", "network", "connect", "--alias", "devices", f"{base}1_default", devices], timeout=60)
+        docker.run(["docker", "network", "connect", lan, devices], timeout=60)
+        for n in (1, 2):
+            wait_listening(ports[n], timeout_s=120)
+        node1, node2 = (client(ports[n], ca) for n in (1, 2))
+        nodes += [node1, node2]
+        # while computer 3 is off, the other two run and their routers name what they lack
+        for n, node in ((1, node1), (2, node2)):
+            host = projects[n].inspect("router")[0]["Config"]["Hostname"]
+            line = wait_for(lambda node=node, host=host: router_peers(node, host, "computer3 does not resolve here"), 60,
+                            f"router {n} naming computer 3 as missing", 0.5)
+            print(f"router {n} while computer 3 is off: {line}")
+        projects[1].wait_healthy(("uwb",), timeout_s=240)
+        projects[2].wait_healthy(("force", "recorder"), timeout_s=240)
+        times["computers_1_2_up_s"] = time.monotonic() - started
+        time.sleep(max(0.0, LATE_S - (time.monotonic() - started)))
+
+        t_late = time.monotonic()
+        projects[3]("up", "-d", timeout=420)
+        routers[3] = join_lan(projects[3], 3, lan)
+        docker.run(["docker", "network", "connect", "--alias", "devices", f"{base}3_default", devices], timeout=60)
         for n, p in projects.items():
             p.wait_healthy(COMPUTERS[n], timeout_s=240)
-        print(f"\nthree computers healthy {time.monotonic() - started:.1f} s after `up`")
+        times["late_computer3_up_to_all_healthy_s"] = time.monotonic() - t_late
+        print(f"\nthree computers healthy {time.monotonic() - t_late:.1f} s after computer 3's `up`, "
+              f"{LATE_S:.0f} s after the others'")
 
-        node1, node2, node3 = (client(ports[n], ca) for n in (1, 2, 3))
-        nodes += [node1, node2, node3]
+        node3 = client(ports[3], ca)
+        nodes.append(node3)
         router_links = wait_for(lambda: (lambda links: links if sorted(links.values()) == [2, 2, 2] else None)(
             {s.detail["host"]: s.detail.get("linked_routers") for s in statuses(node2, "service/router/status", 2.0)}), 30,
             "every router linked to the other two", 0.2)
@@ -267,7 +295,12 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         times["cut_to_stop_s"] = radio.first_after(t_cut, moving=False, timeout_s=10)
         watchdog["cut"] = radio.first_stops(t_cut)
         host3 = projects[3].inspect("router")[0]["Config"]["Hostname"]
-        lacking = wait_for(lambda: router_peers(node3, host3, "linked to 0 of 2"), 30, "router 3 saying it lacks both peers", 0.5)
+        said: list[str] = []  # what router 3 said meanwhile
+        try:
+            lacking = wait_for(lambda: router_peers(node3, host3, "linked to 0 of 2", said), 60,
+                               "router 3 saying it lacks both peers", 0.5)
+        finally:
+            print(f"router 3 during the cut said: {list(dict.fromkeys(said))}")
         times["cut_to_router3_degraded_s"] = time.monotonic() - t_cut
         print(f"computer 3's router while cut off: {lacking}")
         time.sleep(max(0.0, CUT_S - (time.monotonic() - t_cut)))
