@@ -42,7 +42,7 @@ def refusal(bus: BusSettings, key: str, *, ask: bool = False) -> str | None:
     identity ``bus`` presents, or None when it passes (or the bus is plain)."""
     import schemas
     from services.identity import check_identity
-    from services.router.acl import may_ask, may_put, writers_of
+    from services.acl import may_ask, may_put, writers_of
 
     if not bus.secure:
         return None

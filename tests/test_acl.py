@@ -18,7 +18,7 @@ import zenoh
 import schemas
 from ops.launcher import free_port
 from ops.registry import SERVICES
-from services.router.acl import EVERY_IDENTITY, access_control, may_put, writers_of, writers_table
+from services.acl import EVERY_IDENTITY, access_control, may_put, writers_of, writers_table
 
 ROOT = Path(__file__).resolve().parent.parent
 TOPICS = schemas.topics()
@@ -231,7 +231,7 @@ def test_topics_toml_names_the_services_the_launcher_starts():
 
 def test_docs_hold_the_generated_writers_table():
     assert writers_table(TOPICS) in (ROOT / "docs" / "bus.md").read_text(encoding="utf-8"), (
-        "docs/bus.md's 'Who may write' table differs from topics.toml; paste services.router.acl.writers_table(topics())")
+        "docs/bus.md's 'Who may write' table differs from topics.toml; paste services.acl.writers_table(topics())")
 
 
 # --- a real router with mutual TLS and the generated ACL ---------------------------------------

@@ -70,9 +70,10 @@ def shared_sources() -> list[Path]:
 
 
 def test_the_tree_has_the_services_and_shared_modules_this_test_speaks_of():
-    assert SERVICE_PACKAGES == {"controller", "force", "radio", "recorder", "router", "sim", "uwb"}
+    assert SERVICE_PACKAGES == {"console", "controller", "force", "foxglove", "radio", "recorder", "router", "sim", "uwb"}
     shared = {module_name(p) for p in shared_sources()}
-    assert {"services.bus.node", "services.serial_link", "services.estop", "services.recordings"} <= shared
+    assert {"services.bus.node", "services.serial_link", "services.estop", "services.recordings", "services.acl",
+            "services.scene"} <= shared
 
 
 @pytest.mark.parametrize("service", sorted(SERVICE_PACKAGES))

@@ -1,7 +1,7 @@
 """Who may do what on the console. People log in with a password the lab set for them (a file of
 `name:role:scrypt$N$r$p$salt$hash` lines, hashed with `hashlib.scrypt`); a login lasts a while
 as a session token; what a person may do follows the roles of the bus, through the very rules
-the routers' access control is generated from (`may_put`, `may_ask` of services/router/acl.py):
+the routers' access control is generated from (`may_put`, `may_ask` of services/acl.py):
 an operator may release the e-stop, put a path or gains, tare a plate and start or stop a
 recording; a viewer, or anyone not logged in, may engage the e-stop and watch.
 
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 from schemas import Topic
 from services.identity import NAME, PERSON_ROLES
-from services.router.acl import may_ask, may_put
+from services.acl import may_ask, may_put
 
 SCRYPT = {"n": 2 ** 14, "r": 8, "p": 1}  # 16 MiB and ~50 ms a check: OWASP's scrypt floor
 MAX_PASSWORD = 1024

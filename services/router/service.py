@@ -38,12 +38,12 @@ def router_settings(env) -> BusSettings:
 
 
 def lab_access_control(bus: BusSettings) -> dict:
-    """Deny by default, the rest from topics.toml (services/router/acl.py), for the services and
+    """Deny by default, the rest from topics.toml (services/acl.py), for the services and
     for the people whose valid certificates (their keys need not be here) are in the lab's
     directory when the router starts (a person issued later is let in by a router restart)."""
     from schemas import services, tools, topics
     from services.identity import list_identities
-    from services.router.acl import access_control
+    from services.acl import access_control
 
     people = [p for p in list_identities(bus.certs_dir, need_keys=False) if p.problem is None]
     return access_control(topics(), services=services(), tools=tools(), prefix=bus.prefix,

@@ -10,7 +10,7 @@ import pytest
 import schemas
 from services.console import auth
 from services.console.passwd import set_password
-from services.router.acl import access_control, may_put, writers_of
+from services.acl import access_control, may_put, writers_of
 from tests.test_acl import allowed
 
 TOPICS = schemas.topics()

@@ -10,7 +10,7 @@ from cryptography import x509
 from cryptography.x509.verification import PolicyBuilder, Store
 
 from services import identity
-from services.router.acl import MESSAGES
+from services.acl import MESSAGES
 from tests.test_acl import ACL, TOPICS, allowed, concrete
 
 
