@@ -158,12 +158,19 @@ def _sim(d: dict, row: dict) -> list[str]:
     return facts
 
 
+def _foxglove(d: dict, row: dict) -> list[str]:
+    if d.get("url"):
+        return [f"serving {d['url']}", f"{d['channels']} channels" if "channels" in d else ""]
+    return [d["problem"]] if d.get("problem") else []  # a port in use: where it cannot serve
+
+
 # service -> the facts of its status detail that `lab status` shows on its line
 FACTS: dict[str, Callable[[dict, dict], list[str]]] = {
     "controller": _controller,
     "radio": _radio,
     "uwb": _device,
     "force": _device,
+    "foxglove": _foxglove,
     "recorder": _recorder,
     "router": _router,
     "sim": _sim,

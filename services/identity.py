@@ -365,10 +365,11 @@ def bundle(ca_dir: Path, out: Path, names: Iterable[str], *, hosts: Iterable[str
            now: dt.datetime | None = None) -> list[Identity]:
     """Copy into ``out`` what another machine (or container) needs to join the bus as ``names``:
     the CA's certificate — never its key — and each identity's certificate and key, each checked
-    in ``ca_dir`` first. With ``hosts`` (that machine's names and addresses), `router` is
-    issued anew into the bundle, CN router as ever, naming those hosts beside loopback and
-    `router`: each lab computer's router is dialled by its own host name. ``ca_dir``'s own
-    router identity is left as it is. Files already in ``out`` under those names are replaced;
+    in ``ca_dir`` first. With ``hosts`` (that machine's names and addresses), `router` and the
+    DIALLED_SERVICES are issued anew into the bundle, each CN as ever, naming those hosts beside
+    loopback (and `router` the router): each lab computer's router, and computer 2's foxglove
+    bridge (wss://lab-pc2:8765), are dialled by that computer's host name. ``ca_dir``'s own
+    identities are left as they are. Files already in ``out`` under those names are replaced;
     ``out`` also gets a ``.gitignore`` of everything, since it holds keys. Returns the
     identities as checked in ``out``."""
     import shutil
@@ -383,25 +384,26 @@ def bundle(ca_dir: Path, out: Path, names: Iterable[str], *, hosts: Iterable[str
     if key_path(out, CA_NAME).exists():
         raise IdentityError(f"{key_path(out, CA_NAME)}: a CA key is there; a bundle goes to a directory without one")
     hosts = [h for h in hosts or () if h]
-    fresh_router = bool(hosts) and "router" in names
+    fresh = [n for n in names if hosts and (n == "router" or n in DIALLED_SERVICES)]
     for name in names:
-        if not (fresh_router and name == "router"):
+        if name not in fresh:
             check_identity(ca_dir, name, now=now)
-    load_ca(ca_dir, with_key=fresh_router)  # a CA that can sign, before anything is written
+    load_ca(ca_dir, with_key=bool(fresh))  # a CA that can sign, before anything is written
     _ensure_dir(out)
     write_atomically(cert_path(out, CA_NAME), cert_path(ca_dir, CA_NAME).read_bytes(), 0o644)
     for name in names:
-        if not (fresh_router and name == "router"):
+        if name not in fresh:
             _copy_identity(ca_dir, out, name)
-    if fresh_router:
+    if fresh:
         # issue() signs in the directory holding the CA: a private scratch directory beside it,
-        # with links to the CA's files, keeps the CA's router identity and its key where they are
+        # with links to the CA's files, keeps the CA's own identities and their keys where they are
         scratch = Path(tempfile.mkdtemp(prefix=".bundle-", dir=ca_dir))
         try:
             for path in (cert_path(ca_dir, CA_NAME), key_path(ca_dir, CA_NAME)):
                 (scratch / path.name).symlink_to(path.resolve())
-            issue(scratch, "router", "service", hosts=router_hosts(hosts[0], hosts[1:]), now=now)
-            _copy_identity(scratch, out, "router")
+            for name in fresh:
+                issue(scratch, name, "service", hosts=identity_hosts(name, hosts[0], hosts[1:]), now=now)
+                _copy_identity(scratch, out, name)
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
     ignore = out / ".gitignore"

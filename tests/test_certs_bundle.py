@@ -1,10 +1,11 @@
 """`lab certs bundle`: what a lab computer (or the compose volume) is given — which identities
 (read from ops/deploy/computerN.yaml), the CA's certificate and never its key, modes 0600/0644,
-and a router certificate of its own naming that computer, checked with `cryptography`'s X.509
+and a router (and foxglove bridge) certificate of its own naming that computer, checked with `cryptography`'s X.509
 verifier against the lab CA. Real certificates in temporary directories; no bus."""
 
 from __future__ import annotations
 
+import ipaddress
 import stat
 from pathlib import Path
 
@@ -77,8 +78,9 @@ def test_a_computer_bundle_holds_its_identities_and_never_the_ca_key(ca, tmp_pat
     for n in names:
         assert _mode(identity.key_path(out, n)) == 0o600 and _mode(identity.cert_path(out, n)) == 0o644
         assert identity.check_identity(out, n).name == n
-    for n in names[1:]:  # copies, byte for byte
-        assert identity.key_path(out, n).read_bytes() == identity.key_path(ca, n).read_bytes()
+    for n in names:  # copies, byte for byte, but those issued for this computer
+        same = identity.key_path(out, n).read_bytes() == identity.key_path(ca, n).read_bytes()
+        assert same == (n != "router" and n not in identity.DIALLED_SERVICES), n
     assert (out / ".gitignore").read_text().splitlines()[-1] == "*"
     assert not list(ca.glob(".bundle-*")), "the scratch directory is removed"
 
@@ -98,6 +100,20 @@ def test_the_bundled_router_names_its_computer_and_the_ca_router_is_untouched(ca
         PolicyBuilder().store(store).build_server_verifier(x509.DNSName("issuer")).verify(router, [])
     with pytest.raises(VerificationError):  # ... and the CA directory's router does not name lab-pc1
         PolicyBuilder().store(store).build_server_verifier(x509.DNSName("lab-pc1")).verify(_cert(ca, "router"), [])
+
+
+def test_the_bundled_foxglove_bridge_names_its_computer(ca, tmp_path):
+    """wss://lab-pc2:8765 from another machine on the LAN checks against the lab CA."""
+    out = tmp_path / "pc2"
+    identity.bundle(ca, out, ["router", "foxglove"], hosts=["lab-pc2", "192.168.1.12"])
+    bridge = _cert(out, "foxglove")
+    assert bridge.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)[0].value == "foxglove"  # its identity
+    assert identity.check_identity(out, "foxglove").role == identity.check_identity(ca, "foxglove").role
+    store = Store([_cert(ca, "ca")])
+    for host in (x509.DNSName("lab-pc2"), x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("192.168.1.12"))):
+        PolicyBuilder().store(store).build_server_verifier(host).verify(bridge, [])
+    with pytest.raises(VerificationError):  # the CA machine's name is not this computer's
+        PolicyBuilder().store(store).build_server_verifier(x509.DNSName("issuer")).verify(bridge, [])
 
 
 def test_without_hosts_the_router_is_copied(ca, tmp_path):

@@ -22,6 +22,7 @@ import pytest
 import websockets
 
 from ops.launcher import free_port
+from ops.status import summary
 from schemas import codec, schema_text
 from schemas.messages import Force, Pose2D, ServiceStatus
 from tests.foxglove.client import FoxgloveClient, open_client
@@ -117,6 +118,8 @@ def test_a_real_client_sees_the_lab_live(bridge):
     (_key, status), = lab.client(who="viewer").get("service/foxglove/status", ServiceStatus)
     assert status.counters["published"] == 0 and status.detail["url"] == f"wss://127.0.0.1:{port}"
     assert status.detail["bridged"] >= len(poses) and status.detail["bad_payload"] == 0
+    assert summary({"service": "foxglove", "detail": status.detail}, 80).startswith(  # `lab status`'s what-column
+        f"serving wss://127.0.0.1:{port}; ")
 
 
 def test_a_port_in_use_leaves_the_bridge_degraded_until_it_is_free(lab):

@@ -182,6 +182,7 @@ def test_a_stalled_client_and_twenty_at_once_hurt_nobody(quiet, tmp_path, monkey
         clients.stop.set()
         clients.thread.join(30)
     assert not clients.errors, clients.errors
+    assert f"lab       | Foxglove: wss://127.0.0.1:{port} (docs/services/foxglove.md)\n" in run.log  # `lab up --sim` says where
     check_unharmed(run, quiet)
     # The recorder lost nothing in runs at a load average of 3-5 here; at 6-11 (the machine's two
     # cores shared with other builds) it lost ~0.1 % of its poses, and so did quiet runs at times.
