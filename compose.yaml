@@ -3,7 +3,8 @@
 #   docker compose up            (or `docker-compose up`: Compose v1 1.29 and the v2 plugin)
 #
 # router, recorder, sim (the devices: UWB hub, force modem and radio link over TCP), uwb, force,
-# radio, controller and foxglove (the live view, wss://127.0.0.1:8765), each a container of the
+# radio, controller, foxglove (the live view, wss://127.0.0.1:8765) and console (the lab's web
+# page, https://127.0.0.1:8080), each a container of the
 # one image (definitions in ops/deploy/services.yaml), started in dependency order as each
 # becomes healthy; then `path` puts experiment 1's path and the cluster pushes the box.
 # Recordings land in ./recordings (LAB_RECORDINGS). The router is published on 127.0.0.1:7447
@@ -75,6 +76,13 @@ services:
 
   foxglove:
     extends: {file: ops/deploy/services.yaml, service: foxglove}
+    depends_on:
+      router: {condition: service_healthy}
+
+  console:
+    extends: {file: ops/deploy/services.yaml, service: console}
+    volumes:
+      - ${LAB_RECORDINGS:-./recordings}:/recordings:ro
     depends_on:
       router: {condition: service_healthy}
 

@@ -41,8 +41,8 @@ def refusal(bus: BusSettings, key: str, *, ask: bool = False) -> str | None:
     """Why the access control drops a put on (``ask``: a get of) the relative ``key`` by the
     identity ``bus`` presents, or None when it passes (or the bus is plain)."""
     import schemas
-    from services.identity import check_identity
     from services.acl import may_ask, may_put, writers_of
+    from services.identity import check_identity
 
     if not bus.secure:
         return None

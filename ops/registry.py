@@ -21,7 +21,7 @@ SERVICES: dict[str, str] = {
 # What `lab up` starts after the router, in this order (sensors before the consumers that need
 # them). `lab up --sim` starts the simulator first and points the device links at it; without
 # it the device services look for their hardware and report degraded until it answers.
-LAB_UP: tuple[str, ...] = ("uwb", "force", "controller", "radio", "recorder", "foxglove")
+LAB_UP: tuple[str, ...] = ("uwb", "force", "controller", "radio", "recorder", "foxglove", "console")
 
 
 def service_main(name: str):

@@ -39,7 +39,7 @@ def _mode(path: Path) -> int:
 
 def test_each_computer_runs_what_its_compose_file_says():
     assert lab_computers() == {"computer1": ["router", "uwb"],
-                               "computer2": ["router", "force", "controller", "recorder", "foxglove"],
+                               "computer2": ["router", "force", "controller", "recorder", "foxglove", "console"],
                                "computer3": ["router", "radio"]}
     # one-shots have no identity; a service's name counts only from an `extends` of services.yaml
     text = (DEPLOY / "computer2.yaml").read_text()
@@ -159,6 +159,7 @@ def test_the_command_says_what_it_needs(ca, tmp_path, capsys, monkeypatch):
     assert "the bundle has no router" in capsys.readouterr().err
     assert main(["certs", "bundle", "computer2", "--host", "lab-pc2", "--out", str(tmp_path / "pc2")]) == 0
     printed = capsys.readouterr().out
-    assert "bundled router, force, controller, recorder, foxglove, operator, viewer" in printed and "PRIVATE KEY" not in printed
-    assert sorted(p.stem for p in (tmp_path / "pc2").glob("*.key")) == ["controller", "force", "foxglove", "operator",
-                                                                        "recorder", "router", "viewer"]
+    assert "bundled router, force, controller, recorder, foxglove, console, operator, viewer" in printed
+    assert "PRIVATE KEY" not in printed
+    assert sorted(p.stem for p in (tmp_path / "pc2").glob("*.key")) == ["console", "controller", "force", "foxglove",
+                                                                        "operator", "recorder", "router", "viewer"]

@@ -1,6 +1,8 @@
 # Lab computer 2: its router, force (the XBee base modem on a USB serial port), the controller,
 # the recorder (recordings in the checkout's ./recordings unless LAB_RECORDINGS says) and the
-# foxglove live view (wss:// on this computer's loopback, port 8765, unless LAB_FOXGLOVE_BIND).
+# foxglove live view (wss:// on this computer's loopback, port 8765, unless LAB_FOXGLOVE_BIND) and
+# the console, the lab's web page (https:// on its loopback, port 8080, unless LAB_CONSOLE_BIND),
+# here beside the recordings it lists.
 #
 #   docker compose -f ops/deploy/computer2.yaml --env-file ops/deploy/computer2.env up -d
 #
@@ -67,6 +69,14 @@ services:
   foxglove:
     extends: {file: services.yaml, service: foxglove}
     volumes: [*certs]
+    depends_on:
+      router: {condition: service_started}
+
+  console:
+    extends: {file: services.yaml, service: console}
+    volumes:
+      - *certs
+      - ${LAB_RECORDINGS:-../../recordings}:/recordings:ro
     depends_on:
       router: {condition: service_started}
 

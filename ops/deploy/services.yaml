@@ -123,6 +123,24 @@ services:
     ports:
       - "${LAB_FOXGLOVE_BIND:-127.0.0.1}:${LAB_FOXGLOVE_PORT:-8765}:8765"
 
+  # The lab console (docs/services/console.md): the web page on port 8080 of its container,
+  # published on the host's loopback unless LAB_CONSOLE_BIND opens it wider. Log-ins need a
+  # password file (CONSOLE_PASSWORDS, a path inside the container; unset: log-ins are off, the
+  # e-stop button still works); the recordings are mounted read-only by the file that uses it.
+  console:
+    <<: *client
+    environment:
+      LAB_SERVICE: console
+      ZENOH_CONNECT: tcp/router:7447
+      LAB_PREFIX: ${LAB_PREFIX:-lab}
+      LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
+      LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
+      LAB_CERTS_DIR: /certs
+      CONSOLE_HOST: 0.0.0.0   # inside the container: the port mapping below decides who reaches it
+      CONSOLE_PASSWORDS: ${LAB_CONSOLE_PASSWORDS:-}
+    ports:
+      - "${LAB_CONSOLE_BIND:-127.0.0.1}:${LAB_CONSOLE_PORT:-8080}:8080"
+
   recorder:
     <<: *client
     # Writes the bind-mounted recordings directory as LAB_UID:LAB_GID (the image's user, 1000,

@@ -20,8 +20,8 @@ from collections import deque
 from dataclasses import dataclass
 
 from schemas import Topic
-from services.identity import NAME, PERSON_ROLES
 from services.acl import may_ask, may_put
+from services.identity import NAME, PERSON_ROLES
 
 SCRYPT = {"n": 2 ** 14, "r": 8, "p": 1}  # 16 MiB and ~50 ms a check: OWASP's scrypt floor
 MAX_PASSWORD = 1024

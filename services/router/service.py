@@ -42,8 +42,8 @@ def lab_access_control(bus: BusSettings) -> dict:
     for the people whose valid certificates (their keys need not be here) are in the lab's
     directory when the router starts (a person issued later is let in by a router restart)."""
     from schemas import services, tools, topics
-    from services.identity import list_identities
     from services.acl import access_control
+    from services.identity import list_identities
 
     people = [p for p in list_identities(bus.certs_dir, need_keys=False) if p.problem is None]
     return access_control(topics(), services=services(), tools=tools(), prefix=bus.prefix,

@@ -8,9 +8,9 @@ from __future__ import annotations
 import pytest
 
 import schemas
+from services.acl import access_control, may_put, writers_of
 from services.console import auth
 from services.console.passwd import set_password
-from services.acl import access_control, may_put, writers_of
 from tests.test_acl import allowed
 
 TOPICS = schemas.topics()

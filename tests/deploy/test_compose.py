@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from importlib import metadata
 from pathlib import Path
@@ -24,11 +25,10 @@ from mcap.reader import make_reader
 
 from ops.launcher import free_port
 from schemas.messages import Pose2D
-from services import source_revision
 from services.bus import BusSettings, Node
 from tests.deploy import docker
 
-LAB_SERVICES = ("router", "recorder", "sim", "uwb", "force", "radio", "controller")
+LAB_SERVICES = ("router", "recorder", "sim", "uwb", "force", "radio", "controller", "foxglove", "console")
 PATH_Y_M = -5.0  # experiment 1: the line y = -5, pushed left to right
 ON_PATH_M = 0.3  # the thesis's settling band
 STAY_S = 5.0  # on the path this long, continuously, counts as reached
@@ -157,7 +157,8 @@ def test_docker_compose_up_runs_the_lab(compose, image, tmp_path):
     project = docker.Project(
         compose, docker.unique_name("lab"), [docker.ROOT / "compose.yaml"],
         env={"LAB_IMAGE": image, "LAB_ROUTER_PORT": str(port), "LAB_RECORDINGS": str(recordings),
-             "LAB_SESSION": "ci", "LAB_HOST_CERTS": str(people), "LAB_FOXGLOVE_PORT": str(free_port())},
+             "LAB_SESSION": "ci", "LAB_HOST_CERTS": str(people), "LAB_FOXGLOVE_PORT": str(free_port()),
+             "LAB_CONSOLE_PORT": str(free_port())},
     )
     print(f"\n{' '.join(compose)} {docker.compose_version(compose)}; project {project.name}; router on 127.0.0.1:{port}")
     try:
@@ -176,8 +177,11 @@ def test_docker_compose_up_runs_the_lab(compose, image, tmp_path):
             {s: statuses[s]["config"]["bus"] for s in LAB_SERVICES}
         hosts = {statuses[s]["detail"]["host"] for s in LAB_SERVICES}
         assert len(hosts) == len(LAB_SERVICES), f"each service in its own container: hosts {hosts}"
-        built = f"{metadata.version('clusterbus')}+g{source_revision(docker.ROOT)}"  # built from this checkout
-        assert {statuses[s]["version"].removesuffix(".dirty") for s in LAB_SERVICES} == {built}, \
+        # the revision the image was built from (its label), in every service's version
+        revision = docker.run(["docker", "image", "inspect", "--format", '{{index .Config.Labels "clusterbus.revision"}}',
+                               image], timeout=30).stdout.strip()
+        assert re.fullmatch(r"[0-9a-f]{12}(\.dirty)?", revision), revision
+        assert {statuses[s]["version"] for s in LAB_SERVICES} == {f"{metadata.version('clusterbus')}+g{revision}"}, \
             {s: statuses[s]["version"] for s in LAB_SERVICES}
         took = refused(port, people)
         print("refused: " + ", ".join(f"{how} in {s * 1000:.0f} ms" for how, s in took.items()))

@@ -49,7 +49,7 @@ CUT_S = 16.0  # computer 3's time off the LAN: past zenoh's 10 s lease, so its l
 CIRCLE = {"kind": "circle", "center": [0.0, 0.0], "radius_m": 2.5, "clockwise": True}
 COMPUTERS = {
     1: ("router", "uwb"),
-    2: ("router", "force", "controller", "recorder"),
+    2: ("router", "force", "controller", "recorder", "foxglove", "console"),
     3: ("router", "radio"),
 }
 
@@ -220,7 +220,8 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         # the modems' URLs point at the simulator instead of /host/dev/serial/by-id/...
         "FORCE_SERIAL_URL": "socket://devices:5118", "RADIO_SERIAL_URL": "socket://devices:5119",
         "LAB_RECORDINGS": str(tmp_path / "recordings"),
-        "LAB_FOXGLOVE_PORT": str(free_port()),  # computer 2's live view, on the host's loopback
+        # computer 2's live view and web page, on the host's loopback
+        "LAB_FOXGLOVE_PORT": str(free_port()), "LAB_CONSOLE_PORT": str(free_port()),
         "LAB_SESSION": "faults",
         "CONTROL_PATH": json.dumps(CIRCLE),
     }
