@@ -511,7 +511,9 @@ class Node:
         locked: bool = True,
     ) -> None:
         """Answer gets on ``rel_key``. ``handler(request)`` returns a message (answered on
-        ``rel_key``), an iterable of ``(relative_key, message)`` pairs, or raises QueryError."""
+        ``rel_key``), an iterable of ``(relative_key, message)`` pairs, or raises QueryError. A
+        message may come already encoded, as bytes the handler vouches for (the recorder's
+        history, spliced from payloads checked on arrival)."""
         prefix_len = len(self.settings.prefix) + 1
 
         def on_query(query: zenoh.Query) -> None:
@@ -529,7 +531,7 @@ class Node:
                     result = handler(request)
                 pairs = [(rel_key, result)] if codec.is_message(result) else list(result)
                 for k, msg in pairs:  # a reply travels with its get's QoS (zenoh 1.10 ignores a reply's own)
-                    query.reply(self.key(k), codec.encode(msg), encoding=JSON)
+                    query.reply(self.key(k), msg if isinstance(msg, bytes) else codec.encode(msg), encoding=JSON)
             except QueryError as exc:
                 query.reply_err(codec.error_payload(str(exc)), encoding=JSON)
             except Exception as exc:

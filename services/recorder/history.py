@@ -19,8 +19,6 @@ from datetime import datetime
 
 import orjson
 
-from schemas.messages import History
-
 # Python's cost of one buffered sample beyond its payload (bytes object, tuple, float, deque
 # slot), so the byte bound is close to the memory actually used.
 SAMPLE_OVERHEAD_BYTES = 120
@@ -189,9 +187,12 @@ def history_reply(
     now: float,
     buffered_from_t: float | None,
     budget_bytes: int = REPLY_BUDGET_BYTES,
-) -> History:
-    """The reply for one key: the window's samples, oldest first, cut to ``budget_bytes``
-    (then ``truncated`` and ``next_start_t`` tell the asker where to continue)."""
+) -> bytes:
+    """The reply for one key, encoded (a clusterbus.History.v1): the window's samples, oldest
+    first, cut to ``budget_bytes`` (then ``truncated`` and ``next_start_t`` tell the asker where
+    to continue). The recorded payloads go in as they are, never parsed: each was checked
+    against its schema when it arrived, and parsing a page and encoding it again was the whole
+    cost of a history query (11 ms a 0.9 MB page, time the recording lost)."""
     used = 0
     next_start = None
     kept = 0
@@ -201,18 +202,15 @@ def history_reply(
             next_start = received_t
             break
         kept += 1
-    # One parse of the whole page, not one per sample: a third of the time, and the recorded
-    # payloads are valid JSON (each was checked when it arrived).
-    messages = orjson.loads(b"[" + b",".join(p for _t, p in samples[:kept]) + b"]") if kept else []
-    out = [{"received_t": t, "message": m} for (t, _p), m in zip(samples, messages)]
-    return History(
-        t=now,
-        key=key,
+    envelope = orjson.dumps({
+        "t": now,
+        "key": key,
         # an open window is reported as what the buffer covers
-        start_t=window.start_t if math.isfinite(window.start_t) else (buffered_from_t if buffered_from_t is not None else now),
-        end_t=window.end_t if math.isfinite(window.end_t) else now,
-        samples=out,
-        truncated=next_start is not None,
-        next_start_t=next_start,
-        buffered_from_t=buffered_from_t,
-    )
+        "start_t": window.start_t if math.isfinite(window.start_t) else (buffered_from_t if buffered_from_t is not None else now),
+        "end_t": window.end_t if math.isfinite(window.end_t) else now,
+        "truncated": next_start is not None,
+        "next_start_t": next_start,
+        "buffered_from_t": buffered_from_t,
+    })
+    items = b",".join(b'{"received_t":' + orjson.dumps(t) + b',"message":' + payload + b"}" for t, payload in samples[:kept])
+    return envelope[:-1] + b',"samples":[' + items + b"]}"

@@ -21,7 +21,7 @@ from schemas import codec, key_matches
 from schemas.messages import ControlParams, Path, RecorderControl, RecorderSessions
 from services.bus import Node, QueryError, Request, run_service
 from services.recorder.core import Recorder, RecorderConfig, SessionError
-from services.recorder.history import REPLY_BUDGET_BYTES, History, WindowError, history_reply, parse_window
+from services.recorder.history import REPLY_BUDGET_BYTES, WindowError, history_reply, parse_window
 from services.recorder.lag import LagHistogram
 from services.recordings import replay_of
 
@@ -230,9 +230,9 @@ class _RecorderService:
             raise QueryError(f"not a clusterbus.RecorderControl.v1 payload: {exc}") from None
         return self.control(msg)
 
-    def on_history(self, request: Request) -> list[tuple[str, History]]:
-        """history/<key or pattern>?<window>: each matching key's recent messages. The window
-        is copied under the lock (references only) and decoded outside it."""
+    def on_history(self, request: Request) -> list[tuple[str, bytes]]:
+        """history/<key or pattern>?<window>: each matching key's recent messages, encoded. The
+        window is copied under the lock (references only) and spliced into the reply outside it."""
         recorder = self.recorder
         now = time.time()
         pattern = request.key[len("history/"):] if request.key.startswith("history/") else "**"

@@ -180,16 +180,20 @@ def test_history_has_an_overall_bound_and_the_largest_key_pays():
 
 def test_history_reply_is_a_valid_message_and_is_cut_to_its_budget():
     samples = [(100.0 + i, json.dumps({"t": 100.0 + i, "seq": i, "pad": "y" * 100}).encode()) for i in range(50)]
-    reply = history_reply("pose/box", samples, Window(-math.inf, math.inf), now=200.0, buffered_from_t=100.0,
-                          budget_bytes=1500)
-    assert isinstance(reply, History)
+    encoded = history_reply("pose/box", samples, Window(-math.inf, math.inf), now=200.0, buffered_from_t=100.0,
+                            budget_bytes=1500)
+    reply = codec.decode(History, encoded)  # valid against its schema
     assert reply.truncated and 5 <= len(reply.samples) < 50
     assert reply.next_start_t == samples[len(reply.samples)][0]
     assert [s["message"]["seq"] for s in reply.samples] == list(range(len(reply.samples)))
     assert reply.start_t == 100.0 and reply.end_t == 200.0
-    assert codec.decode(History, codec.encode(reply)) == reply  # valid against its schema
-    whole = history_reply("pose/box", samples, Window(90.0, 300.0), now=200.0, buffered_from_t=100.0)
+    assert [s["received_t"] for s in reply.samples] == [t for t, _p in samples[:len(reply.samples)]]
+    whole = codec.decode(History, history_reply("pose/box", samples, Window(90.0, 300.0), now=200.0, buffered_from_t=100.0))
     assert not whole.truncated and len(whole.samples) == 50 and whole.next_start_t is None
+    assert whole.start_t == 90.0 and whole.end_t == 300.0
+    assert [s["message"] for s in whole.samples] == [json.loads(p) for _t, p in samples]  # byte for byte, as recorded
+    empty = codec.decode(History, history_reply("pose/box", [], Window(90.0, 300.0), now=200.0, buffered_from_t=None))
+    assert empty.samples == [] and not empty.truncated and empty.buffered_from_t is None
 
 
 # --- names and rotation ----------------------------------------------------------------------
