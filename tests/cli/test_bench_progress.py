@@ -27,7 +27,7 @@ def _stand_in(job):
     return {"scenario": name, "controller": law, "seed": seed, "settle_time_s": 10.0 + seed,
             "rms_crosstrack_m": 0.1, "rms_crosstrack_settled_m": 0.02, "completed": True,
             "realtime_factor_cpu": 80.0, "max_force_n": 50.0, "pushing_from_s": 0.5, "formation_breaks": 0,
-            "reforming_s": 0.0}
+            "reforming_s": 0.0, "world_only_realtime_factor_cpu": 100.0}
 
 
 class _Threads(ThreadPoolExecutor):
@@ -44,6 +44,7 @@ def test_experiments_bench_prints_a_line_per_run_on_stderr(monkeypatch, capsys):
     out = capsys.readouterr()
     result = json.loads(out.out)  # stdout: one JSON object, nothing else
     assert result["runs"] == 12 and [r["seed"] for r in result["per_run"]][:3] == [1, 2, 3]  # in job order
+    assert result["realtime_factor_to_world_mean"] == 0.8  # each run against the world alone in its process
     lines = out.err.splitlines()
     assert len(lines) == 12
     assert all(re.fullmatch(rf"experiments: {i}/12 runs, \d+ s", line) for i, line in enumerate(lines, 1)), lines

@@ -64,8 +64,10 @@ def stalled_client(url: str, ca: Path) -> FoxgloveClient:
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
     sock.connect(("127.0.0.1", int(url.rsplit(":", 1)[1])))
+    # the handshake runs while the lab starts up, through a narrow window: give it the crowd's time
     ws = websockets.sync.client.connect(url, sock=sock, subprotocols=[SUBPROTOCOL], max_size=None, max_queue=1,
-                                        ssl=ssl.create_default_context(cafile=str(ca)), server_hostname="127.0.0.1")
+                                        ssl=ssl.create_default_context(cafile=str(ca)), server_hostname="127.0.0.1",
+                                        open_timeout=30.0)
     client = FoxgloveClient(ws)
     client.read_until(lambda: "lab/pose/box" in client.channels, 30)
     client.read_for(1.0)
@@ -124,7 +126,7 @@ class Clients:
 
     def _read_on(self) -> None:
         """Reads the box's pose and the scene until the lab stops (and the bridge with it)."""
-        with open_client(self.url, self.ca) as ws:
+        with open_client(self.url, self.ca, open_timeout=30.0) as ws:
             client = FoxgloveClient(ws)
             client.read_until(lambda: {"lab/pose/box", "foxglove/scene", "foxglove/pose/box"} <= set(client.channels), 20)
             client.subscribe("lab/pose/box", "foxglove/scene", "foxglove/pose/box")
