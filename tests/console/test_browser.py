@@ -196,6 +196,8 @@ def test_a_bad_login_is_refused_and_counted(live, page):
     browser.find_element("id", "login-password").send_keys("not her password")
     message = press(browser, "login")
     assert "bad name or password" in message
+    # the page hears the refusal first; the status says it once the console's loop has counted it
+    wait_for(lambda: console_status(live)["logins_refused"] == before + 1, 5, "the refusal counted in the status")
     assert console_status(live)["logins_refused"] == before + 1
     assert browser.find_element("id", "whoami").get_attribute("hidden") is not None
 

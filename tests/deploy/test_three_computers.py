@@ -298,8 +298,9 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         host3 = projects[3].inspect("router")[0]["Config"]["Hostname"]
         said: list[str] = []  # what router 3 said meanwhile
         try:
-            # "of 2": it lacks at least one; zenoh's gossip may find one peer again through the
-            # host's routing between Docker networks, so "0 of 2" is not promised
+            # "of 2": it lacks at least one. In one run it said "1 of 2" for the whole cut,
+            # though Docker's networks are isolated here: not understood, so "0 of 2" is not
+            # asserted
             lacking = wait_for(lambda: router_peers(node3, host3, " of 2 configured routers", said), 60,
                                "router 3 saying it lacks a peer", 0.5)
         finally:
