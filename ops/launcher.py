@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -30,10 +31,27 @@ from services.bus import BusSettings, Node
 STOP_GRACE_S = 3.0  # services promise to exit within 2 s of SIGTERM
 
 
+# Ports handed out below Linux's ephemeral range (32768-60999): a port the kernel picks for
+# bind(0) is also where outgoing connections take their source port, so a port chosen that way
+# can be taken by any client's connection before the service that was given it binds it.
+_PORTS = range(20000, 32768)
+_handed_out: set[int] = set()
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port that is free now, not one this process handed out before."""
+    rng = random.Random()
+    while True:
+        port = rng.choice(_PORTS)
+        if port in _handed_out:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _handed_out.add(port)
+        return port
 
 
 def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen | None = None) -> None:

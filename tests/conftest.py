@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from ops import CommandError
 from ops.launcher import Stack, free_port
 from ops.registry import SERVICES
 from services import identity
@@ -44,7 +45,10 @@ class Lab:
         """Start a service process and (by default) wait for its liveliness token."""
         child = self.stack.start(name, env, package=package)
         if wait:
-            self.stack.wait_alive([name])
+            try:
+                self.stack.wait_alive([name])
+            except CommandError as exc:  # the failure names why, not only who
+                raise CommandError(f"{exc}; the lab's log ends:\n{self.logs()[-3000:]}") from exc
         return child
 
     def client(self, name: str = "test-client", *, who: str | None = None, announce: bool = False) -> Node:

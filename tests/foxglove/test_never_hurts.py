@@ -30,6 +30,7 @@ SCENE_SCHEMA = Path(__file__).parent / "data" / "foxglove.SceneUpdate.json"
 POSE_IN_FRAME_SCHEMA = Path(__file__).parents[1] / "data" / "foxglove" / "foxglove.PoseInFrame.json"
 RCVBUF = 4096
 CROWD = 20
+CROWD_ATTEMPTS = 3
 POSE_HZ = 12.0
 STALL_S = 10.0  # the stalled client reads nothing this long, then reads on while the run goes on
 
@@ -89,6 +90,7 @@ class Clients:
         self.reader_in_frame: list[tuple[float, dict]] = []  # (received, foxglove.PoseInFrame)
         self.last_scene: dict | None = None
         self.crowd_frames: list[int] = []
+        self.crowd_retries = 0
         self.rss: list[float] = []
         self.cpu: list[tuple[float, float]] = []  # (monotonic, the bridge's CPU seconds)
         self.stalled: FoxgloveClient | None = None
@@ -153,12 +155,24 @@ class Clients:
         except websockets.exceptions.ConnectionClosed:
             pass
 
+    def _crowd_connect(self):
+        """Connects as Foxglove does: a handshake the bridge dropped is tried again (twenty at once
+        on a loaded 2-core machine lose one at times: the server closes before its HTTP reply)."""
+        for attempt in range(CROWD_ATTEMPTS):
+            try:
+                return open_client(self.url, self.ca, open_timeout=30.0)
+            except websockets.exceptions.InvalidMessage:
+                if attempt == CROWD_ATTEMPTS - 1:
+                    raise
+                self.crowd_retries += 1
+                time.sleep(0.5)
+
     def _crowd_member(self) -> None:
         try:
             # twenty TLS handshakes at once, in this one Python process on a busy 2-core machine;
             # each takes the small channels: twenty decoding the 20 kB scene 10 times a second
             # would be this test's own load on the lab's cores, not the bridge's
-            with open_client(self.url, self.ca, open_timeout=30.0) as ws:
+            with self._crowd_connect() as ws:
                 client = FoxgloveClient(ws)
                 client.read_until(lambda: {"lab/pose/box", "lab/control/status"} <= set(client.channels), 20)
                 subs = client.subscribe("lab/pose/box", "lab/control/status")
@@ -198,7 +212,8 @@ def test_a_stalled_client_and_twenty_at_once_hurt_nobody(quiet, tmp_path, monkey
     (t0, c0), (t1, c1) = clients.cpu[0], clients.cpu[-1]
     print(f"\nbridge CPU {100 * (c1 - c0) / (t1 - t0):.1f} % of a core beside {CROWD + 2} clients; "
           f"reader: {len(times)} poses in {span:.1f} s ({len(times) / span:.1f} Hz), longest gap {max(gaps):.3f} s; "
-          f"crowd frames {min(clients.crowd_frames)}–{max(clients.crowd_frames)}; bridge RSS {clients.rss[:1]} → "
+          f"crowd frames {min(clients.crowd_frames)}–{max(clients.crowd_frames)} "
+          f"({clients.crowd_retries} handshakes tried again); bridge RSS {clients.rss[:1]} → "
           f"max {max(clients.rss, default=0):.1f} MB")
     assert len(times) / span >= 0.8 * POSE_HZ and max(gaps) < 1.0 and clients.reader_lost == 0
 
