@@ -213,6 +213,28 @@ class Contact:
     lever_m: float | None
 
 
+@message("clusterbus.Odometry.v1")
+@dataclass(slots=True, kw_only=True)
+class Odometry:
+    t: float
+    seq: int = 0  # stamped by the Publisher
+    robot: str
+    x_m: float  # the robot's odometry frame
+    y_m: float
+    theta_rad: float  # continuous within a segment
+    v_m_s: float
+    left_m_s: float
+    right_m_s: float
+    segment: int
+    jump: str | None  # start | gap | step; None continues the segment
+    moving: bool
+    stall_left: bool
+    stall_right: bool
+    bumpers: int
+    battery_v: float
+    sip_hex: str
+
+
 @message("clusterbus.ServiceStatus.v1")
 @dataclass(slots=True, kw_only=True)
 class ServiceStatus:

@@ -43,7 +43,8 @@ def growth_problems(old: dict, new: dict, where: str = "") -> list[str]:
 
 def test_the_release_snapshot_covers_every_schema_and_message_type():
     assert {p.name for p in OLD_SCHEMAS} <= {f"{n}.json" for n in schemas.schema_names()}
-    assert {m["schema"] for m in OLD_MESSAGES} == {type(m).SCHEMA for m in EXAMPLES}
+    old_types = {p.stem for p in OLD_SCHEMAS}  # a type added since the release has no old message
+    assert {m["schema"] for m in OLD_MESSAGES} == old_types <= {type(m).SCHEMA for m in EXAMPLES}
 
 
 @pytest.mark.parametrize("old_file", OLD_SCHEMAS, ids=lambda p: p.stem)
