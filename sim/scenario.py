@@ -27,7 +27,7 @@ from sim.firmware import FirmwareParams
 from sim.physics import BodyPose, PhysicsParams
 from sim.uwb_model import UwbParams
 
-CONTROLLERS = ("thesis", "best")
+CONTROLLERS = ("thesis", "best", "hybrid")
 
 
 class ScenarioError(ValueError):

@@ -347,28 +347,31 @@ class Controller:
         slots = inverse_position(desired)
         errors, head_errors = _slot_errors(slots, bth, r1, r2)
         pushing = self._choose_mode(errors, head_errors)
-        best = p.law == "best"
         lever1 = laws.lever_arm(r1.x_m, r1.y_m, bx, by, bth)
         lever2 = laws.lever_arm(r2.x_m, r2.y_m, bx, by, bth)
         v_ref = max(0.0, 0.5 * (self._v_prev[0] + self._v_prev[1]))  # what the box is being pushed at
         theta_d, psi, omega_cmd, torque = self._line_control(point, dt, pushing, bth, box_omega, v_ref, lever1, lever2)
         f_des = laws.allocate_forces(torque, p.force_nominal_n, lever1, lever2, p.force_min_n, p.force_max_n, p.lever_min_m)
 
-        if pushing:
-            motions = self._push_motions(desired, measured, bth, omega_cmd if best else box_omega, v_ref, r1, r2)
-            v_force = self._force_loop(f_des, f_meas, omega_cmd, lever1, lever2, dt)
-            selection = laws.PUSHING
+        if pushing and p.law == "hybrid":
+            loops, requests, selection = self._hybrid_push(desired, measured, bth, omega_cmd, f_des, f_meas, dt, r1, r2)
         else:
-            motions = self._approach_motions(slots, bth, r1, r2)
-            for pi in self._force_pi:
-                pi.reset()
-            v_force = [0.0, 0.0]
-            selection = laws.POSITIONING
-        loops = (
-            laws.LoopOutputs(motions[0].v_m_s, motions[0].omega_rad_s, v_force[0]),
-            laws.LoopOutputs(motions[1].v_m_s, motions[1].omega_rad_s, v_force[1]),
-        )
-        commands = self._commands(loops, selection, pushing, dt)
+            if pushing:
+                motions = self._push_motions(desired, measured, bth, omega_cmd if p.law == "best" else box_omega, v_ref, r1, r2)
+                v_force = self._force_loop(f_des, f_meas, omega_cmd, lever1, lever2, dt)
+                selection = laws.PUSHING
+            else:
+                motions = self._approach_motions(slots, bth, r1, r2)
+                for pi in self._force_pi:
+                    pi.reset()
+                v_force = [0.0, 0.0]
+                selection = laws.POSITIONING
+            loops = (
+                laws.LoopOutputs(motions[0].v_m_s, motions[0].omega_rad_s, v_force[0]),
+                laws.LoopOutputs(motions[1].v_m_s, motions[1].omega_rad_s, v_force[1]),
+            )
+            requests = [laws.select(loops[0], selection), laws.select(loops[1], selection)]
+        commands = self._commands(requests, pushing, dt)
 
         reason = self._push_reason(point) if pushing else self._approach_reason(errors, head_errors)
         self.mode, self.reason = ("pushing" if pushing else "approaching"), reason
@@ -402,7 +405,7 @@ class Controller:
         """The line controller: desired box heading θ_D, ψ, the cluster's turn-rate command
         (0 for the thesis law) and the torque on the box T_O."""
         p = self._params
-        if p.law == "best":
+        if p.law in ("best", "hybrid"):  # the hybrid law shares the best law's line controller
             contribution = self._crosstrack_i.step(point.crosstrack_m, dt if pushing else 0.0, p.k_i_ct, p.i_max_m, p.i_band_m)
             theta_d, psi = laws.best_line_heading(point.bearing_rad, point.crosstrack_m + contribution, p.lookahead_m, p.psi_max_rad)
             omega_ref = point.curvature_1_m * v_ref if p.curvature_ff else 0.0
@@ -422,23 +425,65 @@ class Controller:
     ) -> list[laws.RobotMotion]:
         """The position loop while pushing: cluster errors → cluster velocities → J⁻¹ → each
         robot's heading and ω, the formation moving with the box."""
+        cmd = self._push_cluster_rates(desired, measured, bth, w_ff, v_ref)
+        self._closing = [True, True]  # if the formation breaks, start from lined-up
+        return self._drive_pushers(measured, cmd, bth, w_ff, r1, r2)
+
+    def _push_cluster_rates(self, desired: ClusterVars, measured: ClusterVars, bth: float, w_ff: float, v_ref: float) -> ClusterVars:
+        """The cluster position loop's rates while pushing (global frame): the formation moving
+        with the box, and only the errors along the box fed back."""
         p = self._params
         c, s = math.cos(bth), math.sin(bth)
         # the formation moves with the box: centre velocity V·n̂ + ω × (c − b) = V·n̂ − r·ω·â
         v_push = max(v_ref, p.v_fwd_m_s)
         ff = ClusterVars(v_push * c + p.formation_r_m * w_ff * s, v_push * s - p.formation_r_m * w_ff * c, w_ff, 0.0, 0.0, 0.0)
-        cmd = laws.cluster_velocity_command(desired, measured, ff, p.k_cluster_xy, p.k_cluster_theta, p.k_cluster_d, (-s, c),
-                                            p.slot_deadband_m)
+        return laws.cluster_velocity_command(desired, measured, ff, p.k_cluster_xy, p.k_cluster_theta, p.k_cluster_d, (-s, c),
+                                             p.slot_deadband_m)
+
+    def _drive_pushers(self, measured: ClusterVars, cmd: ClusterVars, bth: float, omega_ff: float,
+                       r1: PoseInput, r2: PoseInput) -> list[laws.RobotMotion]:
+        """Cluster rates → J⁻¹ → each pusher's (v, ω), steering within its cone around the box normal."""
+        p = self._params
         vx1, vy1, vx2, vy2 = laws.robot_velocities(measured, cmd)
-        motions = [
+        return [
             laws.drive_velocity(
                 vx, vy, pose.theta_rad, bth, p.k_heading, p.omega_max_rad_s, p.speed_threshold_m_s, p.v_max_m_s,
-                reverse=False, clamp_center_rad=bth, clamp_rad=p.push_heading_max_rad, omega_ff=w_ff,
+                reverse=False, clamp_center_rad=bth, clamp_rad=p.push_heading_max_rad, omega_ff=omega_ff,
             )
             for (vx, vy), pose in (((vx1, vy1), r1), ((vx2, vy2), r2))
         ]
-        self._closing = [True, True]  # if the formation breaks, start from lined-up
-        return motions
+
+    def _hybrid_push(
+        self, desired: ClusterVars, measured: ClusterVars, bth: float, omega_cmd: float,
+        f_des: tuple[float, float], f_meas: tuple[float, ...], dt: float, r1: PoseInput, r2: PoseInput,
+    ) -> tuple[tuple[laws.LoopOutputs, laws.LoopOutputs], list[tuple[float, float]], laws.Selection]:
+        """The hybrid law while pushing: both loops' cluster rates in the box frame, blended by
+        the selection S, then J⁻¹ → every robot's v and ω from both. Each loop alone (S = 0, and
+        S = 1 on push and turn) goes through the same map for the outputs' `loops`."""
+        p = self._params
+        # the push reference is V_fwd, not the last command: fed back through the push axis, that
+        # would hold any speed the robots reached
+        position = laws.rates_in_box_frame(self._push_cluster_rates(desired, measured, bth, omega_cmd, p.v_fwd_m_s), bth)
+        # the push axis's own position error: the cluster r behind the box centre, i.e. in contact
+        e_push = (desired.x - measured.x) * math.cos(bth) + (desired.y - measured.y) * math.sin(bth)
+        position = position._replace(x=position.x + p.k_cluster_xy * e_push)
+        trims = self._force_trims(f_des, f_meas, dt)
+        v_f, w_f = laws.force_cluster_rates(p.v_fwd_m_s, omega_cmd, trims[0], trims[1], measured.d)
+        selection = laws.HybridSelection(p.hybrid_s_push, p.hybrid_s_turn)
+        motions = {}
+        for name, s in (("hybrid", selection), ("position", laws.HybridSelection(0.0, 0.0)), ("force", laws.HybridSelection(1.0, 1.0))):
+            rates = laws.rates_in_global_frame(laws.hybrid_cluster_rates(position, v_f, w_f, s), bth)
+            vx1, vy1, vx2, vy2 = laws.robot_velocities(measured, rates)
+            motions[name] = [
+                laws.pusher_motion(vx, vy, pose.theta_rad, bth, rates.theta, p.k_heading, p.omega_max_rad_s,
+                                   p.speed_threshold_m_s, p.v_max_m_s, p.push_heading_max_rad)
+                for (vx, vy), pose in (((vx1, vy1), r1), ((vx2, vy2), r2))
+            ]
+        self._closing = [True, True]
+        loops = tuple(laws.LoopOutputs(pm.v_m_s, pm.omega_rad_s, fm.v_m_s, fm.omega_rad_s)
+                      for pm, fm in zip(motions["position"], motions["force"]))
+        requests = [(m.v_m_s, m.omega_rad_s) for m in motions["hybrid"]]
+        return loops, requests, laws.Selection(v=selection.push, omega=selection.turn)
 
     def _approach_motions(self, slots: RobotPair, bth: float, r1: PoseInput, r2: PoseInput) -> list[laws.RobotMotion]:
         """The position loop while approaching: each robot's staged way into its slot (v and ω)."""
@@ -458,30 +503,33 @@ class Controller:
         """The force loop while pushing: each robot's v, the push speed plus its turn offset
         (best law) plus its plate-force PI's trim."""
         p = self._params
-        best = p.law == "best"
-        offsets = laws.turn_speed_offsets(omega_cmd, lever1, lever2) if best else (0.0, 0.0)
+        offsets = laws.turn_speed_offsets(omega_cmd, lever1, lever2) if p.law == "best" else (0.0, 0.0)
+        trims = self._force_trims(f_des, f_meas, dt)
+        return [p.v_fwd_m_s + offsets[k] + trims[k] for k in (0, 1)]
+
+    def _force_trims(self, f_des: tuple[float, float], f_meas: tuple[float, ...], dt: float) -> list[float]:
+        """Each robot's plate-force PI trim, m/s; beyond the thesis law the integrators take
+        only the differential (torque-making) error."""
+        p = self._params
         e = (f_des[0] - f_meas[0], f_des[1] - f_meas[1])
-        if best:
+        if p.law != "thesis":
             common = 0.5 * (e[0] + e[1]) * (1.0 - p.force_common_i)
             e_i = (e[0] - common, e[1] - common)
         else:
             e_i = e
-        v_force = [0.0, 0.0]
+        trims = []
         for k in (0, 1):
             high, low = self._saturated[k]
-            trim = self._force_pi[k].step(e[k], e_i[k], dt, p.force_kp, p.force_ki, p.force_pi_v_max_m_s, high, low)
-            v_force[k] = p.v_fwd_m_s + offsets[k] + trim
-        return v_force
+            trims.append(self._force_pi[k].step(e[k], e_i[k], dt, p.force_kp, p.force_ki, p.force_pi_v_max_m_s, high, low))
+        return trims
 
-    def _commands(
-        self, loops: tuple[laws.LoopOutputs, laws.LoopOutputs], selection: laws.Selection, pushing: bool, dt: float,
-    ) -> list[RobotCommand]:
-        """The selected loop's requests, clamped (a pusher never backs away from the box) and
+    def _commands(self, requests: list[tuple[float, float]], pushing: bool, dt: float) -> list[RobotCommand]:
+        """The selected (v, ω) requests, clamped (a pusher never backs away from the box) and
         rate-limited; notes which way each saturated for the force PI's anti-windup."""
         p = self._params
         commands = []
         for k in (0, 1):
-            v_req, w = laws.select(loops[k], selection)
+            v_req, w = requests[k]
             v_lo = 0.0 if pushing else -p.v_max_m_s
             v = laws.rate_limit(self._v_prev[k], laws.clamp(v_req, v_lo, p.v_max_m_s), p.accel_max_m_s2 * dt)
             self._saturated[k] = (v < v_req - 1e-9, v > v_req + 1e-9)

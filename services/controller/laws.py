@@ -383,3 +383,62 @@ def select(loops: LoopOutputs, s: Selection) -> tuple[float, float]:
     v = s.v * loops.v_force_m_s + (1.0 - s.v) * loops.v_position_m_s
     w = s.omega * loops.omega_force_rad_s + (1.0 - s.omega) * loops.omega_position_rad_s
     return v, w
+
+
+# --- hybrid position/force law (thesis §5.1, after Neumann and Kitts 2016) --------------------
+
+
+@dataclass(frozen=True, slots=True)
+class HybridSelection:
+    """The diagonal selection matrix S of the hybrid law over the cluster rates in the box frame
+    (push along the box normal n̂, slide along the box â, turn θ̇c, spread ḋ, φ̇1, φ̇2):
+    S = diag(push, 0, turn, 0, 0, 0); 1 = force loop, 0 = position loop, between = a blend. The
+    plates measure only the normal push, so the force loop has no say in slide, spread or φ."""
+
+    push: float
+    turn: float
+
+
+def rates_in_box_frame(rates: ClusterVars, box_theta_rad: float) -> ClusterVars:
+    """Cluster rates with (ẋc, ẏc) turned into the box frame: x along n̂, y along â."""
+    c, s = math.cos(box_theta_rad), math.sin(box_theta_rad)
+    return ClusterVars(c * rates.x + s * rates.y, -s * rates.x + c * rates.y, rates.theta, rates.d, rates.phi1, rates.phi2)
+
+
+def rates_in_global_frame(rates: ClusterVars, box_theta_rad: float) -> ClusterVars:
+    """The inverse of `rates_in_box_frame`."""
+    c, s = math.cos(box_theta_rad), math.sin(box_theta_rad)
+    return ClusterVars(c * rates.x - s * rates.y, s * rates.x + c * rates.y, rates.theta, rates.d, rates.phi1, rates.phi2)
+
+
+def force_cluster_rates(v_fwd_m_s: float, omega_cmd_rad_s: float, trim1_m_s: float, trim2_m_s: float, d_m: float) -> tuple[float, float]:
+    """What the force loop asks of the cluster, (V_F, θ̇_F): the robots' plate-force PI trims u1,
+    u2 as one push and one turn, V_F = V_fwd + (u1 + u2)/2, θ̇_F = ω_cmd + (u1 − u2)/(2d).
+    Through J⁻¹ (robot 1 at −d along â) robot i's push is then V_fwd + u_i + (∓d)·(−ω_cmd),
+    the best law's v_i for the symmetric formation."""
+    return v_fwd_m_s + 0.5 * (trim1_m_s + trim2_m_s), omega_cmd_rad_s + (trim1_m_s - trim2_m_s) / (2.0 * d_m)
+
+
+def hybrid_cluster_rates(position_box: ClusterVars, force_push_m_s: float, force_turn_rad_s: float, s: HybridSelection) -> ClusterVars:
+    """Ċ = S·Ċ_F + (I − S)·Ċ_P in the box frame: the push and the turn blended between the force
+    loop's (V_F, θ̇_F) and the position loop's, slide, spread and φ from the position loop."""
+    return ClusterVars(
+        s.push * force_push_m_s + (1.0 - s.push) * position_box.x,
+        position_box.y,
+        s.turn * force_turn_rad_s + (1.0 - s.turn) * position_box.theta,
+        position_box.d,
+        position_box.phi1,
+        position_box.phi2,
+    )
+
+
+def pusher_motion(vx: float, vy: float, theta: float, box_theta: float, omega_ff: float, k_heading: float, omega_max: float,
+                  threshold_m_s: float, v_max: float, cone_rad: float) -> RobotMotion:
+    """A pusher's (v, ω) for a desired velocity (vx, vy): v = its component along the robot's
+    heading, v = vx·cos θ + vy·sin θ, which is all a differential drive can follow (a sideways
+    part turns the robot instead); ω = ω_ff + k·(target − θ) toward the velocity's direction,
+    kept within ±cone_rad of the box normal."""
+    motion = drive_velocity(vx, vy, theta, box_theta, k_heading, omega_max, threshold_m_s, v_max, reverse=False,
+                            clamp_center_rad=box_theta, clamp_rad=cone_rad, omega_ff=omega_ff)
+    v = clamp(vx * math.cos(theta) + vy * math.sin(theta), -v_max, v_max)
+    return RobotMotion(v, motion.omega_rad_s, motion.heading_target_rad)

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-LAWS = ("thesis", "best")
+LAWS = ("thesis", "best", "hybrid")
 P3AT_V_MAX_M_S = 0.7  # Pioneer 3-AT manual
 P3AT_OMEGA_MAX_RAD_S = math.radians(140.0)
 
@@ -27,7 +27,7 @@ class ParamError(ValueError):
 class ControllerParams:
     """Gains and limits. Units in the names; equation numbers are the thesis's."""
 
-    law: str = "best"  # line-control law: thesis (eqs. 2.29–2.31 as printed) | best
+    law: str = "best"  # line-control law: thesis (eqs. 2.29–2.31 as printed) | best | hybrid
 
     # formation behind the box (Fig. 2.5, the descluster block)
     formation_r_m: float = 0.414  # box centre → cluster centre along the pushing normal: box half
@@ -72,6 +72,11 @@ class ControllerParams:
     # (v_fwd − push_v_min)/lever, so that neither robot slows below push_v_min and loses the box
     push_v_min_m_s: float = 0.05
     curvature_ff: bool = True  # the path's own turn rate κ·V added to it
+
+    # hybrid law (the best law's line controller): the selection S = diag(push, 0, turn, 0, 0, 0)
+    # over the cluster rates in the box frame, 1 = force loop, 0 = position loop
+    hybrid_s_push: float = 0.8  # the push along the box normal: plate-force PI vs keeping r behind the box
+    hybrid_s_turn: float = 0.5  # the cluster's turn: the plates' force difference vs keeping square to the box
 
     # force allocation T_O → F1, F2 (Fig. 2.4)
     force_nominal_n: float = 55.0  # total push, ≈ the box's floor friction μ·m·g (13.6 kg, μ ≈ 0.41)
@@ -181,6 +186,8 @@ _NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
     "k_yaw": (0.0, 10.0, False),
     "yaw_rate_max_rad_s": (0.0, P3AT_OMEGA_MAX_RAD_S, False),
     "push_v_min_m_s": (0.0, P3AT_V_MAX_M_S, False),
+    "hybrid_s_push": (0.0, 1.0, False),
+    "hybrid_s_turn": (0.0, 1.0, False),
     "force_nominal_n": (0.0, 500.0, True),
     "force_min_n": (0.0, 200.0, False),
     "force_max_n": (0.0, 500.0, True),
