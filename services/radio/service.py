@@ -19,6 +19,12 @@ through one modem at ``RADIO_SERIAL_URL``; with ``aria`` each robot has its own 
 ``RADIO_SERIAL_URL_ROBOT1``, ``RADIO_SERIAL_URL_ROBOT2`` (a per-robot variable overrides the
 shared one in either mode; ARIA links cannot be shared, having no addresses). A configuration
 whose keep-alives alone would take more than 80 % of a link is refused at start.
+
+Odometry (ARIA only): what a Pioneer sends back on its link is read as raw bytes on the link's
+reader thread, decoded as SIPs (`sip.py`) and published on `odom/<robot>` — at most one message
+per ``ODOM_MIN_PERIOD_S`` a robot, the later SIPs of a flood folded into the next. That path
+takes neither the node lock nor anything the frames out use: it can delay no command or stop.
+BasicX boards send nothing back.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from schemas.messages import RadioFrame, VelocityCommand
+from schemas.messages import Odometry, RadioFrame, VelocityCommand
 from services.bus import Node, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_int, env_json, env_path, env_str
 from services.estop import EStopHolder
@@ -39,6 +45,7 @@ from services.radio import basicx
 from services.radio.encoders import PROTOCOLS, Encoder, longest_frame_bytes, make_encoder
 from services.radio.pacer import MAX_KEEPALIVE_LOAD, LinkPacer, keepalive_load, wire_time_s
 from services.radio.safety import Decision, Limits, SafetyCore
+from services.radio.sip import OdomSample, RobotOdometry, Sip
 from services.serial_link import Backoff, SerialLink, check_url
 from services.state_file import default_state_dir
 
@@ -47,6 +54,7 @@ DEFAULT_ROBOTS = ("robot1", "robot2")
 MAX_WAIT_S = 0.05  # the scheduler re-checks at least this often (and sees a stop request)
 SHUTDOWN_STOPS = 2  # stop frames per robot on the way out (a radio link may lose one)
 SHUTDOWN_DRAIN_S = 0.5  # the most the way out waits for the paced stops to go out
+ODOM_MIN_PERIOD_S = 0.02  # odom/<robot> at most 50 Hz, five times ARCOS's 10 Hz SIPs
 # Counts through a host suspend (Linux), unlike CLOCK_MONOTONIC: a command's TTL runs out
 # while the machine sleeps, instead of resuming where it was.
 _CLOCK = getattr(time, "CLOCK_BOOTTIME", time.CLOCK_MONOTONIC)
@@ -158,6 +166,71 @@ def _check_addresses(value: object, robots: tuple[str, ...]) -> None:
         raise ValueError("two robots share an address")
 
 
+class ChunkFramer:
+    """In place of a link's line framer on an ARIA link, which is binary: every chunk read is
+    handed on whole, as it came (the SIP parser finds the packets)."""
+
+    overlong = 0
+    pending_bytes = 0
+
+    def feed(self, data: bytes) -> list[bytes]:
+        return [data]
+
+    def reset(self) -> None:
+        """Nothing held here; the SIP parser is reset on the link's state change."""
+
+
+class OdometryPublisher:
+    """One robot's SIPs into `odom/<robot>`, on its link's reader thread (no node lock)."""
+
+    def __init__(self, node: Node, robot: str) -> None:
+        self.node = node
+        self.robot = robot
+        self.odometry = RobotOdometry()
+        self.pub = node.publisher(f"odom/{robot}", Odometry)
+        self.published = 0
+        self.folded = 0  # SIPs decoded but not sent on their own (a flood, or two in one read)
+        self.last_put_s = -float("inf")
+        self.jump_pending: str | None = None  # a folded sample's jump goes out with the next
+        self.last_sip_s: float | None = None
+
+    def on_bytes(self, chunk: bytes) -> None:
+        now = now_s()
+        bad = self.odometry.bad
+        samples = self.odometry.feed(chunk, now)
+        if self.odometry.bad != bad:
+            self.node.count("sips_bad", self.odometry.bad - bad)
+        if not samples:
+            return
+        self.node.count("sips", len(samples))
+        self.last_sip_s = now
+        self.jump_pending = self.jump_pending or next((o.jump for _, o in samples if o.jump), None)
+        if now - self.last_put_s < ODOM_MIN_PERIOD_S:
+            self.folded += len(samples)
+            return
+        self.folded += len(samples) - 1
+        sip, sample = samples[-1]
+        self.pub.put(self.message(sip, sample, self.jump_pending))
+        self.published += 1
+        self.last_put_s, self.jump_pending = now, None
+
+    def message(self, sip: Sip, sample: OdomSample, jump: str | None) -> Odometry:
+        return Odometry(
+            t=time.time(), robot=self.robot, x_m=sample.x_m, y_m=sample.y_m, theta_rad=sample.theta_rad,
+            v_m_s=sip.v_m_s, left_m_s=sip.left_mm_s / 1000.0, right_m_s=sip.right_mm_s / 1000.0,
+            segment=sample.segment, jump=jump, moving=sip.moving, stall_left=sip.stall_left,
+            stall_right=sip.stall_right, bumpers=(sip.bumpers_left << 1) | (sip.bumpers_right << 9),
+            battery_v=sip.battery_v, sip_hex=sip.raw.hex(),
+        )
+
+    def link_reopened(self) -> None:
+        self.odometry.link_reopened()
+
+    def detail(self, now: float) -> dict:
+        age = None if self.last_sip_s is None else round(now - self.last_sip_s, 3)
+        return {**self.odometry.counters(), "published": self.published, "folded": self.folded, "last_sip_age_s": age}
+
+
 class Radio:
     """The service's state: encoders, links, pacers and publishers around the safety core.
     Every method runs under the node lock."""
@@ -180,6 +253,12 @@ class Radio:
         # commands before its sync); the reader thread opens the port before we can greet
         self.greeted: dict[str, bool] = {url: False for url in self.links}
         self.pubs = {r: node.publisher(f"radio/{r}/sent", RadioFrame) for r in cfg.robots}
+        # each ARIA link is one robot's: what comes back on it is that robot's SIPs
+        self.odometry: dict[str, OdometryPublisher] = {}
+        if cfg.protocol == "aria":
+            for robot in cfg.robots:
+                self.link_of[robot].framer = ChunkFramer()  # type: ignore[assignment]
+                self.odometry[robot] = OdometryPublisher(node, robot)
         self.wake = threading.Event()
         self.estop = EStopHolder(node, self.on_estop_change, cfg.state_file)
         node.detail["state_file"] = {"path": str(cfg.state_file)}
@@ -249,6 +328,9 @@ class Radio:
     def on_link_state(self, link: SerialLink, connected: bool) -> None:
         self.greeted[link.url] = False
         self.pacers[link.url].clear()
+        for robot, odometry in self.odometry.items():
+            if self.link_of[robot] is link:
+                odometry.link_reopened()
         if connected:
             now = now_s()
             greeted = True
@@ -274,6 +356,8 @@ class Radio:
             for url, link in self.links.items()
         }
         self.node.detail["estop"] = self.estop.detail()
+        if self.odometry:
+            self.node.detail["odometry"] = {r: o.detail(now) for r, o in self.odometry.items()}
         links_up = all(link.connected for link in self.links.values())
         self.node.health = "ok" if links_up and self.estop.problem is None else "degraded"
 
@@ -314,6 +398,14 @@ class Radio:
                     time.sleep(max(0.001, min(p.next_send_s() for p in self.pacers.values()) - now_s()))
                     self.flush()
 
+    def reader_for(self, link: SerialLink):
+        """What the link's reader hands its input to: an ARIA robot's SIP parser, or nothing
+        (BasicX boards send nothing back)."""
+        for robot, odometry in self.odometry.items():
+            if self.link_of[robot] is link:
+                return odometry.on_bytes
+        return lambda _line: None
+
     def last_words(self) -> None:
         """A stop frame to every robot straight onto its link, for a process killed by a second
         signal: no lock, no pacing (the process ends next)."""
@@ -331,7 +423,7 @@ def serve(node: Node, cfg: RadioConfig) -> None:
                     with node.lock:
                         radio.on_link_state(link, connected)
                     node.log.info("%s: %s", link.name, text)
-                readers.enter_context(link.reading(lambda _line: None, on_state, join_s=1.0))
+                readers.enter_context(link.reading(radio.reader_for(link), on_state, join_s=1.0))
             radio.estop.start()  # the latch is known before the first command is taken
             radio.run()
         finally:

@@ -182,6 +182,7 @@ class UnwrapLimits:
     margin_m: float = 0.05
     margin_rad: float = math.radians(5.0)
     max_gap_s: float = 0.5
+    cycle_s: float = 0.1  # ARCOS's SIP period: SIPs read together each still cover one cycle
 
 
 class OdomUnwrapper:
@@ -197,6 +198,10 @@ class OdomUnwrapper:
         self.jumps = 0
         self._last: tuple[float, int, int, int] | None = None  # t, x, y, th raw
         self._pose = (0.0, 0.0, 0.0)
+
+    def restart(self) -> None:
+        """The next sample starts a new segment (the link reopened: ARCOS may have reset)."""
+        self._last = None
 
     def update(self, t_s: float, x_raw: int, y_raw: int, th_raw: int) -> OdomSample:
         jump = self._jump(t_s, x_raw, y_raw, th_raw)
@@ -226,6 +231,7 @@ class OdomUnwrapper:
             return GAP
         step_m = math.hypot(_short_way(x_raw - x0, self.modulus), _short_way(y_raw - y0, self.modulus)) * DIST_CONV_MM / 1000.0
         step_rad = abs(_short_way(th_raw - th0, ANGLE_UNITS)) * ANGLE_CONV_RAD
+        dt = max(dt, lim.cycle_s)
         if step_m > lim.v_max_m_s * dt + lim.margin_m or step_rad > lim.omega_max_rad_s * dt + lim.margin_rad:
             return STEP
         return None
@@ -235,3 +241,27 @@ def _short_way(delta: int, modulus: int) -> int:
     """``delta`` modulo ``modulus`` as the signed value nearest zero (-m/2 .. m/2 - 1)."""
     half = modulus // 2
     return (delta + half) % modulus - half
+
+
+class RobotOdometry:
+    """One robot's link bytes into (SIP, odometry sample) pairs: parse, decode, unwrap."""
+
+    def __init__(self, position_bits: int = POSITION_BITS, limits: UnwrapLimits = UnwrapLimits()) -> None:
+        self.stream = SipStream(position_bits)
+        self.unwrapper = OdomUnwrapper(position_bits, limits)
+
+    def feed(self, data: bytes, t_s: float) -> list[tuple[Sip, OdomSample]]:
+        return [(s, self.unwrapper.update(t_s, s.x_raw, s.y_raw, s.th_raw)) for s in self.stream.feed(data)]
+
+    def link_reopened(self) -> None:
+        self.stream.reset()
+        self.unwrapper.restart()
+
+    @property
+    def bad(self) -> int:
+        """Packets dropped: bad checksums, truncated SIPs, other packet types."""
+        c = self.stream.counters()
+        return c["sip_bad_checksum"] + c["sip_truncated"] + c["sip_unknown"]
+
+    def counters(self) -> dict[str, int]:
+        return {**self.stream.counters(), "odom_jumps": self.unwrapper.jumps, "odom_segment": self.unwrapper.segment}

@@ -242,3 +242,19 @@ def test_full_speed_steps_are_not_jumps():
     u.update(0.0, 0, 0, 0)
     step = u.update(0.1, 120, 0, int(math.radians(30) / sip.ANGLE_CONV_RAD))  # 1.2 m/s, 300°/s
     assert step.jump is None
+
+
+def test_sips_read_together_each_cover_one_arcos_cycle():
+    u = sip.OdomUnwrapper()
+    u.update(0.0, 0, 0, 0)
+    assert u.update(0.0, 70, 0, 0).jump is None  # two SIPs in one read, 0.7 m/s apart
+    assert u.update(0.0, 400, 0, 0).jump == sip.STEP  # 0.33 m in one cycle: no
+
+
+def test_a_reopened_link_starts_a_new_segment_and_keeps_the_counts():
+    odo = sip.RobotOdometry()
+    odo.feed(spec_sip(x=100) + spec_sip(x=150, chk_delta=1), 0.0)
+    odo.link_reopened()
+    (s, sample), = odo.feed(spec_sip(x=0), 0.1)
+    assert sample.jump == sip.START and sample.segment == 1 and odo.bad == 1
+    assert odo.counters()["odom_jumps"] == 0  # a restart is not a jump of the robot's odometry
