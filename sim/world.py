@@ -8,8 +8,10 @@ set-point to the Pioneer at 10 Hz; a Pioneer on ARIA takes the packets itself), 
 the physics. Outputs are device lines with the time they leave the device: Dart RTLS lines from
 the hub (`services.uwb.dart.encode_line`, one per fix, ``latency_s`` after the blink) and the
 plates' `!`/`_` lines from the base modem (`services.force.protocol.encode_value`, each after
-the Arduino's 500 ms average plus the XBee hop). Ground truth (poses, plate contacts) is read
-directly.
+the Arduino's 500 ms average plus the XBee hop). With ``odometry`` parameters on ARIA links, each
+Pioneer also sends its SIPs back on its link (`sim.odometry`, every 100 ms once the radio opened
+the connection; `take_radio_out`), through the link's wire the other way and its latency. Ground
+truth (poses, plate contacts) is read directly.
 
 The same object runs inside the `sim` service (real time, TCP device servers) and inside the
 headless experiment runner (faster than real time, no bus), so both see identical devices.
@@ -25,11 +27,12 @@ import numpy as np
 
 from services.controller.kinematics import ClusterVars, inverse_position
 from services.force.protocol import encode_value
-from services.radio.aria import AriaRobot
+from services.radio.aria import OPEN, AriaRobot
 from services.radio.basicx import BasicxBoard
 from services.uwb.bodies import DEFAULT_BODY_MAP, BodyMap
 from services.uwb.dart import encode_line
 from sim.firmware import PlateFirmware
+from sim.odometry import OdometryParams, SkidSteerOdometry
 from sim.physics import ROBOTS, BodyPose, ContactTruth, LabPhysics
 from sim.scenario import Scenario, ScenarioError
 from sim.uwb_model import TagMount, UwbFix, UwbModel
@@ -42,6 +45,7 @@ HUB_DECIMALS = 2  # what services.uwb.dart.format_line writes by default
 # box move at a few hertz, and the firmware averages 500 ms anyway.
 FORCE_SAMPLE_HZ = 120.0
 MODEM_LATENCY_S = 0.04  # 8 characters at 9600 baud (8 ms), XBee packetisation and hop, modem
+MAX_RADIO_OUT = 100  # SIPs waiting for a taker (10 s of them); the oldest go first
 
 
 def tag_mounts(body_map: BodyMap) -> list[TagMount]:
@@ -131,6 +135,7 @@ class SimWorld:
         epoch_s: float = 0.0,
         radio_protocol: str = "basicx",
         radio_addrs: dict[str, int] | None = None,
+        odometry: OdometryParams | None = None,
     ) -> None:
         if radio_protocol not in RADIO_PROTOCOLS:
             raise ValueError(f"radio protocol {radio_protocol!r}: one of {', '.join(RADIO_PROTOCOLS)}")
@@ -166,6 +171,23 @@ class SimWorld:
         self._next_board_s = 0.0 if radio_protocol == "basicx" else math.inf
         self.radio_bytes = 0
         self.radio_rejected = 0
+        # a fourth stream, drawn after the others: the devices above see the same numbers
+        odo_rng = np.random.default_rng(int(rng.integers(0, 2**63)))
+        self._init_odometry(odometry if radio_protocol == "aria" else None, odo_rng)
+
+    def _init_odometry(self, params: OdometryParams | None, rng: np.random.Generator) -> None:
+        self.odometers = {r: SkidSteerOdometry(params, np.random.default_rng(int(rng.integers(0, 2**63))))
+                          for r in ROBOTS} if params is not None else {}
+        self._odo_step_s = params.update_s if params is not None else math.inf
+        self._sip_period_s = params.sip_period_s if params is not None else math.inf
+        self._next_odo_s = 0.0 if params is not None else math.inf
+        self._odo_t = 0.0
+        self._next_sip_s: dict[str, float | None] = {r: None for r in self.odometers}  # None: not opened
+        self._opened: set[str] = set()  # links an OPEN arrived on since the last odometry step
+        self.uplink_wires = {r: SerialWire(self.scenario.radio_baud) for r in self.odometers}
+        self._radio_out: list[tuple[float, int, str, bytes]] = []  # heap of (leaves_s, order, robot, SIP)
+        self.sips_sent = 0
+        self.sips_dropped = 0
 
     @property
     def time_s(self) -> float:
@@ -210,8 +232,11 @@ class SimWorld:
                     buf.clear()
             else:
                 aria = self.arias[link]
-                if aria.feed(data, now):
+                packets = aria.feed(data, now)
+                if packets:
                     self.physics.command(link, *aria.velocity(now))
+                    if any(p.command == OPEN for p in packets):
+                        self._opened.add(link)
         if self.radio_protocol == "basicx" and now >= self._next_board_s:
             # each board keeps telling its Pioneer what to do (zero once its own watchdog expired)
             self._next_board_s = now + self.scenario.command_period_s
@@ -261,6 +286,8 @@ class SimWorld:
                 self._next_blink_s = self.uwb.next_blink_s()
             if now >= self._next_firmware_s:
                 self._run_firmware(now)
+            if now >= self._next_odo_s:
+                self._run_odometry(now)
             if until_due and pending and pending[0].t_s <= now + 1e-9:
                 break
         return self._due()
@@ -284,6 +311,47 @@ class SimWorld:
             self._force_t = self._force_t[i:]
             for r in ROBOTS:
                 self._force_hist[r] = self._force_hist[r][i:]
+
+    # --- the robots' odometry (output on their ARIA links) ----------------------------------------
+
+    def _run_odometry(self, now: float) -> None:
+        dt, self._odo_t = now - self._odo_t, now
+        self._next_odo_s = now + self._odo_step_s
+        physics = self.physics
+        for robot, odo in self.odometers.items():
+            if robot in self._opened:  # ARCOS zeroes its pose on a client's OPEN
+                odo.reset()
+                self._next_sip_s[robot] = now + self._sip_period_s
+                continue
+            next_sip = self._next_sip_s[robot]
+            if next_sip is None or not self.arias[robot].opened:
+                continue
+            pose = physics.pose(robot)
+            v = pose.vx_m_s * math.cos(pose.theta_rad) + pose.vy_m_s * math.sin(pose.theta_rad)
+            odo.advance(dt, v, pose.omega_rad_s, physics.plate_force_n(robot))
+            if now >= next_sip:
+                self._next_sip_s[robot] = next_sip + self._sip_period_s
+                self._send_sip(robot, odo.sip(), now)
+        self._opened.clear()
+
+    def _send_sip(self, robot: str, data: bytes, now: float) -> None:
+        wire = self.uplink_wires[robot]
+        leaves = wire.carry(now, len(data)) + len(data) * wire.byte_s + self.scenario.radio_latency_s
+        self._order += 1
+        heapq.heappush(self._radio_out, (leaves, self._order, robot, data))
+        if len(self._radio_out) > MAX_RADIO_OUT:
+            heapq.heappop(self._radio_out)
+            self.sips_dropped += 1
+
+    def take_radio_out(self) -> list[tuple[str, bytes]]:
+        """(robot, SIP bytes) that reached the radio's end of their links by now, in order."""
+        out = []
+        now = self.time_s
+        while self._radio_out and self._radio_out[0][0] <= now + 1e-9:
+            _, _, robot, data = heapq.heappop(self._radio_out)
+            out.append((robot, data))
+        self.sips_sent += len(out)
+        return out
 
     def _push(self, t_s: float, device: str, data: bytes) -> None:
         self._order += 1

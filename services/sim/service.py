@@ -2,7 +2,8 @@
 server per device, so the real uwb, force and radio services run against it unchanged with
 ``socket://`` URLs — the UWB hub speaking Dart RTLS (SIM_UWB_PORT, default 5117), the force
 base modem (SIM_FORCE_PORT, 5118) and the robots' radio link (SIM_RADIO_PORT, 5119: the BasicX
-modem; with SIM_RADIO_PROTOCOL=aria it is robot 1's link and SIM_RADIO2_PORT, 5120, robot 2's).
+modem; with SIM_RADIO_PROTOCOL=aria it is robot 1's link and SIM_RADIO2_PORT, 5120, robot 2's,
+and each emulated Pioneer sends its SIPs back on its own link, with drifting odometry).
 Ground truth goes on ``sim/truth/<body>`` (Pose2D) and ``sim/truth/contact/<robot>`` (Contact)
 at SIM_TRUTH_HZ (12). With SIM_REPLAY=<file.mcap> it plays that recording's raw hub and modem
 lines into the same device ports instead (no physics, no truth), starting once every device
@@ -23,6 +24,7 @@ from schemas.messages import Contact, Pose2D
 from services.bus import Node, SettingsError, run_service
 from services.bus.settings import env_bool, env_choice, env_float, env_int, env_json, env_path, env_str
 from services.sim.tcp import DeviceServer
+from sim.odometry import OdometryParams
 from sim.physics import BODIES, ROBOTS
 from sim.scenario import ScenarioError, parse_start, resolve
 from sim.world import RADIO_PROTOCOLS, SimWorld, check_start
@@ -159,7 +161,7 @@ def _serve_world(node: Node, config: SimConfig, servers: dict, radio_links: dict
     scenario = config.build_scenario()
     epoch = time.time()
     world = SimWorld(scenario, d_m=config.d_m, epoch_s=epoch, radio_protocol=config.radio_protocol,
-                     radio_addrs=dict(config.radio_addrs))
+                     radio_addrs=dict(config.radio_addrs), odometry=OdometryParams())
     truth_pub = {b: node.publisher(f"sim/truth/{b}", Pose2D) for b in BODIES}
     contact_pub = {r: node.publisher(f"sim/truth/contact/{r}", Contact) for r in ROBOTS}
     t0 = time.monotonic()
@@ -182,6 +184,8 @@ def _serve_world(node: Node, config: SimConfig, servers: dict, radio_links: dict
             for line in world.advance(min(lag, 0.25)):
                 servers[line.device].broadcast(line.data)
                 node.count(f"{line.device}_lines")
+            for robot, sip in world.take_radio_out():  # ARIA only: the Pioneers' SIPs
+                radio_links[robot].broadcast(sip)
         if world.time_s >= next_truth[0]:
             next_truth[0] = world.time_s + truth_period
             t = epoch + world.time_s
@@ -195,6 +199,8 @@ def _serve_world(node: Node, config: SimConfig, servers: dict, radio_links: dict
             lag_s=round(max(0.0, target - world.time_s), 3),
             radio_bytes=world.radio_bytes,
             radio_rejected=world.radio_rejected,
+            sips_sent=world.sips_sent,
+            sips_dropped=world.sips_dropped,
             radio_wire={link: {"baud": w.baud, "max_wait_s": round(w.max_wait_s, 4)} for link, w in world.radio_wires.items()},
             in_workspace=world.in_workspace(),
             ports=_ports_detail(servers, radio_links),
