@@ -5,6 +5,7 @@ the status; and a flood of SIPs and garbage on a link holds up none of the robot
 
 from __future__ import annotations
 
+import math
 import random
 import time
 
@@ -108,3 +109,34 @@ def test_a_flood_on_the_link_holds_up_no_frame_to_the_robot(lab, aria_links):
     robot1 = st.detail["odometry"]["robot1"]
     assert robot1["published"] + robot1["folded"] == robot1["sips"] and robot1["published"] < robot1["sips"] / 10
     assert st.health == "ok"
+
+
+def test_the_simulated_pioneers_odometry_reaches_the_bus_through_the_radio(lab):
+    from ops.launcher import free_port
+    from schemas.messages import Pose2D
+
+    p1, p2 = free_port(), free_port()
+    lab.start("sim", env={"SIM_UWB_PORT": str(free_port()), "SIM_FORCE_PORT": str(free_port()),
+                          "SIM_RADIO_PORT": str(p1), "SIM_RADIO2_PORT": str(p2), "SIM_RADIO_PROTOCOL": "aria"})
+    lab.start("radio", {"RADIO_PROTOCOL": "aria", "RADIO_SERIAL_URL_ROBOT1": f"socket://127.0.0.1:{p1}",
+                        "RADIO_SERIAL_URL_ROBOT2": f"socket://127.0.0.1:{p2}"})
+    client = lab.client(who="controller")
+    odom: list[Odometry] = []
+    truth: list[Pose2D] = []
+    client.subscribe("odom/robot1", Odometry, lambda m, _k: odom.append(m))
+    client.subscribe("sim/truth/robot1", Pose2D, lambda m, _k: truth.append(m))
+    wait_until(lambda: len(odom) >= 5, timeout_s=15)  # SIPs flow once the radio opened the link
+    pub = client.publisher("cmd/robot1", VelocityCommand)
+    start_odom, start_truth = odom[-1], truth[-1]
+    for _ in range(30):  # 3 s at 0.2 m/s
+        pub.put(VelocityCommand(t=time.time(), robot="robot1", v_m_s=0.2, omega_rad_s=0.0, ttl_s=0.5))
+        time.sleep(0.1)
+    time.sleep(1.5)  # stopped at the TTL, ramped down
+    end_odom, end_truth = odom[-1], truth[-1]
+    travelled = math.hypot(end_odom.x_m - start_odom.x_m, end_odom.y_m - start_odom.y_m)
+    true = math.hypot(end_truth.x_m - start_truth.x_m, end_truth.y_m - start_truth.y_m)
+    assert true > 0.3 and travelled == pytest.approx(true, rel=0.1, abs=0.03)
+    assert end_odom.segment == start_odom.segment and not any(m.jump for m in odom[1:])
+    rates = [b.t - a.t for a, b in zip(odom, odom[1:])]
+    assert sorted(rates)[len(rates) // 2] == pytest.approx(0.1, abs=0.02)  # SIPs at 10 Hz
+    assert status(client).counters.get("sips_bad", 0) == 0
