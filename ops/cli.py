@@ -37,7 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "topics": ("ops.topics", "keys seen on the bus with their rates, beside the topic list's"),
     "echo": ("ops.topics", "print the messages on a key (wildcards allowed)"),
     "hz": ("ops.topics", "measure a key's rate (arrivals and t stamps), jitter and loss"),
-    "path": ("ops.pathcmd", "set the path (line X1,Y1 X2,Y2 ... | circle R) or show it"),
+    "path": ("ops.pathcmd", "set the path (line X1,Y1 X2,Y2 ... | circle R | file SCENARIO.toml) or show it"),
     "params": ("ops.params", "show the controller's parameters, or `params set k=v ...`"),
     "estop": ("ops.estop", "engage the emergency stop (or --release it); confirms with every latch holder"),
     "certs": ("ops.certs", "the lab's certificate authority and identities"),

@@ -19,7 +19,6 @@ import json
 import math
 import os
 import re
-import socket
 import tempfile
 import threading
 import time
@@ -30,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ops import CommandError
-from ops.launcher import Stack, _stop_on_signals
+from ops.launcher import Stack, _stop_on_signals, free_port
 from ops.registry import LAB_UP
 from ops.scenario_flags import build_scenario, check_scenario
 from schemas.messages import ControlStatus, Force, Pose2D
@@ -43,15 +42,19 @@ LIVE_ORDER = ("sim", *LAB_UP)  # the simulated devices first, then the lab as `l
 SAMPLE_PERIOD_S = 0.1
 DONE_TAIL_S = 1.0
 STARTUP_S = 40.0  # every service alive within this
+NEEDED = ("sim", "uwb", "force", "controller", "radio")  # what pushes the box: --only cannot leave them out
 
 
-def _free_device_port() -> int:
-    """A free loopback port for a simulated device. Not the devices' usual 5117–5119: anything
-    else on this machine that dials those (another lab, a test) would join our simulated
-    modems, and a second radio's stop frames would halt our robots. The ports are printed."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def live_services(args: argparse.Namespace) -> list[str]:
+    """The services a simulated lab starts, in LIVE_ORDER: all, or ``--only``'s with what the run
+    cannot go without."""
+    if not getattr(args, "only", None):
+        return list(LIVE_ORDER)
+    wanted = {n.strip() for n in args.only.split(",") if n.strip()}
+    unknown = sorted(wanted - set(LIVE_ORDER))
+    if unknown:
+        raise CommandError(f"--only: no service {', '.join(unknown)}; known: {', '.join(LIVE_ORDER)}")
+    return [n for n in LIVE_ORDER if n in wanted or n in NEEDED]
 
 
 def service_envs(scenario, args: argparse.Namespace, ports: dict[str, int], state_dir: str) -> dict[str, dict[str, str]]:
@@ -169,7 +172,11 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
 
     scenario = build_scenario(args)
     check_scenario(scenario)
-    ports = {k: _free_device_port() for k in DEVICES}
+    # not the devices' usual 5117-5119: anything else on this machine that dials those (another
+    # lab, a test) would join our simulated modems, and a second radio's stop frames would halt
+    # our robots. The ports are printed.
+    ports = {k: free_port() for k in DEVICES}
+    names = live_services(args)
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         _stop_on_signals(stop)
@@ -180,12 +187,13 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
         envs = service_envs(scenario, args, ports, state_dir)
         try:
             stack.start_router()
-            for name in LIVE_ORDER:
+            for name in names:
                 stack.start(name, env=envs.get(name, {}))
-            stack.wait_alive(["router", *LIVE_ORDER], timeout_s=STARTUP_S)
-            stack.say("lab", f"up: router on {stack.endpoint} + {', '.join(LIVE_ORDER)}; simulated devices on "
+            stack.wait_alive(["router", *names], timeout_s=STARTUP_S)
+            stack.say("lab", f"up: router on {stack.endpoint} + {', '.join(names)}; simulated devices on "
                              f"uwb :{ports['uwb']}, force :{ports['force']}, radio :{ports['radio']}")
-            stack.say_foxglove()  # where to watch the run live
+            if "foxglove" in names:
+                stack.say_foxglove()  # where to watch the run live
             metrics = _experiment(stack, scenario, args, stop)
             if metrics is None:
                 status = 1
@@ -193,7 +201,8 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
                 watch = metrics.pop("_watch")
                 if not getattr(args, "no_figures", False):
                     metrics["figures"] = _figures(watch, scenario, args, figures, path_samples)
-                metrics["recording"] = str(recordings_dir(os.environ) / (envs["recorder"]["RECORDER_AUTOSTART"] + ".mcap"))
+                if "recorder" in names:
+                    metrics["recording"] = str(recordings_dir(os.environ) / (envs["recorder"]["RECORDER_AUTOSTART"] + ".mcap"))
                 if not metrics["completed"]:
                     status = 3
             if getattr(args, "forever", False) and not stop.is_set():

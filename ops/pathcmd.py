@@ -1,18 +1,21 @@
-"""`lab path line X1,Y1 X2,Y2 [...]`, `lab path circle R [--center X,Y] [--cw]` and `lab path`
-(show): set or read the path the box is to follow. The path is checked here first with the
-controller's own validation (`services.controller.paths`), so a typo is refused before it
-reaches the bus; then it is put on `lab/control/path` and read back with a get, so "done" means
-the controller holds this path. It never moves anything itself: the controller decides what to
-do with a path.
+"""`lab path line X1,Y1 X2,Y2 [...]`, `lab path circle R [--center X,Y] [--cw]`, `lab path
+file SCENARIO.toml` (a scenario file's path) and `lab path` (show): set or read the path the
+box is to follow. The path is checked here first with the controller's own validation
+(`services.controller.paths`), so a typo is refused before it reaches the bus; then it is put
+on `lab/control/path` and read back with a get, so "done" means the controller holds this path.
+It never moves anything itself: the controller decides what to do with a path.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import re
 import time
+import tomllib
+from pathlib import Path as FilePath
 
 from ops import CommandError
 from ops.client import check_allowed, cli_node
@@ -37,19 +40,48 @@ def parse_point(text: str, what: str) -> list[float]:
     return [x, y]
 
 
+def scenario_path(text: str, name: str) -> Path:
+    """The path of a scenario file's text (sim/scenario.py's format; ``base = "line"`` counts),
+    refused naming the file and the field as `lab experiment` refuses it."""
+    # the simulator's format (and its physics' imports) loaded only for a file: the console
+    # imports this module and otherwise never loads the simulator
+    from sim.scenario import ScenarioError, parse_scenario
+
+    try:
+        return parse_scenario(tomllib.loads(text), default_name=name).path
+    except tomllib.TOMLDecodeError as exc:
+        raise CommandError(f"{name}: not valid TOML: {exc}") from None
+    except ScenarioError as exc:
+        raise CommandError(f"{name}: {exc}") from None
+
+
+def read_scenario_path(file: str) -> Path:
+    try:
+        text = FilePath(file).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CommandError(f"path file {file}: cannot read it: {exc}") from None
+    return scenario_path(text, file)
+
+
 def build_path(args: argparse.Namespace) -> Path:
-    if args.kind == "line":
+    """The path the arguments describe, with the controller's own checks; CommandError if not."""
+    if args.kind == "file":
+        msg = read_scenario_path(args.file)
+    elif args.kind == "text":  # a scenario file's text (the console's upload)
+        msg = scenario_path(args.text, args.name)
+    elif args.kind == "line":
         points = args.points
         if len(points) < 2:
             raise CommandError("path line: give at least two points, e.g. `lab path line -6,-5 6,-5`")
-        msg = Path(t=time.time(), kind="polyline", points=[parse_point(p, "point") for p in points])
+        msg = Path(t=0.0, kind="polyline", points=[parse_point(p, "point") for p in points])
     else:
         try:
             radius = float(args.radius)
         except ValueError:
             raise CommandError(f"path circle: radius {args.radius!r} is not a number of metres") from None
         centre = parse_point(args.center, "--center")
-        msg = Path(t=time.time(), kind="circle", center=centre, radius_m=radius, clockwise=bool(args.cw))
+        msg = Path(t=0.0, kind="circle", center=centre, radius_m=radius, clockwise=bool(args.cw))
+    msg = dataclasses.replace(msg, t=time.time())  # the time it is put, not the file's
     try:
         path_from_message(msg)  # the controller's own check: same rules, same words
     except PathError as exc:
@@ -124,7 +156,7 @@ def cmd_path(args: argparse.Namespace) -> int:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("path", help="set the path (line X1,Y1 X2,Y2 ... | circle R) or show it")
+    p = sub.add_parser("path", help="set the path (line X1,Y1 X2,Y2 ... | circle R | file SCENARIO.toml) or show it")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the controller (default 2)")
     p.add_argument("--json", action="store_true", help="show: print the path message as JSON")
     p.set_defaults(func=cmd_path, kind=None)
@@ -135,7 +167,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     circle.add_argument("radius", metavar="R")
     circle.add_argument("--center", default="0,0", metavar="X,Y", help="centre, metres (default 0,0)")
     circle.add_argument("--cw", action="store_true", help="clockwise seen from above (default counter-clockwise)")
-    for q in (line, circle):
+    file = kinds.add_parser("file", help="the path of a scenario file (docs/simulator.md)")
+    file.add_argument("file", metavar="SCENARIO.toml")
+    for q in (line, circle, file):
         # argparse takes "-6,-5" for an option: only "-6" or "-.5" count as negative numbers.
         # Points start with a minus sign all the time here, so anything "-<digit or .>" is a value.
         q._negative_number_matcher = re.compile(r"^-[\d.]")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -9,7 +10,11 @@ import subprocess
 import sys
 import time
 
+import pytest
+
+from ops import CommandError
 from ops.launcher import free_port, wait_for_port
+from ops.live_experiment import LIVE_ORDER, live_services
 from ops.registry import LAB_UP
 
 
@@ -126,3 +131,15 @@ def _running(pid: int) -> bool:
             return f.read().split()[2] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_free_ports_are_below_the_ephemeral_range_and_never_repeat():
+    ports = [free_port() for _ in range(200)]
+    assert len(set(ports)) == len(ports) and all(20000 <= p < 32768 for p in ports)
+
+
+def test_lab_up_sim_only_adds_to_what_pushes_the_box():
+    assert live_services(argparse.Namespace(only=None)) == list(LIVE_ORDER)
+    assert live_services(argparse.Namespace(only="console")) == ["sim", "uwb", "force", "controller", "radio", "console"]
+    with pytest.raises(CommandError, match="--only: no service consle; known: sim, uwb"):
+        live_services(argparse.Namespace(only="consle,recorder"))

@@ -1,4 +1,4 @@
-"""What the page's forms become on the bus: a path (line or circle), gains, a tare, a recording's
+"""What the page's forms become on the bus: a path (line, circle or a scenario file's), gains, a tare, a recording's
 start or stop, each checked with the `lab` command's own parsing (ops/pathcmd.py, ops/params.py)
 so that a mistake gets the same one-line error on the page as at the CLI.
 
@@ -19,6 +19,7 @@ from schemas.messages import ControlParams, EStop, ForceTare, Path, RecorderCont
 from services.scene import ROBOTS
 
 MAX_TEXT = 2000  # characters of a form field: a path of a few hundred points
+MAX_SCENARIO = 32 * 1024  # a scenario file (sim/scenario.py): a few hundred lines of TOML
 SESSION_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")  # the recorder's own rule (services/recorder/naming.py)
 
 
@@ -34,16 +35,22 @@ def _text(body: dict, field: str, default: str | None = None) -> str:
 
 
 def path_message(body: dict, now: float) -> Path:
-    """``{"kind": "line", "points": "-6,-5 6,-5"}`` or ``{"kind": "circle", "radius": "2.5",
-    "center": "0,0", "cw": false}``, checked as `lab path` checks it."""
+    """``{"kind": "line", "points": "-6,-5 6,-5"}``, ``{"kind": "circle", "radius": "2.5",
+    "center": "0,0", "cw": false}`` or ``{"kind": "scenario", "name": "dogleg.toml", "text":
+    "<the file>"}``, checked as `lab path` checks it."""
     kind = body.get("kind")
     if kind == "line":
         args = argparse.Namespace(kind="line", points=_text(body, "points", "").split())
     elif kind == "circle":
         args = argparse.Namespace(kind="circle", radius=_text(body, "radius", ""), center=_text(body, "center", "0,0") or "0,0",
                                   cw=body.get("cw") is True)
+    elif kind == "scenario":
+        text = body.get("text")
+        if not isinstance(text, str) or len(text) > MAX_SCENARIO:
+            raise ActionError(f"path: give a scenario file of at most {MAX_SCENARIO // 1024} KiB")
+        args = argparse.Namespace(kind="text", text=text, name=_text(body, "name", "scenario") or "scenario")
     else:
-        raise ActionError("path: kind must be line or circle")
+        raise ActionError("path: kind must be line, circle or scenario")
     try:
         msg = build_path(args)
     except CommandError as exc:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path as FilePath
 
 import pytest
 import zenoh
@@ -18,6 +19,8 @@ from schemas.messages import ControlParams, Path, Pose2D, ServiceStatus
 from services.recordings import open_recording
 from tests.cli import in_process, run_lab
 from tests.recorder.test_service import wait_ready
+
+ROOT = FilePath(__file__).resolve().parents[2]
 
 
 @pytest.fixture
@@ -183,7 +186,7 @@ def test_echo_marks_invalid_messages_and_times_out(lab, cli):
 # --- path, params, estop with the real controller --------------------------------------------
 
 
-def test_path_params_and_estop_with_the_controller(lab, cli):
+def test_path_params_and_estop_with_the_controller(lab, cli, tmp_path):
     lab.start("controller")
     client = lab.client()
     assert cli("path").stdout.strip() == "no path set"
@@ -196,8 +199,15 @@ def test_path_params_and_estop_with_the_controller(lab, cli):
     assert circle.returncode == 0
     [(_k, held)] = client.get("control/path", Path)
     assert held.kind == "circle" and held.clockwise is True and held.center == [-1.0, 0.5] and held.radius_m == 2.5
+    assert cli("path", "file", str(ROOT / "sim" / "scenarios" / "experiment1.toml")).returncode == 0
+    [(_k, held)] = client.get("control/path", Path)
+    assert held.kind == "polyline" and held.points == [[-6.0, -5.0], [6.0, -5.0]]
+    assert cli("path", "circle", "2.5", "--cw", "--center=-1,0.5").returncode == 0
 
+    (tmp_path / "typo.toml").write_text('base = "line"\n[path]\nkind = "polyline"\npoints = [[0, 0]]\n')
     for args, words in ((("path", "line", "0,0", "0,0"), "zero length"),
+                        (("path", "file", str(tmp_path / "typo.toml")), "typo.toml: path.points"),
+                        (("path", "file", str(tmp_path / "none.toml")), "none.toml: cannot read it"),
                         (("path", "line", "1,2"), "at least two points"),
                         (("path", "line", "1;2", "3,4"), "write X,Y"),
                         (("path", "circle", "0.1"), "radius_m"),

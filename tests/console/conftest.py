@@ -21,6 +21,7 @@ import pytest
 
 from ops.client import person_bus
 from ops.launcher import free_port, wait_for_port
+from ops.registry import LAB_UP
 from services.bus import Node
 from services.console.auth import password_line
 from services.identity import cert_path
@@ -90,8 +91,11 @@ def live(tmp_path_factory) -> LiveConsole:
     passwords = tmp / "passwords"
     passwords.write_text("".join(password_line(n, role, pw) + "\n" for n, (role, pw) in PEOPLE.items()))
     lab_log, console_log = tmp / "lab.log", tmp / "console.log"
+    # the console under test is started here, with its password file; `lab up`'s own would answer
+    # the same status key, and a get takes one merged reply from either
+    others = ",".join(name for name in LAB_UP if name != "console")
     lab = subprocess.Popen([sys.executable, "-m", "ops.cli", "up", "--sim", "--scenario", "circle", "--duration", "1800",
-                            "--port", str(port), "--seed", "3", "--forever", "--no-figures", "--quiet"],
+                            "--port", str(port), "--seed", "3", "--forever", "--no-figures", "--quiet", "--only", others],
                            env=env, cwd=ROOT, stdout=open(lab_log, "w"), stderr=subprocess.STDOUT)
     console = None
     try:

@@ -15,6 +15,7 @@ import urllib.error
 import numpy as np
 import pytest
 from PIL import Image
+from selenium.webdriver.support.ui import Select
 
 from schemas.messages import EStop, RadioFrame, ServiceStatus
 from tests.console.conftest import PEOPLE
@@ -225,6 +226,24 @@ def test_a_path_entered_wrong_gets_the_cli_s_error_on_the_page(live, page):
     field.send_keys("-6,-5")
     message = press(browser, "path")
     assert message == "path line: give at least two points, e.g. `lab path line -6,-5 6,-5`", message
+
+
+def test_a_path_from_a_scenario_file_is_put_and_a_bad_file_refused(live, page, tmp_path):
+    browser, _ = page
+    Select(browser.find_element("id", "path-kind")).select_by_value("scenario")
+    chooser = browser.find_element("id", "path-file")
+    bad = tmp_path / "typo.toml"
+    bad.write_text('base = "circle"\nduraton_s = 60\n')
+    chooser.send_keys(str(bad))
+    message = press(browser, "path")
+    assert message.startswith("typo.toml: unknown field 'duraton_s'"), message
+    same = tmp_path / "circle.toml"  # the path the lab runs already: the run goes on unchanged
+    same.write_text('base = "circle"\n')
+    chooser.clear()
+    chooser.send_keys(str(same))
+    message = press(browser, "path")
+    assert message.startswith("path set: circle radius 2.5 m"), message
+    Select(browser.find_element("id", "path-kind")).select_by_value("line")
 
 
 def test_stopping_the_recording_lists_it_with_a_download_and_its_report(live, page):

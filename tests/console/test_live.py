@@ -7,6 +7,7 @@ which are the `lab` commands' own."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import orjson
 import pytest
@@ -15,6 +16,8 @@ from services.console import actions, recordings
 from services.console.health import HealthTable
 from services.console.live import CHART_WINDOW_S, SERIES, Charts, LiveView
 from services.scene import PLATE_MOUNT_X_M
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def pose(body: str, x: float, y: float, theta: float = 0.0, t: float = 0.0) -> dict:
@@ -147,13 +150,20 @@ def test_the_recordings_list_rows_and_only_plain_file_names():
 
 def test_the_forms_get_the_cli_s_own_errors():
     assert actions.path_message({"kind": "line", "points": "-6,-5 6,-5"}, 5.0).points == [[-6.0, -5.0], [6.0, -5.0]]
+    experiment1 = (ROOT / "sim" / "scenarios" / "experiment1.toml").read_text()
+    from_file = actions.path_message({"kind": "scenario", "name": "experiment1.toml", "text": experiment1}, 5.0)
+    assert (from_file.kind, from_file.points, from_file.t) == ("polyline", [[-6.0, -5.0], [6.0, -5.0]], 5.0)
     circle = actions.path_message({"kind": "circle", "radius": "2.5", "center": "1,2", "cw": True}, 5.0)
     assert (circle.kind, circle.radius_m, circle.center, circle.clockwise, circle.t) == ("circle", 2.5, [1.0, 2.0], True, 5.0)
     for body, words in (({"kind": "line", "points": "-6,-5"}, "give at least two points"),
                         ({"kind": "line", "points": "-6;-5 6,-5"}, "point '-6;-5': write X,Y in metres"),
                         ({"kind": "circle", "radius": "big"}, "radius 'big' is not a number"),
                         ({"kind": "circle", "radius": "-1"}, "path refused"),
-                        ({"kind": "spiral"}, "kind must be line or circle"),
+                        ({"kind": "spiral"}, "kind must be line, circle or scenario"),
+                        ({"kind": "scenario", "name": "x.toml", "text": "path = ["}, "x.toml: not valid TOML"),
+                        ({"kind": "scenario", "name": "x.toml", "text": 'base = "line"\nmass = 3'},
+                         "x.toml: unknown field 'mass'"),
+                        ({"kind": "scenario", "name": "x.toml", "text": "#" * 40000}, "at most 32 KiB"),
                         ({"kind": "line", "points": "1,1 " * 2000}, "at most 2000 characters")):
         with pytest.raises(actions.ActionError, match=words):
             actions.path_message(body, 0.0)

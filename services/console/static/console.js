@@ -276,10 +276,12 @@ function wire() {
     whoami();
   });
   $("logout").addEventListener("click", async () => { await post("/api/logout", {}); whoami(); });
-  onSubmit("path-form", () => {
-    const kind = $("path-kind").value, text = $("path-points").value;
+  onSubmit("path-form", async () => {
+    const kind = $("path-kind").value, text = $("path-points").value, file = $("path-file").files[0];
+    if (kind === "scenario" && !file) { say("choose a scenario file (.toml) first", false); return; }
     post("/api/path", kind === "line" ? { kind, points: text }
-                                       : { kind, radius: text, center: $("path-center").value || "0,0", cw: $("path-cw").checked });
+                    : kind === "scenario" ? { kind, name: file.name, text: await file.text() }
+                    : { kind, radius: text, center: $("path-center").value || "0,0", cw: $("path-cw").checked });
   });
   onSubmit("params-form", () => post("/api/params", { assignments: $("params-assignments").value }));
   for (const robot of ["robot1", "robot2"]) $("tare-" + robot).addEventListener("click", () => post("/api/tare", { robot }));
