@@ -24,6 +24,7 @@ from typing import Any
 
 from schemas.messages import Path
 from sim.firmware import FirmwareParams
+from sim.odometry import OdometryParams
 from sim.physics import BodyPose, PhysicsParams
 from sim.uwb_model import UwbParams
 
@@ -50,6 +51,7 @@ class Scenario:
     radio_latency_s: float = 0.03  # after its last byte: modem → BasicX board → Pioneer
     radio_baud: int = 9600  # the radio link's wire: a frame takes its bytes × 10 / baud
     command_period_s: float = 0.1  # the BasicX board re-sends its set-point to the Pioneer at 10 Hz
+    odometry: OdometryParams = field(default_factory=OdometryParams)  # the Pioneers' SIPs on ARIA links
 
     def with_overrides(self, **changes: Any) -> "Scenario":
         """The command-line flags: seed, duration_s, noise (σ m), outliers (fraction),
@@ -138,7 +140,7 @@ def resolve(spec: str) -> Scenario:
 # --- TOML ------------------------------------------------------------------------------------
 
 _TOP = {"name", "base", "duration_s", "seed", "controller", "path", "start", "box", "uwb", "force",
-        "controller_params", "start_gap_m", "radio_latency_s", "radio_baud", "robot", "plate"}
+        "controller_params", "start_gap_m", "radio_latency_s", "radio_baud", "robot", "plate", "odometry"}
 _PATH_KEYS = {"kind", "points", "center", "radius_m", "clockwise"}
 _START_KEYS = {"box"}
 
@@ -222,6 +224,8 @@ def parse_scenario(raw: dict, default_name: str = "scenario") -> Scenario:
             raise ScenarioError(str(exc)) from None
     if "force" in raw:
         changes["firmware"] = _firmware(raw["force"], s.firmware)
+    if "odometry" in raw:
+        changes["odometry"] = _dataclass_table("odometry", raw["odometry"], s.odometry)
     return replace(s, **changes)
 
 

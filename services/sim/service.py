@@ -24,7 +24,6 @@ from schemas.messages import Contact, Pose2D
 from services.bus import Node, SettingsError, run_service
 from services.bus.settings import env_bool, env_choice, env_float, env_int, env_json, env_path, env_str
 from services.sim.tcp import DeviceServer
-from sim.odometry import OdometryParams
 from sim.physics import BODIES, ROBOTS
 from sim.scenario import ScenarioError, parse_start, resolve
 from sim.world import RADIO_PROTOCOLS, SimWorld, check_start
@@ -161,7 +160,7 @@ def _serve_world(node: Node, config: SimConfig, servers: dict, radio_links: dict
     scenario = config.build_scenario()
     epoch = time.time()
     world = SimWorld(scenario, d_m=config.d_m, epoch_s=epoch, radio_protocol=config.radio_protocol,
-                     radio_addrs=dict(config.radio_addrs), odometry=OdometryParams())
+                     radio_addrs=dict(config.radio_addrs), odometry=scenario.odometry)
     truth_pub = {b: node.publisher(f"sim/truth/{b}", Pose2D) for b in BODIES}
     contact_pub = {r: node.publisher(f"sim/truth/contact/{r}", Contact) for r in ROBOTS}
     t0 = time.monotonic()

@@ -146,3 +146,14 @@ def test_basicx_worlds_and_worlds_without_odometry_send_nothing_back():
                 world.receive_radio(r, AriaEncoder(r).hello())
         world.advance(1.0)
         assert world.take_radio_out() == [] and world.odometers == {}
+
+
+def test_a_scenario_file_sets_the_odometry_and_refuses_a_bad_value():
+    from sim.scenario import ScenarioError, parse_scenario
+
+    s = parse_scenario({"base": "line", "odometry": {"track_sigma": 0.05, "slip_per_n": 0.0}})
+    assert s.odometry.track_sigma == 0.05 and s.odometry.slip_per_n == 0.0 and s.odometry.scale_sigma == 0.01
+    with pytest.raises(ScenarioError, match="odometry.'wheel_sigma'"):
+        parse_scenario({"base": "line", "odometry": {"wheel_sigma": 0.1}})
+    with pytest.raises(ScenarioError, match="odometry"):
+        parse_scenario({"base": "line", "odometry": {"sip_period_s": 0.0}})
