@@ -3,7 +3,7 @@
 (ops/sim_devices.py) and the benchmarks share them, so one flag means one thing everywhere.
 
 --seed, --duration, --noise (UWB σ, m), --outliers (fraction), --mass (box, kg), --friction
-(floor μ), --start X,Y,THETA (box pose; robots start behind it), --controller thesis|best;
+(floor μ), --start X,Y,THETA (box pose; robots start behind it), --controller thesis|best|hybrid;
 --set NAME=VALUE overrides a controller parameter (repeatable; the same names as
 `lab/control/params`). A bad scenario file or flag is a CommandError naming the field. Nothing
 here runs a simulation.

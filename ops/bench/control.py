@@ -151,7 +151,7 @@ def run(args: argparse.Namespace) -> dict:
     result: dict = {}
     streams = {}
     for name, (path, box) in (("line", EXPERIMENT_1), ("circle", EXPERIMENT_2)):
-        for law in ("thesis", "best"):
+        for law in ("thesis", "best", "hybrid"):
             t, e, outs, fed = closed_loop(law, path, box, seconds)
             m = run_metrics(t, e)
             pushing = sum(o.mode == "pushing" for o in outs) / max(len(outs), 1)

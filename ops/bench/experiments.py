@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, help="seeds per experiment and law (default 3, --long 20)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes (default: the cores)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter for every run")
-    p.add_argument("--laws", default="thesis,best", help="comma-separated laws (default thesis,best)")
+    p.add_argument("--laws", default="thesis,best", help="comma-separated laws: thesis, best, hybrid (default thesis,best)")
     p.add_argument("--noise-free", action="store_true",
                    help="exact UWB fixes: no noise, outliers, bias or dropouts (control apart from sensing)")
 

@@ -17,12 +17,13 @@ import argparse
 import os
 
 from ops.launcher import free_port
+from services.controller.params import LAWS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="line", help="line (default), circle or FILE.toml")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--controller", choices=("thesis", "best"), default="best")
+    p.add_argument("--controller", choices=LAWS, default="best")
     p.add_argument("--duration", type=float, help="seconds (default 18, --long the whole scenario)")
 
 

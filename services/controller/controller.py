@@ -464,11 +464,14 @@ class Controller:
         # the push reference is V_fwd, not the last command: fed back through the push axis, that
         # would hold any speed the robots reached
         position = laws.rates_in_box_frame(self._push_cluster_rates(desired, measured, bth, omega_cmd, p.v_fwd_m_s), bth)
-        # the push axis's own position error: the cluster r behind the box centre, i.e. in contact
-        e_push = (desired.x - measured.x) * math.cos(bth) + (desired.y - measured.y) * math.sin(bth)
-        position = position._replace(x=position.x + p.k_cluster_xy * e_push)
+        c, s = math.cos(bth), math.sin(bth)
+        # the push axis's own position error (the cluster r behind the box centre: in contact), and
+        # the box's turn about its centre seen at the cluster's, l_c along the box from it
+        e_push = (desired.x - measured.x) * c + (desired.y - measured.y) * s
+        centre_lever = -(measured.x - desired.x) * s + (measured.y - desired.y) * c
+        position = position._replace(x=position.x + p.k_cluster_xy * e_push - centre_lever * omega_cmd)
         trims = self._force_trims(f_des, f_meas, dt)
-        v_f, w_f = laws.force_cluster_rates(p.v_fwd_m_s, omega_cmd, trims[0], trims[1], measured.d)
+        v_f, w_f = laws.force_cluster_rates(p.v_fwd_m_s, omega_cmd, trims[0], trims[1], measured.d, centre_lever)
         selection = laws.HybridSelection(p.hybrid_s_push, p.hybrid_s_turn)
         motions = {}
         for name, s in (("hybrid", selection), ("position", laws.HybridSelection(0.0, 0.0)), ("force", laws.HybridSelection(1.0, 1.0))):

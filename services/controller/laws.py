@@ -411,12 +411,17 @@ def rates_in_global_frame(rates: ClusterVars, box_theta_rad: float) -> ClusterVa
     return ClusterVars(c * rates.x - s * rates.y, s * rates.x + c * rates.y, rates.theta, rates.d, rates.phi1, rates.phi2)
 
 
-def force_cluster_rates(v_fwd_m_s: float, omega_cmd_rad_s: float, trim1_m_s: float, trim2_m_s: float, d_m: float) -> tuple[float, float]:
-    """What the force loop asks of the cluster, (V_F, θ̇_F): the robots' plate-force PI trims u1,
-    u2 as one push and one turn, V_F = V_fwd + (u1 + u2)/2, θ̇_F = ω_cmd + (u1 − u2)/(2d).
-    Through J⁻¹ (robot 1 at −d along â) robot i's push is then V_fwd + u_i + (∓d)·(−ω_cmd),
-    the best law's v_i for the symmetric formation."""
-    return v_fwd_m_s + 0.5 * (trim1_m_s + trim2_m_s), omega_cmd_rad_s + (trim1_m_s - trim2_m_s) / (2.0 * d_m)
+def force_cluster_rates(v_fwd_m_s: float, omega_cmd_rad_s: float, trim1_m_s: float, trim2_m_s: float, d_m: float,
+                        centre_lever_m: float = 0.0) -> tuple[float, float]:
+    """What the force loop asks of the cluster, (V_F, θ̇_F): the box pushed at V_fwd and turned
+    at ω_cmd, plus the plate-force PI trims u1, u2 as one push and one turn,
+
+        V_F = V_fwd − l_c·ω_cmd + (u1 + u2)/2        θ̇_F = ω_cmd + (u1 − u2)/(2d)
+
+    with l_c the cluster centre's lever along the box (the box turns about its own centre).
+    Through J⁻¹ (robot i at l_c ∓ d) robot i pushes at V_fwd + u_i − l_i·ω_cmd, the best law's v_i."""
+    v_f = v_fwd_m_s - centre_lever_m * omega_cmd_rad_s + 0.5 * (trim1_m_s + trim2_m_s)
+    return v_f, omega_cmd_rad_s + (trim1_m_s - trim2_m_s) / (2.0 * d_m)
 
 
 def hybrid_cluster_rates(position_box: ClusterVars, force_push_m_s: float, force_turn_rad_s: float, s: HybridSelection) -> ClusterVars:

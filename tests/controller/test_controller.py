@@ -12,7 +12,7 @@ from schemas.messages import Path
 from services.controller.controller import Controller, ControllerInputs, ForceInput, PoseInput
 from services.controller.kinematics import inverse_position
 from services.controller.laws import formation_from_box
-from services.controller.params import ControllerParams, ParamError
+from services.controller.params import LAWS, ControllerParams, ParamError
 from services.controller.paths import PathError, polyline
 
 LINE = Path(t=0.0, kind="polyline", points=[[-6.0, -5.0], [6.0, -5.0]])  # experiment 1
@@ -66,6 +66,27 @@ def test_experiment_one_pushing_turns_the_box_toward_the_line(law):
     assert out.measured.d == pytest.approx(1.0)
 
 
+def test_hybrid_law_takes_both_robots_v_and_omega_from_both_loops():
+    ctl = Controller(ControllerParams(law="hybrid"), LINE)
+    out = run(ctl, 0.0, 3.0, box=(-5.0, -7.5, 0.2))[-1]  # right of the line and turned a little left
+    p = ctl.params
+    assert out.mode == "pushing" and out.law == "hybrid"
+    assert (out.selection.v, out.selection.omega) == (p.hybrid_s_push, p.hybrid_s_turn)
+    assert out.torque_nm > 0 and out.force_desired_n[0] > out.force_desired_n[1]
+    assert out.robot1.v_m_s > out.robot2.v_m_s >= 0  # robot 1, on the outside of the turn, faster
+    for k, cmd in enumerate((out.robot1, out.robot2)):
+        loop = out.loops[k]
+        assert loop.v_force_m_s != pytest.approx(loop.v_position_m_s)  # the loops disagree ...
+        assert loop.omega_force_rad_s != pytest.approx(loop.omega_position_rad_s)
+        # ... and the command lies between them on both axes: a blend, not a pick
+        assert min(loop.v_force_m_s, loop.v_position_m_s) <= cmd.v_m_s <= max(loop.v_force_m_s, loop.v_position_m_s)
+        lo, hi = sorted((loop.omega_force_rad_s, loop.omega_position_rad_s))
+        assert lo - 1e-9 <= cmd.omega_rad_s <= hi + 1e-9
+    pure = Controller(ControllerParams(law="hybrid", hybrid_s_push=0.0, hybrid_s_turn=0.0), LINE)
+    out = run(pure, 0.0, 3.0, box=(-5.0, -7.5, 0.2))[-1]
+    assert out.robot1.omega_rad_s == pytest.approx(out.loops[0].omega_position_rad_s)  # S = 0: the position loop
+
+
 def test_on_the_line_both_robots_push_alike_at_v_fwd():
     ctl = Controller(ControllerParams(), LINE)
     out = run(ctl, 0.0, 5.0, box=(-3.0, -5.0, 0.0))[-1]
@@ -75,8 +96,9 @@ def test_on_the_line_both_robots_push_alike_at_v_fwd():
     assert out.robot1.v_m_s == pytest.approx(ctl.params.v_fwd_m_s, abs=0.01)  # 27 N measured vs 27.5 wanted
 
 
-def test_rate_limit_bounds_every_change_of_v():
-    ctl = Controller(ControllerParams(), LINE)
+@pytest.mark.parametrize("law", LAWS)  # every law goes through the same limits and stops
+def test_rate_limit_bounds_every_change_of_v(law):
+    ctl = Controller(ControllerParams(law=law), LINE)
     outs = run(ctl, 0.0, 4.0, rate_hz=12.0)
     step = ctl.params.accel_max_m_s2 / 12.0
     for a, b in zip(outs, outs[1:]):
@@ -100,8 +122,9 @@ def test_approaching_until_the_robots_are_in_their_slots():
     assert out.mode == "approaching"
 
 
-def test_estop_stops_at_once_with_the_reason_and_resumes_when_released():
-    ctl = Controller(ControllerParams(), LINE)
+@pytest.mark.parametrize("law", LAWS)  # every law goes through the same limits and stops
+def test_estop_stops_at_once_with_the_reason_and_resumes_when_released(law):
+    ctl = Controller(ControllerParams(law=law), LINE)
     assert run(ctl, 0.0, 2.0)[-1].robot1.v_m_s > 0
     inp = in_formation(2.0)
     inp.estop_engaged, inp.estop_reason = True, "operator"
@@ -112,8 +135,9 @@ def test_estop_stops_at_once_with_the_reason_and_resumes_when_released():
     assert out.mode == "pushing" and 0 < out.robot1.v_m_s <= 0.3 * 0.5 + 1e-9  # ramps up again from 0
 
 
-def test_stale_pose_stops_and_fresh_pose_resumes():
-    ctl = Controller(ControllerParams(), LINE)
+@pytest.mark.parametrize("law", LAWS)  # every law goes through the same limits and stops
+def test_stale_pose_stops_and_fresh_pose_resumes(law):
+    ctl = Controller(ControllerParams(law=law), LINE)
     run(ctl, 0.0, 1.0)
     inp = in_formation(1.0)
     inp.box = dataclasses.replace(inp.box, received_s=0.4)  # 0.6 s old at 1.0
@@ -127,8 +151,9 @@ def test_stale_pose_stops_and_fresh_pose_resumes():
     assert out.mode == "stopped" and "robot2" in out.reason and "stale" in out.reason
 
 
-def test_stale_force_stops_and_fresh_force_resumes():
-    ctl = Controller(ControllerParams(), LINE)
+@pytest.mark.parametrize("law", LAWS)  # every law goes through the same limits and stops
+def test_stale_force_stops_and_fresh_force_resumes(law):
+    ctl = Controller(ControllerParams(law=law), LINE)
     run(ctl, 0.0, 1.0)
     inp = in_formation(3.0)
     inp.force1 = ForceInput(27.0, 1.4)  # 1.6 s old
@@ -140,8 +165,9 @@ def test_stale_force_stops_and_fresh_force_resumes():
     assert "flagged stale" in ctl.step(3.1, inp).reason
 
 
-def test_force_over_the_limit_stops_until_a_reading_under_it():
-    ctl = Controller(ControllerParams(force_limit_n=200.0), LINE)
+@pytest.mark.parametrize("law", LAWS)  # every law goes through the same limits and stops
+def test_force_over_the_limit_stops_until_a_reading_under_it(law):
+    ctl = Controller(ControllerParams(force_limit_n=200.0, law=law), LINE)
     run(ctl, 0.0, 1.0)
     out = ctl.step(1.0, in_formation(1.0, force=(260.0, 27.0)))
     assert out.mode == "stopped" and "force over limit: robot1 reads 260 N" in out.reason and stopped(out)

@@ -187,3 +187,45 @@ def test_approach_lines_up_behind_the_slot_then_closes_in_square_to_the_box():
     # closing in but knocked 0.3 m sideways: line up again
     _, closing = laws.approach_motion(-0.2, 0.3, 0.0, 0.0, 0.0, 0.0, True, g)
     assert not closing
+
+
+# --- hybrid position/force law --------------------------------------------------------------------
+
+
+def test_box_frame_rates_turn_the_centre_velocity_and_back():
+    rates = ClusterVars(0.3, 0.1, 0.05, 0.01, 0.02, -0.02)
+    box = laws.rates_in_box_frame(rates, math.pi / 2)  # pushing +y: ẏ is the push, −ẋ the slide left
+    assert box == pytest.approx(ClusterVars(0.1, -0.3, 0.05, 0.01, 0.02, -0.02))
+    assert laws.rates_in_global_frame(box, math.pi / 2) == pytest.approx(rates)
+
+
+def test_force_cluster_rates_give_each_robot_the_best_laws_push():
+    v_fwd, omega, u1, u2, d, lc = 0.2, -0.08, 0.03, -0.01, 1.1, -0.2
+    v_f, w_f = laws.force_cluster_rates(v_fwd, omega, u1, u2, d, lc)
+    assert v_f == pytest.approx(v_fwd - lc * omega + 0.01) and w_f == pytest.approx(omega + 0.04 / 2.2)
+    levers = (lc - d, lc + d)  # robot 1 on the right of the cluster centre
+    for k, (u, lever) in enumerate(((u1, levers[0]), (u2, levers[1]))):
+        # a point at lever l on the cluster turning at θ̇_F about its centre pushes at V_F − (l − l_c)·θ̇_F
+        assert v_f - (lever - lc) * w_f == pytest.approx(v_fwd + u - lever * omega), k
+
+
+def test_hybrid_selection_blends_push_and_turn_and_keeps_the_rest_from_position():
+    position = ClusterVars(0.25, 0.04, -0.02, 0.01, 0.03, -0.03)
+    s = laws.HybridSelection(push=0.8, turn=0.5)
+    out = laws.hybrid_cluster_rates(position, 0.2, -0.1, s)
+    assert out == pytest.approx(ClusterVars(0.8 * 0.2 + 0.2 * 0.25, 0.04, 0.5 * -0.1 + 0.5 * -0.02, 0.01, 0.03, -0.03))
+    assert laws.hybrid_cluster_rates(position, 0.2, -0.1, laws.HybridSelection(0.0, 0.0)) == position
+    pure_force = laws.hybrid_cluster_rates(position, 0.2, -0.1, laws.HybridSelection(1.0, 1.0))
+    assert (pure_force.x, pure_force.theta) == (0.2, -0.1) and pure_force[1:2] + pure_force[3:] == position[1:2] + position[3:]
+
+
+def test_a_pusher_drives_at_its_velocitys_component_along_its_heading():
+    # heading 0.1 rad off the box normal (+x), asked for 0.2 m/s forward and 0.05 m/s to the left
+    m = laws.pusher_motion(0.2, 0.05, 0.1, 0.0, -0.08, 2.0, 1.2, 0.02, 0.6, 0.12)
+    assert m.v_m_s == pytest.approx(0.2 * math.cos(0.1) + 0.05 * math.sin(0.1))
+    assert m.heading_target_rad == pytest.approx(0.12)  # atan(0.25) = 0.245 rad, kept within the cone
+    assert m.omega_rad_s == pytest.approx(-0.08 + 2.0 * (0.12 - 0.1))
+    assert laws.pusher_motion(5.0, 0.0, 0.0, 0.0, 0.0, 2.0, 1.2, 0.02, 0.6, 0.12).v_m_s == 0.6  # limited
+    # a sideways request alone does not drive the robot forward: it turns it (within the cone)
+    m = laws.pusher_motion(0.0, 0.3, 0.0, 0.0, 0.0, 2.0, 1.2, 0.02, 0.6, 0.12)
+    assert m.v_m_s == pytest.approx(0.0) and m.omega_rad_s == pytest.approx(2.0 * 0.12)

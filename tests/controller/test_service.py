@@ -211,6 +211,24 @@ def test_stops_on_stale_pose_stale_force_and_estop_and_resumes(controller):
         feeder.close()
 
 
+def test_the_hybrid_law_chosen_on_the_bus_drives_and_stops_on_the_estop(controller):
+    client, watch, make_feeder = controller
+    client.put("control/params", ControlParams(t=1.0, values={"law": "hybrid"}))
+    client.put("control/path", LINE)
+    feeder = make_feeder()
+    try:
+        s = watch.wait_for(lambda s: s.mode == "pushing" and s.law == "hybrid", what="pushing, hybrid law")
+        watch.wait_for(lambda s: s.command_v_m_s[0] > 0.0, what="robot 1 driven")  # robot 2 eases off: 27 N of 5 wanted
+        client.put("estop", EStop(t=time.time(), engaged=True, reason="hybrid stop", source="test"))
+        s = watch.wait_for(lambda s: s.mode == "stopped", timeout=2, what="e-stop")
+        assert "hybrid stop" in s.reason and s.command_v_m_s == [0.0, 0.0]
+        time.sleep(0.3)
+        assert watch.last_cmd("robot1").v_m_s == 0.0 and watch.last_cmd("robot2").omega_rad_s == 0.0
+        assert release_all(client)
+    finally:
+        feeder.close()
+
+
 def test_the_geofence_stops_a_cluster_past_the_workspace_edge_until_a_new_path(controller):
     client, watch, make_feeder = controller
     client.put("control/path", LINE)
