@@ -1,8 +1,9 @@
 """The radio protocols' decoders (what the robot side — the simulator's emulator, a BasicX board —
-runs on the radio's output) and the encoders against bad input: random bytes, truncated and
-merged frames, very long lines, NaN and inf, out-of-range values, unknown addresses, non-UTF-8,
-and a burst of 10,000 lines. Every bad frame is counted as rejected, nothing raises, the next
-good frame is decoded, and memory stays flat."""
+runs on the radio's output), the radio's SIP parser (what a Pioneer sends back; more in
+test_sip.py) and the encoders against bad input: random bytes, truncated and merged frames, very
+long lines, NaN and inf, out-of-range values, unknown addresses, non-UTF-8, and a burst of 10,000
+lines. Every bad frame is counted as rejected, nothing raises, the next good frame is decoded, and
+memory stays flat."""
 
 from __future__ import annotations
 
@@ -130,6 +131,31 @@ def test_aria_burst_keeps_memory_flat():
     assert sum(s.size_diff for s in after.compare_to(before, "filename")) < 64 * 1024
     out = dec.feed(b"\x00" * 260 + aria.packet(aria.RVEL, -7))
     assert out[-1].command == aria.RVEL and out[-1].arg == -7
+
+
+def test_sip_stream_counts_every_bad_sip_and_decodes_the_next_good_one():
+    from services.radio import sip
+    from tests.radio.test_sip import manual_checksum, spec_sip
+
+    def packet(body: bytes) -> bytes:  # framed and checksummed from the spec, any body
+        return b"\xfa\xfb" + bytes([len(body) + 2]) + body + manual_checksum(body).to_bytes(2, "big")
+
+    rng = random.Random(12)
+    good = spec_sip(x=4321)
+    cases = [  # (bytes, counter it must move)
+        (spec_sip(chk_delta=1), "sip_bad_checksum"), (spec_sip(chk_delta=0x8000), "sip_bad_checksum"),
+        (packet(b"\x33"), "sip_truncated"), (packet(good[3:-10]), "sip_truncated"),
+        (packet(spec_sip(sonar=((1, 2),) * 4)[3:-5]), "sip_truncated"),  # fewer sonar than counted
+        (packet(b"\x90" + bytes(30)), "sip_unknown"), (aria.packet(aria.VEL, 5), "sip_unknown"),
+        (b"\xfa\xfb\x02\x00\x00", "sip_skipped_bytes"), (bytes(rng.randrange(256) for _ in range(300)), "sip_skipped_bytes"),
+    ]
+    for case, counter in cases:
+        stream = sip.SipStream()
+        before = stream.counters()[counter]
+        out = stream.feed(case + b"\x00" * 260 + good)  # zeros: a lying count runs out before the good one
+        assert stream.counters()[counter] > before, (case, counter)
+        assert out and out[-1].x_raw == 4321, case
+        assert stream.sips == len(out)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
