@@ -21,6 +21,7 @@ BENCHMARKS = {
     "estop": ("ops.bench.estop", "e-stop put -> each robot's stop off a 9600-baud wire, lab load and 2x, vs the frame's wire time"),
     "recorder": ("ops.bench.recorder", "200-byte fixes at rising rates: highest lossless rate, peak RSS, vs a bare zenoh subscriber"),
     "foxglove": ("ops.bench.foxglove", "the lab's keys at their rates to a WebSocket client: frame latency p99 vs bare zenoh, bridge CPU"),
+    "console": ("ops.bench.console", "two pages on the lab's keys at their rates: page load, pose to page p99 vs bare zenoh, CPU, memory"),
     "overload": ("ops.bench.overload", "telemetry flooded at 2x, 5x, 10x the bus layer's capacity: command p99 vs quiet, recovery, loss"),
 }
 

@@ -106,8 +106,11 @@ class Latencies:
         self.on = False
 
     def take(self, payload: bytes) -> None:
+        self.take_t(orjson.loads(payload)["t"])
+
+    def take_t(self, t: float) -> None:
         if self.on:
-            self.values.append(time.time_ns() - int(orjson.loads(payload)["t"] * 1e9))
+            self.values.append(time.time_ns() - int(t * 1e9))
 
     def command(self, line: str) -> None:
         if line == "start":
@@ -127,7 +130,7 @@ def summary_ms(values: list[int]) -> dict:
     return {"messages": len(ordered), "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": q(1.0)}
 
 
-def _commands(lat: Latencies) -> threading.Event:
+def read_commands(lat: Latencies) -> threading.Event:
     """Reads `start` / `report` lines from the bench; set when stdin closes."""
     closed = threading.Event()
 
@@ -139,13 +142,13 @@ def _commands(lat: Latencies) -> threading.Event:
     return closed
 
 
-def peer_bare() -> None:
-    """A bare zenoh subscriber on lab/**: the baseline."""
+def peer_bare(key_expr: str = "lab/**") -> None:
+    """A bare zenoh subscriber on ``key_expr``: the baseline."""
     session = _session()
     lat = Latencies()
-    sub = session.declare_subscriber("lab/**", lambda sample: lat.take(sample.payload.to_bytes()))
+    sub = session.declare_subscriber(key_expr, lambda sample: lat.take(sample.payload.to_bytes()))
     print("ready", flush=True)
-    _commands(lat).wait()
+    read_commands(lat).wait()
     sub.undeclare()
     session.close()
 
@@ -169,7 +172,7 @@ def peer_ws(url: str, channels_expected: int) -> None:
         subs = dict(enumerate(channels, start=1))  # subscription id -> channel id
         ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": s, "channelId": c} for s, c in subs.items()]}))
         timed = {s for s, c in subs.items() if channels[c].startswith("lab/")}
-        closed = _commands(lat)
+        closed = read_commands(lat)
         print(json.dumps({"timed": len(timed), "channels": len(subs)}), flush=True)
         while not closed.is_set():
             try:
@@ -196,7 +199,7 @@ def _ask(proc: subprocess.Popen, line: str) -> dict:
     return json.loads(proc.stdout.readline())
 
 
-def _cpu_s(pid: int) -> float:
+def cpu_s(pid: int) -> float:
     """utime + stime of a process, seconds (/proc/<pid>/stat fields 14 and 15)."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
@@ -228,9 +231,9 @@ def run(args: argparse.Namespace) -> dict:
         for proc in (bare, ws):
             proc.stdin.write("start\n")
             proc.stdin.flush()
-        cpu0, wall0 = _cpu_s(bridge.proc.pid), time.monotonic()
+        cpu0, wall0 = cpu_s(bridge.proc.pid), time.monotonic()
         time.sleep(seconds)
-        cpu1, wall1 = _cpu_s(bridge.proc.pid), time.monotonic()
+        cpu1, wall1 = cpu_s(bridge.proc.pid), time.monotonic()
         via_bridge, baseline = _ask(ws, "report"), _ask(bare, "report")
     finally:
         for proc in peers:

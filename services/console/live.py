@@ -130,7 +130,7 @@ class LiveView:
         """The overhead map as it stands: bodies (estimate, and truth in simulation), plates, the
         path as points, raw fixes with their age, tag estimates, trails, the geofence."""
         bodies = {frame: {"x": round(p["x_m"], 3), "y": round(p["y_m"], 3), "theta": round(p["theta_rad"], 4),
-                          "stale": bool(p.get("stale", False))}
+                          "stale": bool(p.get("stale", False)), "t": round(float(p.get("t", 0.0)), 3)}
                   for frame, p in self.scene.poses.items()}
         plates = {}
         for robot in ROBOTS:

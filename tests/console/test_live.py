@@ -32,14 +32,14 @@ def status(crosstrack: float, *, fd=(10.0, 12.0), fm=(9.0, 13.0), v=(0.2, 0.3), 
 
 def test_the_map_holds_bodies_truth_plates_path_fixes_and_trails():
     view = LiveView()
-    view.update("pose/robot1", pose("robot1", 1.0, -2.0, math.pi / 2), 100.0)
+    view.update("pose/robot1", pose("robot1", 1.0, -2.0, math.pi / 2, t=99.95), 100.0)
     view.update("sim/truth/robot1", pose("robot1", 1.05, -2.0, math.pi / 2), 100.0)
     view.update("force/robot1", {"t": 100.0, "robot": "robot1", "force_n": 42.0, "tare_n": 0.0, "stale": False}, 100.0)
     view.update("control/path", {"t": 1.0, "kind": "polyline", "points": [[-6, -5], [6, -5]]}, 100.0)
     for i, t in enumerate((98.5, 99.5, 99.9)):
         view.update("uwb/tag/A1/raw", {"t": t, "tag": "A1", "x_m": float(i), "y_m": 0.0, "z_m": 0.0, "header": "T"}, t)
     m = view.map(100.0)
-    assert m["bodies"]["robot1"] == {"x": 1.0, "y": -2.0, "theta": round(math.pi / 2, 4), "stale": False}
+    assert m["bodies"]["robot1"] == {"x": 1.0, "y": -2.0, "theta": round(math.pi / 2, 4), "stale": False, "t": 99.95}
     assert m["bodies"]["truth/robot1"]["x"] == 1.05
     plate = m["plates"]["robot1"]  # ahead of the robot along its heading, +y here
     assert plate["x"] == pytest.approx(1.0, abs=1e-3) and plate["y"] == pytest.approx(-2.0 + PLATE_MOUNT_X_M, abs=1e-3)
