@@ -29,6 +29,7 @@ from services import identity
 from services.bus import BusSettings, Node
 
 STOP_GRACE_S = 3.0  # services promise to exit within 2 s of SIGTERM
+WEB_SERVICES = {"foxglove": "Foxglove", "console": "console"}  # what `lab up` says each serves
 
 
 # Ports handed out below Linux's ephemeral range (32768-60999): a port the kernel picks for
@@ -179,15 +180,20 @@ class Stack:
                     raise CommandError(f"not alive after {timeout_s:.0f} s: {', '.join(missing)}")
                 time.sleep(0.1)
 
-    def say_foxglove(self) -> None:
-        """Where Foxglove connects, as the bridge's own status says (or why it cannot serve)."""
+    def say_where_served(self, names: list[str]) -> None:
+        """Where each web service among ``names`` serves, as its own status says (or why it
+        cannot): what a person opens next."""
         from schemas.messages import ServiceStatus
 
+        served = [n for n in WEB_SERVICES if n in names]
+        if not served:
+            return
         with Node("launcher", self.client_settings(), announce=False, handle_signals=False, connect_timeout_s=5) as node:
-            answers = node.get("service/foxglove/status", ServiceStatus, timeout=2.0)
-        detail = answers[0][1].detail if answers else {}
-        where = detail.get("url") or detail.get("problem") or "no answer from the bridge"
-        self.say("lab", f"Foxglove: {where} (docs/services/foxglove.md)")
+            for name in served:
+                answers = node.get(f"service/{name}/status", ServiceStatus, timeout=2.0)
+                detail = answers[0][1].detail if answers else {}
+                where = detail.get("url") or detail.get("problem") or f"no answer from the {name} service"
+                self.say("lab", f"{WEB_SERVICES[name]}: {where} (docs/services/{name}.md)")
 
     # --- watching and stopping ----------------------------------------------------------------
 
@@ -267,8 +273,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             stack.start(name)
         stack.wait_alive(["router", *names])
         stack.say("lab", f"up: router on {stack.endpoint} + {', '.join(names) or 'no services yet'}; Ctrl-C stops")
-        if "foxglove" in names:
-            stack.say_foxglove()
+        stack.say_where_served(names)
         status = stack.watch(stop)
     except CommandError as exc:
         stack.say("lab", f"failed to start: {exc}")

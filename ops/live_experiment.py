@@ -192,8 +192,7 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
             stack.wait_alive(["router", *names], timeout_s=STARTUP_S)
             stack.say("lab", f"up: router on {stack.endpoint} + {', '.join(names)}; simulated devices on "
                              f"uwb :{ports['uwb']}, force :{ports['force']}, radio :{ports['radio']}")
-            if "foxglove" in names:
-                stack.say_foxglove()  # where to watch the run live
+            stack.say_where_served(names)  # where to watch the run live
             metrics = _experiment(stack, scenario, args, stop)
             if metrics is None:
                 status = 1

@@ -281,6 +281,19 @@ def env_bool(env: Mapping[str, str], name: str, default: bool, *, doc: str = "")
     raise SettingsError(f"{name}={raw!r}: use true or false")
 
 
+def env_web_server(env: Mapping[str, str], prefix: str, port: int, server: str, scheme: str) -> tuple[str, int, str]:
+    """``(host, port, tls)`` of a service's web server from PREFIX_HOST, PREFIX_PORT and
+    PREFIX_TLS: loopback unless told otherwise, ``scheme``s:// with the service's own lab
+    certificate when the bus is secure (``auto``) or never (``off``)."""
+    return (
+        env_str(env, f"{prefix}_HOST", "127.0.0.1",
+                doc=f"address {server} binds to (`0.0.0.0`: every interface; a container sets it)"),
+        env_int(env, f"{prefix}_PORT", port, lo=1, hi=65535, doc=f"{server}'s port"),
+        env_choice(env, f"{prefix}_TLS", ("auto", "off"), "auto",
+                   doc=f"`auto`: {scheme}s:// with the service's lab certificate when the bus is secure; `off`: {scheme}:// always"),
+    )
+
+
 def env_path(env: Mapping[str, str], name: str, default: Path | None = None, *, must_exist: bool = False,
              doc: str = "") -> Path | None:
     _note(env, name, "path", None if default is None else str(default), "an existing file" if must_exist else "", doc)

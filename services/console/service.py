@@ -35,7 +35,7 @@ from schemas import codec
 from schemas.messages import ControlParams, ForceTare, RecorderControl, RecorderSessions, ServiceStatus
 from schemas.messages import Path as PathMessage
 from services.bus import Node, QueryError, SettingsError, run_service
-from services.bus.settings import env_choice, env_float, env_int, env_path, env_str
+from services.bus.settings import env_float, env_path, env_web_server
 from services.console import actions, auth, recordings
 from services.identity import cert_path, key_path
 from services.recordings import RecordingError, open_recording
@@ -71,12 +71,9 @@ class ConsoleConfig:
                                  "writes them); unset: nobody logs in, the page only watches and engages the e-stop")
         if passwords is not None:
             check_password_file(passwords)
+        host, port, tls = env_web_server(env, "CONSOLE", 8080, "the web server", "http")
         return cls(
-            host=env_str(env, "CONSOLE_HOST", "127.0.0.1",
-                         doc="address the web server binds to (`0.0.0.0`: every interface; a container sets it)"),
-            port=env_int(env, "CONSOLE_PORT", 8080, lo=1, hi=65535, doc="the web server's port"),
-            tls=env_choice(env, "CONSOLE_TLS", ("auto", "off"), "auto",
-                           doc="`auto`: https:// with the console's lab certificate when the bus is secure; `off`: http:// always"),
+            host=host, port=port, tls=tls,
             push_hz=env_float(env, "CONSOLE_PUSH_HZ", 20.0, lo=10.0, hi=50.0,
                               doc="each page is sent the lab's state at least this often, and at once on each box pose"),
             passwords=passwords,

@@ -26,7 +26,7 @@ import zenoh
 
 from schemas import topics
 from services.bus import Node, run_service
-from services.bus.settings import env_choice, env_float, env_int, env_str
+from services.bus.settings import env_float, env_int, env_web_server
 from services.foxglove.bridge import Bridge
 from services.identity import cert_path, key_path
 
@@ -47,12 +47,9 @@ class FoxgloveConfig:
 
     @classmethod
     def from_env(cls, env: Mapping[str, str]) -> "FoxgloveConfig":
+        host, port, tls = env_web_server(env, "FOXGLOVE", 8765, "the WebSocket server", "ws")
         return cls(
-            host=env_str(env, "FOXGLOVE_HOST", "127.0.0.1",
-                         doc="address the WebSocket server binds to (`0.0.0.0`: every interface; a container sets it)"),
-            port=env_int(env, "FOXGLOVE_PORT", 8765, lo=1, hi=65535, doc="the WebSocket server's port"),
-            tls=env_choice(env, "FOXGLOVE_TLS", ("auto", "off"), "auto",
-                           doc="`auto`: wss:// with the bridge's lab certificate when the bus is secure; `off`: ws:// always"),
+            host=host, port=port, tls=tls,
             backlog=env_int(env, "FOXGLOVE_BACKLOG", 256, lo=16, hi=100_000,
                             doc="messages queued per client; a client that does not read loses its oldest beyond this"),
             scene_hz=env_float(env, "FOXGLOVE_SCENE_HZ", 10.0, lo=0.5, hi=50.0, doc="how often the 3D scene is sent"),

@@ -34,6 +34,8 @@ def test_lab_up_sim_runs_the_experiment_and_prints_metrics(tmp_path):
     assert m["max_force_n"] > 10.0  # the plates felt the box
     assert len(m["figures"]) == 3 and all(os.path.exists(f) for f in m["figures"])
     assert "path put" in proc.stdout and "stopped" in proc.stdout
+    # where to watch: the URL, or why the service cannot serve (another lab has the default port)
+    assert "lab       | Foxglove: " in proc.stdout and "lab       | console: " in proc.stdout, proc.stdout[-3000:]
     assert "DIED" not in proc.stdout
     if "recorder" in SERVICES:  # the run is recorded: raw device lines, poses, commands, truth
         assert os.path.getsize(m["recording"]) > 10_000
