@@ -121,6 +121,30 @@ class RecordedMessage:
     data: bytes
 
 
+class _Picker:
+    """Numbers a file's messages (``index``: every one, picked or not, a skipped chunk's too,
+    so a message keeps its position whatever is read) and picks those of the channels ``want``
+    accepts."""
+
+    def __init__(self, want: Callable[[Channel], bool] | None) -> None:
+        self.want = want
+        self.channels: dict[int, Channel] = {}
+        self.wanted: dict[int, bool] = {}
+        self.index = self.count = 0
+
+    def channel(self, ch: Channel) -> None:
+        self.channels[ch.id] = ch
+        self.wanted[ch.id] = self.want is None or self.want(ch)
+
+    def message(self, record: Message) -> RecordedMessage | None:
+        self.index += 1
+        ch = self.channels.get(record.channel_id)
+        if ch is None or not self.wanted[ch.id]:
+            return None
+        self.count += 1
+        return RecordedMessage(self.index, ch, record.log_time, record.publish_time, record.sequence, record.data)
+
+
 def _parse_metadata(values: dict[str, str]) -> dict:
     out = {}
     for k, v in values.items():
@@ -163,11 +187,8 @@ class Recording:
         if self.chunks:
             yield from self._by_chunk_index(want)
             return
-        channels: dict[int, Channel] = {}
         schemas: dict[int, str] = {}
-        wanted: dict[int, bool] = {}
-        index = 0
-        count = 0
+        picker = _Picker(want)
         with open(self.path, "rb") as f:
             reader = StreamReader(f, validate_crcs=True, record_size_limit=RECORD_LIMIT_BYTES)
             records = reader.records
@@ -177,29 +198,23 @@ class Recording:
                 except StopIteration:
                     break
                 except Exception as exc:  # corrupt input can fail in any layer of the mcap library
-                    self.problem = self._ended_early(count, f, exc)
+                    self.problem = self._ended_early(picker.count, f, exc)
                     return
                 if isinstance(record, Schema):
                     schemas[record.id] = record.name
                 elif isinstance(record, McapChannel):
-                    ch = Channel(record.id, record.topic, schemas.get(record.schema_id), dict(record.metadata))
-                    channels[record.id] = ch
-                    wanted[record.id] = want is None or want(ch)
+                    picker.channel(Channel(record.id, record.topic, schemas.get(record.schema_id), dict(record.metadata)))
                 elif isinstance(record, Message):
-                    index += 1
-                    ch = channels.get(record.channel_id)
-                    if ch is None or not wanted[record.channel_id]:
-                        continue
-                    count += 1
-                    yield RecordedMessage(index, ch, record.log_time, record.publish_time, record.sequence, record.data)
+                    if (msg := picker.message(record)) is not None:
+                        yield msg
                 elif isinstance(record, Footer):
                     break
 
     def _by_chunk_index(self, want: Callable[[Channel], bool] | None) -> Iterator[RecordedMessage]:
         """A finished file, one indexed chunk at a time: a bad chunk is skipped and listed."""
-        channels = {c.id: c for c in self.channels_in_summary}
-        wanted = {cid: want is None or want(ch) for cid, ch in channels.items()}
-        index = count = 0
+        picker = _Picker(want)
+        for ch in self.channels_in_summary:
+            picker.channel(ch)
         with open(self.path, "rb") as f:
             for chunk in self.chunks:
                 f.seek(chunk.chunk_start_offset)
@@ -211,22 +226,16 @@ class Recording:
                     self.skipped.append(SkippedChunk(chunk.chunk_start_offset, chunk.chunk_start_offset + chunk.chunk_length,
                                                      chunk.message_start_time, chunk.message_end_time, n,
                                                      f"{type(exc).__name__}: {exc}"[:200]))
-                    index += n
+                    picker.index += n
                     continue
                 for record in records:
-                    if not isinstance(record, Message):
-                        continue
-                    index += 1
-                    ch = channels.get(record.channel_id)
-                    if ch is None or not wanted[record.channel_id]:
-                        continue
-                    count += 1
-                    yield RecordedMessage(index, ch, record.log_time, record.publish_time, record.sequence, record.data)
+                    if isinstance(record, Message) and (msg := picker.message(record)) is not None:
+                        yield msg
         if self.skipped:
             lost = sum(s.messages for s in self.skipped)
             self.problem = (f"skipped {len(self.skipped)} corrupt chunk{'s' if len(self.skipped) > 1 else ''} "
                             f"({lost} messages): " + "; ".join(s.describe(self.origin_ns) for s in self.skipped)
-                            + f"; read {count} messages around them")
+                            + f"; read {picker.count} messages around them")
 
     def _ended_early(self, count: int, f, exc: Exception) -> str:
         try:
