@@ -374,6 +374,51 @@ def decode(msg_cls: type[T], payload: bytes | bytearray | memoryview | str) -> T
     return from_dict(msg_cls, d)
 
 
+def encoder(msg_cls: type) -> Callable[[Any, int | None], bytes]:
+    """``encode(msg, seq)`` for one type, giving `encode`'s bytes at a third of its cost (the bus
+    layer's publishers call it for every message): the message's dict is built by one function
+    generated for the type (the field loop of `to_dict` cost 2.5 of its 3-5 us). What it would
+    write differently — a None field (omitted or null) or a NaN, both of which orjson writes as
+    null, an int beyond 64 bits — goes to `encode`; so do types with nested messages."""
+    mt = type_of(msg_cls)
+    if not mt.has_seq or any(f.nested is not None for f in mt.fields):
+        return encode
+    items = ", ".join(f"{f.name!r}: {'seq' if f.name == 'seq' else 'msg.' + f.name}" for f in mt.fields)
+    namespace: dict[str, Any] = {}
+    exec(compile(f"def as_dict(msg, seq):\n    return {{{items}}}", f"<as_dict {msg_cls.__name__}>", "exec"), namespace)
+    as_dict, dumps = namespace["as_dict"], orjson.dumps
+
+    def encode_one(msg: Any, seq: int | None) -> bytes:
+        if seq is not None:
+            try:
+                fast = dumps(as_dict(msg, seq))
+                if b"null" not in fast:
+                    return fast
+            except (orjson.JSONEncodeError, TypeError):
+                pass
+        return encode(msg, seq)
+    return encode_one
+
+
+def decoder(msg_cls: type[T]) -> Callable[[bytes], T]:
+    """`decode` for one type, its lookups done once (the bus layer's subscribers call it for
+    every sample): a payload it accepts takes the short path; anything else goes to `decode`
+    itself, which gives the same verdict and says why."""
+    mt = type_of(msg_cls)
+    loads, check, build = orjson.loads, mt.check, mt.build
+
+    def decode_one(payload: bytes) -> T:
+        if len(payload) <= MAX_PAYLOAD_BYTES:
+            try:
+                d = loads(payload)
+                check(d)
+                return build(d)
+            except Exception:
+                pass
+        return decode(msg_cls, payload)
+    return decode_one
+
+
 def is_message(obj: Any) -> bool:
     """True for an instance of a registered message type."""
     return hasattr(type(obj), "__message_type__")

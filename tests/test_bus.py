@@ -72,16 +72,16 @@ def test_garbage_is_counted_and_dropped_and_the_next_valid_message_arrives(lab):
 
 @pytest.mark.parametrize("msg", EXAMPLES, ids=lambda e: type(e).__name__)
 def test_a_publisher_writes_the_codec_s_bytes(msg):
-    """The publisher's own encoder (services/bus/node.py `_encoder`) against the codec, for every
-    message type, with its optional fields set and unset; a NaN is refused as the codec does."""
+    """The bus layer's per-type encoder and decoder (`codec.encoder`, `codec.decoder`) against
+    the codec, for every message type, with its optional fields set and unset; a NaN is refused
+    as the codec does."""
     from dataclasses import fields, replace
 
-    from services.bus.node import _encoder
-
-    encode = _encoder(type(msg))
+    encode, decode = codec.encoder(type(msg)), codec.decoder(type(msg))
     unset = replace(msg, **{f.name: None for f in fields(msg) if f.default is None})
     for variant in (msg, unset):
         assert encode(variant, 12345) == codec.encode(variant, 12345)
+        assert decode(encode(variant, 12345)) == codec.decode(type(msg), codec.encode(variant, 12345))
     if hasattr(msg, "t"):
         with pytest.raises(codec.MessageError):
             encode(replace(msg, t=float("nan")), 1)

@@ -28,7 +28,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
-import orjson
 import zenoh
 
 import services
@@ -94,7 +93,7 @@ class Publisher(Generic[M]):
     def __init__(self, node: "Node", key: str, msg_cls: type[M], zpub: zenoh.Publisher) -> None:
         self.key, self._node, self._zpub = key, node, zpub
         self._numbered = codec.type_of(msg_cls).has_seq
-        self._encode = _encoder(msg_cls)
+        self._encode = codec.encoder(msg_cls)
         self._id = zpub.id  # a getter into zenoh on every call: read once
         self._seq = 0
         self._failed = 0  # puts that raised: `Node.counters` counts _seq - _failed as published
@@ -116,32 +115,6 @@ class Publisher(Generic[M]):
                 self._failed += 1
             raise
         return seq
-
-
-def _encoder(msg_cls: type) -> Callable[[Any, int | None], bytes]:
-    """``encode(msg, seq)`` giving `codec.encode`'s bytes at a third of its cost: the message's
-    dict built by one function generated for the type (the codec's field loop cost 2.5 of its
-    3-5 us). What it writes differently — a None field (omitted or null) or a NaN, both of
-    which orjson writes as null, an int beyond 64 bits — goes to the codec; so do types with
-    nested messages."""
-    mt = codec.type_of(msg_cls)
-    if not mt.has_seq or any(f.nested is not None for f in mt.fields):
-        return codec.encode
-    items = ", ".join(f"{f.name!r}: {'seq' if f.name == 'seq' else 'msg.' + f.name}" for f in mt.fields)
-    namespace: dict[str, Any] = {}
-    exec(compile(f"def as_dict(msg, seq):\n    return {{{items}}}", f"<as_dict {msg_cls.__name__}>", "exec"), namespace)
-    as_dict, dumps = namespace["as_dict"], orjson.dumps
-
-    def encode(msg: Any, seq: int | None) -> bytes:
-        if seq is not None:
-            try:
-                fast = dumps(as_dict(msg, seq))
-                if b"null" not in fast:
-                    return fast
-            except (orjson.JSONEncodeError, TypeError):
-                pass
-        return codec.encode(msg, seq)
-    return encode
 
 
 class Node:
@@ -438,21 +411,11 @@ class Node:
         turning it into a frame. ``stamped=True`` passes a third argument: the sample's router
         timestamp as text (one put has the same one on every receiver), or None."""
         prefix_len = len(self.settings.prefix) + 1
-        mt = codec.type_of(msg_cls)
-        loads, check_schema, build = orjson.loads, mt.check, mt.build
+        decode = codec.decoder(msg_cls)
 
         def check(key: str, payload: bytes) -> M | None:
-            # codec.decode's own path for a payload it accepts, without its calls per message;
-            # anything else goes to the codec itself, which gives the same verdict and says why
-            if len(payload) <= codec.MAX_PAYLOAD_BYTES:
-                try:
-                    d = loads(payload)
-                    check_schema(d)
-                    return build(d)
-                except Exception:
-                    pass
             try:
-                return codec.decode(msg_cls, payload)
+                return decode(payload)
             except codec.MessageError as exc:
                 self.count("rejected")
                 self.throttled.warning(f"reject:{key}", f"rejected a message on {key}: {exc}")
