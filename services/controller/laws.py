@@ -439,11 +439,12 @@ def hybrid_cluster_rates(position_box: ClusterVars, force_push_m_s: float, force
 
 def pusher_motion(vx: float, vy: float, theta: float, box_theta: float, omega_ff: float, k_heading: float, omega_max: float,
                   threshold_m_s: float, v_max: float, cone_rad: float) -> RobotMotion:
-    """A pusher's (v, ω) for a desired velocity (vx, vy): v = its component along the robot's
-    heading, v = vx·cos θ + vy·sin θ, which is all a differential drive can follow (a sideways
-    part turns the robot instead); ω = ω_ff + k·(target − θ) toward the velocity's direction,
-    kept within ±cone_rad of the box normal."""
+    """A pusher's (v, ω) for a desired velocity (vx, vy): v = its component along the box normal,
+    v = vx·cos θ_B + vy·sin θ_B, which is what pushes; the part along the box only steers it,
+    ω = ω_ff + k·(target − θ) toward the velocity's direction, kept within ±cone_rad of the
+    normal (driven at full speed, that part would also push, and a slow inner robot steering to
+    keep its slot would turn the box)."""
     motion = drive_velocity(vx, vy, theta, box_theta, k_heading, omega_max, threshold_m_s, v_max, reverse=False,
                             clamp_center_rad=box_theta, clamp_rad=cone_rad, omega_ff=omega_ff)
-    v = clamp(vx * math.cos(theta) + vy * math.sin(theta), -v_max, v_max)
+    v = clamp(vx * math.cos(box_theta) + vy * math.sin(box_theta), -v_max, v_max)
     return RobotMotion(v, motion.omega_rad_s, motion.heading_target_rad)

@@ -19,7 +19,7 @@ from sim.physics import BodyPose
 CONTROL_HZ = 12.0
 
 
-@pytest.mark.parametrize("law", ["thesis", "best"])
+@pytest.mark.parametrize("law", ["thesis", "best", "hybrid"])
 def test_experiment_one_turns_toward_the_line_robot_one_pushing_harder(law):
     t, e, outs, _ = closed_loop(law, *EXPERIMENT_1, 12.0)
     assert all(o.mode == "pushing" for o in outs[1:])
@@ -30,17 +30,19 @@ def test_experiment_one_turns_toward_the_line_robot_one_pushing_harder(law):
     assert e[-1] > e[0] + 0.3  # closer to the line
 
 
-def test_experiment_one_best_law_settles_within_40_s():
-    t, e, outs, _ = closed_loop("best", *EXPERIMENT_1, 45.0)
+@pytest.mark.parametrize("law", ["best", "hybrid"])
+def test_experiment_one_settles_within_40_s(law):
+    t, e, outs, _ = closed_loop(law, *EXPERIMENT_1, 45.0)
     settle = settle_time(t, e)
     assert settle is not None and settle <= 40.0
     assert rms(e[t >= settle]) < 0.15
 
 
-def test_on_the_circle_the_best_law_beats_the_thesis_law():
+@pytest.mark.parametrize("law", ["best", "hybrid"])
+def test_on_the_circle_the_law_beats_the_thesis_law(law):
     # the 2.5 m circle, clockwise, the box starting on it heading along it
     _, e_thesis, _, _ = closed_loop("thesis", *EXPERIMENT_2, 40.0)
-    _, e_best, outs, _ = closed_loop("best", *EXPERIMENT_2, 40.0)
+    _, e_best, outs, _ = closed_loop(law, *EXPERIMENT_2, 40.0)
     assert rms(e_best) < 0.25  # the experiment's target; the thesis measured 1.6 m
     assert rms(e_best) < 0.5 * rms(e_thesis)
     assert outs[-1].curvature_1_m == pytest.approx(-0.4)

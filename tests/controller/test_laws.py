@@ -219,13 +219,15 @@ def test_hybrid_selection_blends_push_and_turn_and_keeps_the_rest_from_position(
     assert (pure_force.x, pure_force.theta) == (0.2, -0.1) and pure_force[1:2] + pure_force[3:] == position[1:2] + position[3:]
 
 
-def test_a_pusher_drives_at_its_velocitys_component_along_its_heading():
+def test_a_pusher_pushes_at_its_velocitys_component_along_the_box_normal_and_steers_with_the_rest():
     # heading 0.1 rad off the box normal (+x), asked for 0.2 m/s forward and 0.05 m/s to the left
     m = laws.pusher_motion(0.2, 0.05, 0.1, 0.0, -0.08, 2.0, 1.2, 0.02, 0.6, 0.12)
-    assert m.v_m_s == pytest.approx(0.2 * math.cos(0.1) + 0.05 * math.sin(0.1))
+    assert m.v_m_s == pytest.approx(0.2)
     assert m.heading_target_rad == pytest.approx(0.12)  # atan(0.25) = 0.245 rad, kept within the cone
     assert m.omega_rad_s == pytest.approx(-0.08 + 2.0 * (0.12 - 0.1))
+    m = laws.pusher_motion(0.0, 0.2, 0.0, math.pi / 2, 0.0, 2.0, 1.2, 0.02, 0.6, 0.12)  # pushing +y
+    assert m.v_m_s == pytest.approx(0.2) and m.omega_rad_s == pytest.approx(1.2)  # 90° to turn: ω limited
     assert laws.pusher_motion(5.0, 0.0, 0.0, 0.0, 0.0, 2.0, 1.2, 0.02, 0.6, 0.12).v_m_s == 0.6  # limited
-    # a sideways request alone does not drive the robot forward: it turns it (within the cone)
+    # a request along the box alone does not push: it turns the robot (within the cone)
     m = laws.pusher_motion(0.0, 0.3, 0.0, 0.0, 0.0, 2.0, 1.2, 0.02, 0.6, 0.12)
     assert m.v_m_s == pytest.approx(0.0) and m.omega_rad_s == pytest.approx(2.0 * 0.12)
