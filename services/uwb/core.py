@@ -7,7 +7,7 @@ or the reason the line was rejected. `begin_line` gives the pose first and the r
 `finish()`, for the service to send the pose before doing the rest. The chain: the hub
 format's parser → the frame transform → the workspace bounds → the body map (unknown tags are
 rejected) → the tracker.
-`on_command` feeds a robot's `cmd/<robot>`; `on_tick` returns coasting estimates and poses for
+`on_command` feeds a robot's `cmd/<robot>` and `on_odometry` its `odom/<robot>`; `on_tick` returns coasting estimates and poses for
 tags and bodies that got no fix lately (stale ones once a second). `detail` is the status.
 
 Pure: the clocks are arguments (``now`` monotonic seconds for the filters and staleness,
@@ -21,7 +21,7 @@ from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from schemas.messages import Pose2D, TagEstimate, TagFix, VelocityCommand
+from schemas.messages import Odometry, Pose2D, TagEstimate, TagFix, VelocityCommand
 from services.uwb.bodies import BodyMap
 from services.uwb.frames import FrameTransform
 from services.uwb.hub import HubFix, HubParser, Ignored
@@ -175,6 +175,13 @@ class UwbCore:
             return False
         return self.tracker.on_command(robot, msg.v_m_s, msg.omega_rad_s, msg.ttl_s, now)
 
+    def on_odometry(self, robot: str, msg: Odometry, now: float) -> bool:
+        """A sample received on ``odom/<robot>`` at ``now``: the robot's motion between fixes."""
+        if msg.robot != robot:
+            self.counts["odometry_mismatched"] += 1
+            return False
+        return self.tracker.on_odometry(robot, msg.x_m, msg.y_m, msg.theta_rad, msg.segment, now)
+
     # --- coasting -----------------------------------------------------------------------------
 
     def on_tick(self, now: float, wall: float) -> list[TagEstimate | Pose2D]:
@@ -212,6 +219,13 @@ class UwbCore:
                 return False
         return True
 
+    def _odometry_detail(self, name: str, now: float) -> dict:
+        """For a robot that ever sent odometry: whether it moves the filter now, its age."""
+        track = self.tracker.odometry.get(name)
+        if track is None or track.last is None:
+            return {}
+        return {"odometry": "used" if track.usable(now) else "unused", "odometry_age_s": round(now - track.last.t_s, 3)}
+
     def detail(self, now: float) -> dict:
         bodies = {}
         for body in self.body_map.bodies:
@@ -221,6 +235,7 @@ class UwbCore:
                 "sigma_xy_m": round(math.sqrt(max(s.cov[0], s.cov[4])), 3),
                 "sigma_theta_deg": round(math.degrees(math.sqrt(s.cov[8])), 2),
                 "age_s": round(s.age_s, 3), "stale": s.stale,
+                **self._odometry_detail(body.name, now),
             }
         tags = {}
         for tag in self.body_map.tags:

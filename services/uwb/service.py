@@ -6,7 +6,8 @@ dropped) and hands each, under the node lock, to `UwbCore`; what comes back is p
 `pose/<body>` (first, as soon as the tracker has it: the controller acts on it), then — a
 few milliseconds later, or before the next input, with the tag's own filter update —
 `uwb/tag/<tag>/raw` and `uwb/tag/<tag>/est`, at the fix rate. Commands on
-`cmd/<robot>` feed the robots' motion models. A 10 Hz tick publishes coasting estimates and
+`cmd/<robot>` feed the robots' motion models, and their odometry on `odom/<robot>` (ARIA
+links only) moves them between fixes. A 10 Hz tick publishes coasting estimates and
 poses for tags and bodies without fresh fixes; the status (link connected or not, line counts
 by rejection reason, bodies, reference-tag errors) is gathered when asked for. This file holds no
 parsing or filtering logic and never lets a bad line or message stop the service.
@@ -20,7 +21,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from schemas.messages import Pose2D, TagEstimate, TagFix, VelocityCommand
+from schemas.messages import Odometry, Pose2D, TagEstimate, TagFix, VelocityCommand
 from services.bus import Node, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_int, env_json, env_str
 from services.serial_link import Backoff, SerialLink, check_url
@@ -177,6 +178,14 @@ def serve(node: Node, cfg: UwbConfig) -> None:
             node.count("rejected")
             node.throttled.warning(f"cmd:{robot}", f"ignored a command on {key} (robot {msg.robot!r}, v={msg.v_m_s}, ω={msg.omega_rad_s})")
 
+    def on_odometry(msg: Odometry, key: str) -> None:
+        robot = key.rsplit("/", 1)[-1]
+        if core.on_odometry(robot, msg, time.monotonic()):
+            node.count("odometry")
+        else:
+            node.count("rejected")
+            node.throttled.warning(f"odom:{robot}", f"ignored odometry on {key} (robot {msg.robot!r})")
+
     def update_status() -> None:
         now = time.monotonic()
         node.detail["link"] = link.status()
@@ -197,6 +206,8 @@ def serve(node: Node, cfg: UwbConfig) -> None:
         # Deferred: a command arrives at the moment the radio turns it into a frame, on a host
         # the two may share; taking it in up to DEFER_S later shifts its start by as much.
         node.subscribe(f"cmd/{robot}", VelocityCommand, on_command, deferred=True)
+        # Deferred too, so a pose never waits behind it; 3 ms on top of a SIP's ~70 ms on the link.
+        node.subscribe(f"odom/{robot}", Odometry, on_odometry, deferred=True)
     with link.reading(on_line, on_state, on_overlong):
         node.spin(TICK_S, tick)
 

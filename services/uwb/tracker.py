@@ -39,6 +39,7 @@ import numpy as np
 
 from services.scalar import wrap_angle
 from services.uwb.bodies import ROBOT, Body, BodyMap, Mount
+from services.uwb.odometry import OdometryTrack, OdomPose, relative_pose
 
 # Verdicts of one fix at a tag track / a body filter.
 ACCEPTED = "accepted"
@@ -68,6 +69,17 @@ class TrackerConfig:
     robot_turn_slip_q: float = 0.0001  # heading noise, rad²/s
     box_q: float = 0.02  # box acceleration noise spectral density, m²/s³
     box_alpha_q: float = 0.002  # box angular acceleration noise spectral density, rad²/s³
+    # A robot's own odometry (odom/<robot>) as its motion between fixes: the variance each
+    # increment adds, in proportion to the motion (a random walk: the scale and track errors
+    # of a skid-steer robot, which the fixes then correct) and to the time (what the encoders
+    # never see: pushes off axis, the extrapolation between SIPs).
+    odom_stale_s: float = 0.5  # without a SIP for this long: back to the commands
+    odom_distance_var_m2_per_m: float = 1e-4  # along the robot, per metre driven (1 % scale: ~1e-4)
+    odom_lateral_var_m2_per_m: float = 1e-4  # across it: lateral skid the encoders cannot see
+    odom_turn_var_rad2_per_rad: float = 5e-4  # heading, per radian turned (3 % track error)
+    odom_heading_var_rad2_per_m: float = 2e-5  # heading, per metre driven (left/right mismatch)
+    odom_pos_q_m2_s: float = 5e-5  # position, per second
+    odom_heading_q_rad2_s: float = 2e-5  # heading, per second
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
@@ -344,7 +356,7 @@ class BodyFilter:
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         raise NotImplementedError
 
-    def predict_to(self, now: float, command: Command | None = None) -> None:
+    def predict_to(self, now: float, command: Command | None = None, odometry: OdometryTrack | None = None) -> None:
         raise NotImplementedError
 
     def update(self, mount: Mount, zx: float, zy: float, now: float) -> str:
@@ -428,16 +440,43 @@ class BodyFilter:
 class RobotFilter(BodyFilter):
     """Unicycle EKF on (x, y, θ, v, ω, b), driven by the commanded (v, ω): v and ω relax to
     the command (time constant `robot_tau_s`), ω to the commanded ω plus a slowly varying
-    turn-rate bias b (skid in turns, uneven wheels; `robot_bias_tau_s`)."""
+    turn-rate bias b (skid in turns, uneven wheels; `robot_bias_tau_s`). While the robot's
+    odometry is usable, its increments drive (x, y, θ) instead (`_odometry_step`)."""
+
+    def __init__(self, body: Body, cfg: TrackerConfig) -> None:
+        super().__init__(body, cfg)
+        self.odo_ref: tuple[int, OdomPose] | None = None  # (segment, odometry pose at t_state)
+
+    def seed(self, points: dict[str, tuple[float, float]], var_m2: float, now: float) -> None:
+        super().seed(points, var_m2, now)
+        self.odo_ref = None
 
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         c = self.cfg
         return [pos_var, pos_var, theta_var, c.robot_idle_v_sigma_m_s**2, c.robot_idle_omega_sigma_rad_s**2,
                 c.robot_bias_sigma_rad_s**2]
 
-    def predict_to(self, now: float, command: Command | None = None) -> None:
+    def predict_to(self, now: float, command: Command | None = None, odometry: OdometryTrack | None = None) -> None:
+        """To ``now`` on the odometry's increments while it is usable (and the correction of
+        the last extrapolation when a new sample came), else on the commands."""
         if self.t_state is None:
             return
+        if odometry is None or not odometry.usable(now):
+            self.odo_ref = None
+            self._predict_on_commands(now, command)
+            return
+        t = max(now, self.t_state)
+        target = odometry.pose_at(t)
+        ref = self.odo_ref
+        if ref is None or ref[0] != odometry.segment:  # the first moment of a segment: no increment yet
+            self._predict_on_commands(t, command)
+        else:
+            forward, left, turn = relative_pose(ref[1], target)
+            self._odometry_step(forward, left, turn, t - self.t_state, odometry.rates())
+            self.t_state = t
+        self.odo_ref = (odometry.segment, target)
+
+    def _predict_on_commands(self, now: float, command: Command | None) -> None:
         while now - self.t_state > 1e-9:
             t0 = self.t_state
             end = min(now, t0 + MAX_PREDICT_STEP_S)
@@ -511,6 +550,42 @@ class RobotFilter(BodyFilter):
             beta * fp55 + cfg.robot_bias_sigma_rad_s**2 * (1.0 - beta * beta),
         )
 
+    def _odometry_step(self, forward: float, left: float, turn: float, dt: float, rates: tuple[float, float]) -> None:
+        """The odometry motion model: the increment (forward, left, turn) in the robot's frame
+        at the start, rotated into the world by the heading estimate θ:
+            x' = x + c·f − s·l,  y' = y + s·f + c·l,  θ' = θ + Δθ   (c, s = cos θ, sin θ)
+        F is the identity on (x, y, θ) but for ∂x'/∂θ = −(y' − y), ∂y'/∂θ = x' − x; the
+        increment's noise is diag(σ_f², σ_l², σ_θ²) in the robot's frame, each growing with the
+        motion and the time (`odom_*` settings), so the fixes correct the drift. The rates are
+        the odometry's (v, ω), uncorrelated with the pose: they drive nothing here; the
+        turn-rate bias b waits, unchanged, for the commands to need it again."""
+        cfg = self.cfg
+        x, y, th, _, _, bias = self.x
+        c, s = math.cos(th), math.sin(th)
+        dx, dy = c * forward - s * left, s * forward + c * left
+        self.x = [x + dx, y + dy, wrap_angle(th + turn), rates[0], rates[1], bias]
+        dist = abs(forward)
+        var_f = cfg.odom_distance_var_m2_per_m * dist + cfg.odom_pos_q_m2_s * dt
+        var_l = cfg.odom_lateral_var_m2_per_m * dist + cfg.odom_pos_q_m2_s * dt
+        var_th = (cfg.odom_turn_var_rad2_per_rad * abs(turn) + cfg.odom_heading_var_rad2_per_m * dist
+                  + cfg.odom_heading_q_rad2_s * dt)
+        f02, f12 = -dy, dx
+        p = self.P_upper
+        p00, p01, p02, p05, p11, p12, p15, p22, p25 = p[0], p[1], p[2], p[5], p[6], p[7], p[10], p[11], p[14]
+        # F P Fᵀ + Q with F = diag(F_pose, 0, 0, 1): v and ω are replaced by the odometry's
+        # (variance: the command model's spreads), b carries on unchanged
+        self.P_upper = (
+            p00 + 2.0 * f02 * p02 + f02 * f02 * p22 + c * c * var_f + s * s * var_l,
+            p01 + f02 * p12 + f12 * p02 + f02 * f12 * p22 + c * s * (var_f - var_l),
+            p02 + f02 * p22, 0.0, 0.0, p05 + f02 * p25,
+            p11 + 2.0 * f12 * p12 + f12 * f12 * p22 + s * s * var_f + c * c * var_l,
+            p12 + f12 * p22, 0.0, 0.0, p15 + f12 * p25,
+            p22 + var_th, 0.0, 0.0, p25,
+            cfg.robot_v_sigma_m_s**2, 0.0, 0.0,
+            cfg.robot_omega_sigma_rad_s**2, 0.0,
+            p[20],
+        )
+
     def velocity(self) -> tuple[float, float, float]:
         _, _, th, v, w, _ = self.x
         return v * math.cos(th), v * math.sin(th), w
@@ -522,7 +597,7 @@ class RigidFilter(BodyFilter):
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         return [pos_var, pos_var, theta_var, 0.1, 0.1, 0.05]  # (0.3 m/s)², (0.22 rad/s)²
 
-    def predict_to(self, now: float, command: Command | None = None) -> None:
+    def predict_to(self, now: float, command: Command | None = None, odometry: OdometryTrack | None = None) -> None:
         if self.t_state is None:
             return
         dt = now - self.t_state
@@ -588,7 +663,8 @@ def rigid_fit(mounts: tuple[Mount, ...], points: dict[str, tuple[float, float]])
 
 
 class Tracker:
-    """Every tag track and body filter of one body map; feed it fixes and commands."""
+    """Every tag track and body filter of one body map; feed it fixes, commands and the
+    robots' odometry (without odometry it is the UWB-and-commands tracker it always was)."""
 
     def __init__(self, body_map: BodyMap, cfg: TrackerConfig | None = None) -> None:
         self.body_map = body_map
@@ -598,7 +674,12 @@ class Tracker:
             b.name: (RobotFilter if b.kind == ROBOT else RigidFilter)(b, self.cfg) for b in body_map.bodies
         }
         self.commands: dict[str, Command] = {}
+        self.odometry: dict[str, OdometryTrack] = {}
         self.counts: Counter[str] = Counter()
+
+    def _predict(self, bf: BodyFilter, now: float) -> None:
+        name = bf.body.name
+        bf.predict_to(now, self.commands.get(name), self.odometry.get(name))
 
     # --- input --------------------------------------------------------------------------------
 
@@ -612,9 +693,28 @@ class Tracker:
             return False
         now = float(now)  # the body filters compute on floats: a numpy scalar would make every product a numpy call
         if bf.t_state is not None:
-            bf.predict_to(now, self.commands.get(robot))  # the old command ran until now
+            self._predict(bf, now)  # the old command ran until now
         self.commands[robot] = Command(float(v_m_s), float(omega_rad_s), now + float(ttl_s))
         self.counts["commands"] += 1
+        return True
+
+    def on_odometry(self, robot: str, x_m: float, y_m: float, theta_rad: float, segment: int, now: float) -> bool:
+        """One odometry sample of ``robot`` (its odometry frame, continuous within ``segment``)
+        received at ``now``. The robot's filter is moved on to ``now`` by the increment since
+        the last moment it was predicted to. False if not a robot or not finite."""
+        bf = self.bodies.get(robot)
+        if not isinstance(bf, RobotFilter) or not all(map(math.isfinite, (x_m, y_m, theta_rad, now))):
+            self.counts["odometry_refused"] += 1
+            return False
+        track = self.odometry.get(robot)
+        if track is None:
+            track = self.odometry[robot] = OdometryTrack(self.cfg.odom_stale_s)
+        now = float(now)  # as in on_command
+        if not track.add(OdomPose(now, float(x_m), float(y_m), float(theta_rad)), int(segment)):
+            self.counts["odometry_segments"] += 1
+        self.counts["odometry"] += 1
+        if bf.t_state is not None:
+            self._predict(bf, now)
         return True
 
     def on_fix(self, tag: str, x_m: float, y_m: float, now: float) -> FixOutcome:
@@ -645,7 +745,7 @@ class Tracker:
                 return fix
             body_verdict = SEEDED
         else:
-            bf.predict_to(now, self.commands.get(body.name))
+            self._predict(bf, now)
             body_verdict = bf.update(owner[1], x_m, y_m, now)
             if body_verdict == REINIT:
                 fix.update_track()
@@ -688,5 +788,5 @@ class Tracker:
         if bf.t_state is None:
             return None
         now = float(now)  # as in on_command
-        bf.predict_to(now, self.commands.get(name))
+        self._predict(bf, now)
         return bf.state(now)

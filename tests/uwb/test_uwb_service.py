@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from schemas.messages import Pose2D, ServiceStatus, TagEstimate, TagFix, VelocityCommand
+from schemas.messages import Odometry, Pose2D, ServiceStatus, TagEstimate, TagFix, VelocityCommand
 from services.bus import SettingsError
 from services.uwb.bodies import DEFAULT_BODY_MAP
 from services.uwb.dart import encode_line
@@ -180,6 +180,43 @@ def test_commands_reach_the_robot_filter_and_a_mismatched_one_is_refused(lab, hu
     assert st.counters["commands"] == 3
     assert st.detail["tracker"].get("commands_refused", 0) == 0 and st.detail["lines"]["commands_mismatched"] == 1
     assert st.counters["rejected"] == 2  # the mismatched command and the bad payload
+
+
+def odometry(robot: str, theta_rad: float, segment: int = 0) -> Odometry:
+    """A SIP as the radio publishes it: a robot turning on the spot in its odometry frame."""
+    return Odometry(t=time.time(), robot=robot, x_m=0.0, y_m=0.0, theta_rad=theta_rad, v_m_s=0.0, left_m_s=-0.1,
+                    right_m_s=0.1, segment=segment, jump=None, moving=True, stall_left=False, stall_right=False,
+                    bumpers=0, battery_v=12.9, sip_hex="")
+
+
+def test_odometry_turns_the_robot_between_fixes_and_stale_odometry_is_let_go(lab, hub):
+    """robot1's odometry says it turned 0.6 rad on the spot while its fixes stay where they
+    were: the fused heading goes a good part of the way with the odometry (two tags 0.5 m
+    apart pull it back only slowly), robot2 without odometry does not turn; 0.5 s after the last sample the
+    status says the odometry is no longer used; another robot's sample is refused."""
+    start_uwb(lab, hub)
+    client = lab.client()
+    heard = Listener(client)
+    radio = lab.client(who="radio")
+    pub = radio.publisher("odom/robot1", Odometry)
+    time.sleep(0.3)
+    rng = np.random.default_rng(8)
+    t0 = time.time()
+    for i in range(48):  # 4 s at 12 Hz: 1 s still, 2 s turning, 1 s still
+        hub.send(scene_lines(rng, t0 + i / 12))
+        pub.put(odometry("robot1", 0.6 * min(max(i - 12, 0), 24) / 24))
+        time.sleep(1 / 12)
+    radio.put("odom/robot2", odometry("robot1", 0.0))
+    st = status(client)
+    assert st.detail["bodies"]["robot1"]["odometry"] == "used"
+    assert "odometry" not in st.detail["bodies"]["robot2"]
+    assert st.counters["odometry"] >= 40 and st.detail["lines"]["odometry_mismatched"] == 1
+    heard.wait(lambda h: h.fresh_poses("robot1") and h.fresh_poses("robot2"), what="poses of the robots")
+    r1, r2 = heard.fresh_poses("robot1")[-1], heard.fresh_poses("robot2")[-1]
+    assert r1.theta_rad > 0.2 and abs(r2.theta_rad) < 0.1, (r1.theta_rad, r2.theta_rad)
+    assert abs(r1.x_m - SCENE["robot1"][0]) < 0.1 and abs(r1.y_m - SCENE["robot1"][1]) < 0.1
+    time.sleep(0.5)
+    assert status(client).detail["bodies"]["robot1"]["odometry"] == "unused"
 
 
 def test_bursts_of_10000_bad_lines_are_counted_and_memory_stays_flat(lab, hub):
