@@ -19,7 +19,8 @@ cluster, θ_D, ψ, e_CT, bearing, curvature, lookahead point, T_O, levers, desir
 forces, integrator states.
 
 Modes: **idle** (no path) → **approaching** (robots drive to their slots behind the box; v and ω
-from the position loop) → **pushing** (v from the force loop, ω from the position loop) →
+from the position loop) → **pushing** (v from the force loop, ω from the position loop; with
+the hybrid law both from both, through the selection over the cluster's rates) →
 **done** (the box passed the end of an open path; latched until a new path). **stopped**: e-stop
 engaged, a pose older than `pose_stale_s` (0.5 s) or flagged stale, a force older than
 `force_stale_s` (1.5 s) or flagged stale, a non-finite input, a degenerate cluster, or a plate

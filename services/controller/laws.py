@@ -10,8 +10,10 @@ T_O = −(l1·F1 + l2·F2), which is d·(F1 − F2) for the symmetric formation 
 
 Decoupled, as in the thesis: each robot's forward velocity comes from the force loop and its
 angular velocity from the cluster position loop. `LoopOutputs` keeps both loops' answers for
-both axes and `Selection` picks per axis (1 = force loop, 0 = position loop), which is the
-place a hybrid position/force law (thesis §5.1) plugs in later.
+both axes and `Selection` picks per axis (1 = force loop, 0 = position loop). The hybrid law
+(thesis §5.1, after Neumann and Kitts 2016) selects earlier, on the cluster's rates in the box
+frame (`HybridSelection`, `hybrid_cluster_rates`), so that through J⁻¹ each robot's v and ω
+come from both loops.
 
 No I/O, no clock: time steps are passed in.
 """
