@@ -361,9 +361,10 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         docker.run(["docker", "network", "rm", lan], timeout=60, check=False)
 
     # The radio's own watchdog: a stop at most one TTL after the last command, plus its 10 Hz
-    # tick and the time docker takes to cut or kill.
+    # tick and the time docker takes to cut or kill (up to 0.34 s seen here under load; the
+    # exact bound on the watchdog itself is the check below, from the command's age).
     for key in ("cut_to_stop_s", "controller_kill_to_stop_s"):
-        assert times[key] <= TTL_S + 0.35, f"{key} = {times[key]:.3f} s"
+        assert times[key] <= TTL_S + 0.5, f"{key} = {times[key]:.3f} s"
     # ... and that watchdog it was: stale commands, stopped within 50 ms of their TTL
     for fault, stops in watchdog.items():
         for robot, f in stops.items():
