@@ -123,7 +123,9 @@ def test_sigterm_stops_within_two_seconds_with_status_0_and_the_token_goes(lab):
     assert child.proc.wait(5) == 0
     assert time.monotonic() - t0 < 2.0
     child.expected_exit = True
-    time.sleep(0.2)
+    deadline = time.monotonic() + 2.0  # the router tells its clients once it sees the session gone
+    while "echo" in client.alive() and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert "echo" not in client.alive()
 
 
