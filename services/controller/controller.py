@@ -475,15 +475,16 @@ class Controller:
         v_f, w_f = laws.force_cluster_rates(p.v_fwd_m_s, omega_cmd, trims[0], trims[1], measured.d, centre_lever)
         selection = laws.HybridSelection(p.hybrid_s_push, p.hybrid_s_turn)
         motions = {}
-        for name, s in (("hybrid", selection), ("position", laws.HybridSelection(0.0, 0.0)), ("force", laws.HybridSelection(1.0, 1.0))):
-            rates = laws.rates_in_global_frame(laws.hybrid_cluster_rates(position, v_f, w_f, s), bth)
+        for name, choice in (("hybrid", selection), ("position", laws.HybridSelection(0.0, 0.0)),
+                             ("force", laws.HybridSelection(1.0, 1.0))):
+            rates = laws.rates_in_global_frame(laws.hybrid_cluster_rates(position, v_f, w_f, choice), bth)
             vx1, vy1, vx2, vy2 = laws.robot_velocities(measured, rates)
             motions[name] = [
                 laws.pusher_motion(vx, vy, pose.theta_rad, bth, rates.theta, p.k_heading, p.omega_max_rad_s,
                                    p.speed_threshold_m_s, p.v_max_m_s, p.push_heading_max_rad)
                 for (vx, vy), pose in (((vx1, vy1), r1), ((vx2, vy2), r2))
             ]
-        self._closing = [True, True]
+        self._closing = [True, True]  # if the formation breaks, start from lined-up
         loops = tuple(laws.LoopOutputs(pm.v_m_s, pm.omega_rad_s, fm.v_m_s, fm.omega_rad_s)
                       for pm, fm in zip(motions["position"], motions["force"]))
         requests = [(m.v_m_s, m.omega_rad_s) for m in motions["hybrid"]]
