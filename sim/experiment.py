@@ -4,7 +4,8 @@ runs:
 
     SimWorld (physics, hub, plate firmware, modem, robot-side radio decoders)
       → Dart lines → services.uwb.dart.DartParser → services.uwb.frames.FrameTransform
-      → services.uwb.tracker.Tracker (per-tag Kalman filters, body EKFs fused with commands)
+      → services.uwb.tracker.Tracker (per-tag Kalman filters, body EKFs fused with commands
+        and, on ARIA links, the robots' odometry: SIPs → services.radio.sip.RobotOdometry)
       → modem lines → services.force.plates.Plates (parser, range/outlier filter, staleness)
       → services.controller.controller.Controller.step (event-driven on box poses, ≥ 10 Hz)
       → services.radio.safety.SafetyCore (clamps, TTL, keep-alives) → services.radio encoders
@@ -19,7 +20,10 @@ the controller's geofence has stopped the cluster and every body is at rest (a b
 workspace's edge is reported, `left_workspace` and how far, and the geofence decides).
 
 `run_experiment` returns an `ExperimentResult` (metrics via `analysis.metrics.run_metrics`, the time
-series, the real-time factor); `write_figures` draws the thesis's Figures 4.2–4.7 with
+series, the real-time factor); with ``compare_trackers`` a second tracker runs beside the
+controller's on the same fixes and commands, with the odometry if that one has none and without
+it if it has, and the metrics gain both trackers' pose errors against the truth and their
+update costs (`fused_*`, `uwb_alone_*`). `write_figures` draws the thesis's Figures 4.2–4.7 with
 `analysis.figures`. Pure apart from reading the wall clock for the real-time factor.
 """
 
@@ -27,6 +31,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 
@@ -45,6 +50,7 @@ from services.force.service import TICK_S as PLATE_TICK_S
 from services.radio.encoders import make_encoder
 from services.radio.pacer import LinkPacer
 from services.radio.safety import Limits, SafetyCore
+from services.radio.sip import RobotOdometry
 from services.uwb.bodies import DEFAULT_BODY_MAP
 from services.uwb.dart import DartParser
 from services.uwb.frames import FrameTransform
@@ -95,6 +101,33 @@ def _true_crosstrack(tracker: PathTracker, x: float, y: float) -> float:
     return tracker.update(x, y, 0.0).crosstrack_m
 
 
+class _TrackerErrors:
+    """One tracker's pose errors against the truth at every pose it gave from the path on, and
+    the cost of each `on_fix`."""
+
+    def __init__(self) -> None:
+        self.pos_m: dict[str, list[float]] = defaultdict(list)  # "robot" / "box"
+        self.heading_rad: dict[str, list[float]] = defaultdict(list)
+        self.costs_ns: list[int] = []
+
+    def add(self, est, truth: BodyPose) -> None:
+        kind = "box" if est.body == "box" else "robot"
+        self.pos_m[kind].append(math.hypot(est.x_m - truth.x_m, est.y_m - truth.y_m))
+        self.heading_rad[kind].append(math.remainder(est.theta_rad - truth.theta_rad, math.tau))
+
+    def metrics(self, label: str) -> dict:
+        out = {}
+        for kind in ("robot", "box"):
+            out[f"{label}_{kind}_pos_rms_m"] = round(_rms(self.pos_m[kind]), 4)
+            out[f"{label}_{kind}_heading_rms_deg"] = round(math.degrees(_rms(self.heading_rad[kind])), 2)
+        out[f"{label}_update_p50_us"] = round(float(np.percentile(self.costs_ns, 50)) / 1e3, 2) if self.costs_ns else None
+        return out
+
+
+def _rms(values: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(values)))) if values else math.nan
+
+
 class _Run:
     """One run's world, the services' cores on its path, and what they keep between steps.
 
@@ -104,17 +137,27 @@ class _Run:
     times (`next_*`, `radio_due_s`) are read by the loop to step the world straight to them.
     """
 
-    def __init__(self, scenario: Scenario, radio_protocol: str, parse_lines: bool) -> None:
+    def __init__(self, scenario: Scenario, radio_protocol: str, parse_lines: bool, use_odometry: bool = True,
+                 compare_trackers: bool = False) -> None:
         self.scenario = scenario
         self.parse_lines = parse_lines
         params = ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
-        self.world = SimWorld(scenario, d_m=params.formation_d_m, radio_protocol=radio_protocol)
+        aria = radio_protocol == "aria"
+        self.world = SimWorld(scenario, d_m=params.formation_d_m, radio_protocol=radio_protocol,
+                              odometry=scenario.odometry if aria else None)
+        self.sip_readers = {r: RobotOdometry() for r in ROBOTS} if aria else {}  # the radio service's
         self.path = path_from_message(scenario.path)
         self.controller = Controller(params)  # the path comes once the controller has every input
         self.truth_path = PathTracker(self.path)
         self.parser = DartParser()
         self.frame = FrameTransform()
         self.tracker = Tracker(DEFAULT_BODY_MAP, TrackerConfig())
+        self.odometry_to = [self.tracker] if use_odometry else []  # the trackers that take the odometry
+        # the other tracker, for the comparison: without odometry beside one with, or with it
+        self.shadow = Tracker(DEFAULT_BODY_MAP, TrackerConfig()) if compare_trackers else None
+        if self.shadow is not None and not use_odometry:
+            self.odometry_to.append(self.shadow)
+        self.errors = {self.tracker: _TrackerErrors(), self.shadow: _TrackerErrors()} if compare_trackers else {}
         self.plates = Plates(LineFormat(), FilterConfig())
         self.safety = SafetyCore(ROBOTS, Limits(), period_s=0.1)
         addrs = self.world.radio_addrs
@@ -189,11 +232,36 @@ class _Run:
         if tag not in self.body_tags:
             return False  # the reference tags' tracks feed no pose: nothing downstream needs them
         gx, gy, _gz = self.frame.apply(hx, hy, 0.0)
-        b = self.tracker.on_fix(tag, gx, gy, now).body
+        if self.errors:
+            b = self._measured_fix(tag, gx, gy, now)
+        else:
+            b = self.tracker.on_fix(tag, gx, gy, now).body
         if b is None:
             return False
         self.poses[b.body] = PoseInput(b.x_m, b.y_m, b.theta_rad, now, b.vx_m_s, b.vy_m_s, b.omega_rad_s, b.stale)
         return b.body == "box"
+
+    def _measured_fix(self, tag: str, gx: float, gy: float, now: float):
+        """The fix into both trackers, each timed and its pose held against the truth (from the
+        path on); the controller's tracker's pose is returned."""
+        out = None
+        for tracker, errors in self.errors.items():
+            t0 = time.perf_counter_ns()
+            b = tracker.on_fix(tag, gx, gy, now).body
+            errors.costs_ns.append(time.perf_counter_ns() - t0)
+            if b is not None and self.t_path is not None:
+                errors.add(b, self.world.truth(b.body))
+            if tracker is self.tracker:
+                out = b
+        return out
+
+    def on_sips(self, now: float) -> None:
+        """As the radio service: the SIPs that reached its end of the links, decoded and
+        unwrapped into odometry samples, into the trackers that take them."""
+        for robot, data in self.world.take_radio_out():
+            for _sip, sample in self.sip_readers[robot].feed(data, now):
+                for tracker in self.odometry_to:
+                    tracker.on_odometry(robot, sample.x_m, sample.y_m, sample.theta_rad, sample.segment, now)
 
     def on_plate_line(self, line: DeviceLine, now: float) -> None:
         """As the force service: a modem line → a plate's filtered force."""
@@ -223,6 +291,8 @@ class _Run:
         self._note_mode(out, now)
         for robot, cmd in (("robot1", out.robot1), ("robot2", out.robot2)):
             self.tracker.on_command(robot, cmd.v_m_s, cmd.omega_rad_s, COMMAND_TTL_S, now)
+            if self.shadow is not None:
+                self.shadow.on_command(robot, cmd.v_m_s, cmd.omega_rad_s, COMMAND_TTL_S, now)
             decision = self.safety.command(robot, cmd.v_m_s, cmd.omega_rad_s, COMMAND_TTL_S, now)
             if decision is not None:
                 self.send(decision)
@@ -366,17 +436,33 @@ class _Run:
             tracker_gated=int(self.tracker.counts.get("gated", 0)),
             radio_rejected=world.radio_rejected,
         )
+        if self.errors:
+            metrics.update(self._comparison())
         return metrics
+
+    def _comparison(self) -> dict:
+        """Both trackers' pose errors and update costs, and the fused one's cost over the other's."""
+        fused_first = self.tracker in self.odometry_to
+        fused, alone = (self.tracker, self.shadow) if fused_first else (self.shadow, self.tracker)
+        out = {"controller_tracker": "fused" if fused_first else "uwb_alone",
+               **self.errors[fused].metrics("fused"), **self.errors[alone].metrics("uwb_alone")}
+        a, b = out["fused_update_p50_us"], out["uwb_alone_update_p50_us"]
+        out["fused_update_ratio"] = round(a / b, 3) if a and b else None
+        out["odometry_samples"] = int(fused.counts.get("odometry", 0))
+        return out
 
 
 def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_series: bool = True,
-                   parse_lines: bool = False) -> ExperimentResult:
+                   parse_lines: bool = False, use_odometry: bool = True,
+                   compare_trackers: bool = False) -> ExperimentResult:
     """One closed-loop run; see the module docstring for the chain. ``parse_lines`` sends every
     hub line through its text and the Dart parser (the same numbers arrive either way; the
-    test suite checks that)."""
+    test suite checks that). On ARIA links the robots send their odometry back and the
+    controller's tracker fuses it unless ``use_odometry`` is False; ``compare_trackers`` runs
+    the other variant beside it (see the module docstring)."""
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
-    run = _Run(scenario, radio_protocol, parse_lines)
+    run = _Run(scenario, radio_protocol, parse_lines, use_odometry, compare_trackers)
     world = run.world
     dt = scenario.physics.dt_s
     while run.running():
@@ -387,6 +473,8 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
         # the look. The deadlines are those of the checks below.
         lines = world.advance(max(run.next_due_s() - world.time_s, dt), until_due=True)
         now = world.time_s
+        if run.sip_readers:
+            run.on_sips(now)
         box_updated = False
         for line in lines:
             if line.device == "uwb":

@@ -14,6 +14,14 @@ centre from the true one; heading errors are wrapped. The update cost is the wal
 `Tracker.on_fix` call (tag filter + body filter), p50 over every fix; its baseline is the same
 tracker with the tag filter it had before (`FilterpyTagTrack`: filterpy's KalmanFilter), run on
 the same fixes in the same run, whose estimates it must reproduce.
+
+The same runs again with the robots' odometry (issue #21): each robot's encoders and ARCOS's
+dead reckoning as the simulator models them (`sim.odometry`: scale, mismatch and track errors,
+slip at PUSH_FORCE_N, random walks; its own seeded stream, so the fixes are the same), a SIP
+every 100 ms, reaching the tracker SIP_LATENCY_S later through the radio's decoder and
+unwrapper (`services.radio.sip.RobotOdometry`). The `fused_*` figures are that tracker's, on the
+same fixes as the UWB-alone figures above it; `fused_update_ratio` is its `on_fix` p50 over the
+UWB-alone tracker's, measured in the same run.
 """
 
 from __future__ import annotations
@@ -26,9 +34,11 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
+from services.radio.sip import RobotOdometry
 from services.scalar import wrap_angle
 from services.uwb.bodies import DEFAULT_BODY_MAP, BodyMap
 from services.uwb.tracker import TagState, TagTrack, Tracker, TrackerConfig
+from sim.odometry import OdometryParams, SkidSteerOdometry
 
 FIX_HZ = 12.0  # per tag, as the thesis's hub
 CMD_HZ = 10.0
@@ -44,6 +54,9 @@ OMEGA_BIAS_SIGMA_RAD_S = 0.015  # and drifts ~0.9°/s even when told to go strai
 ROBOT_LAG_S = 0.25  # first-order response to a new command
 V_WOBBLE_M_S = 0.01  # fast random speed wobble (bumps, wheel slip), stationary 1σ
 OMEGA_WOBBLE_RAD_S = 0.015  # fast random turn-rate wobble: heading random walk ≈ 0.6°/√s
+PUSH_FORCE_N = 50.0  # the plate load the odometry's wheel slip sees (the robots push all the time)
+SIP_LATENCY_S = 0.07  # a SIP's 30 ms radio latency and its ~40 ms on a 9600-baud wire
+ODOMETRY = OdometryParams()
 
 
 @dataclass
@@ -54,6 +67,7 @@ class Run:
     truth: dict[str, np.ndarray]  # body -> (n, 3) x, y, theta
     commands: list[tuple[float, str, float, float]]  # (t, robot, v, omega)
     fixes: list[tuple[float, str, float, float, bool]]  # (t, tag, x, y, is_outlier)
+    odometry: list[tuple[float, str, float, float, float, int]]  # (t, robot, x, y, θ, segment) as decoded
 
 
 def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP) -> Run:
@@ -63,6 +77,8 @@ def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP)
     dt = 1.0 / SIM_HZ
     truth: dict[str, np.ndarray] = {}
     commands: list[tuple[float, str, float, float]] = []
+    odometry: list[tuple[float, str, float, float, float, int]] = []
+    odo_rng = np.random.default_rng([seed, 21])  # a stream of its own: the fixes stay those of the seed
     starts = {"robot1": (-3.0, -5.6, 0.0), "robot2": (-3.0, -4.4, 0.0), "box": (-1.0, -5.0, 0.0)}
     for body in body_map.bodies:
         x, y, th = starts.get(body.name, (rng.uniform(-4, 4), rng.uniform(-6, 6), rng.uniform(-math.pi, math.pi)))
@@ -73,6 +89,9 @@ def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP)
         next_cmd = 0.0
         lag = math.exp(-dt / ROBOT_LAG_S)
         wobble = math.sqrt(1.0 - lag * lag)  # so the wobble's stationary spread is its constant
+        encoders = SkidSteerOdometry(ODOMETRY, odo_rng) if body.kind == "robot" else None
+        decoder = RobotOdometry()
+        sip_every = round(ODOMETRY.sip_period_s * SIM_HZ)
         for i in range(n):
             ti = t[i]
             if ti >= seg_end:  # a new segment: straight or turning, 3–8 s
@@ -92,6 +111,11 @@ def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP)
             v = lag * v + (1 - lag) * (v_cmd * v_scale) + rng.normal(0.0, V_WOBBLE_M_S * wobble)
             w = lag * w + (1 - lag) * (w_cmd * w_scale + bias) + rng.normal(0.0, OMEGA_WOBBLE_RAD_S * wobble)
             pose[i] = (x, y, th)
+            if encoders is not None:
+                encoders.advance(dt, v, w, PUSH_FORCE_N)
+                if i % sip_every == sip_every - 1:
+                    for _, sample in decoder.feed(encoders.sip(), ti + dt + SIP_LATENCY_S):
+                        odometry.append((sample.t_s, body.name, sample.x_m, sample.y_m, sample.theta_rad, sample.segment))
             x += v * math.cos(th) * dt
             y += v * math.sin(th) * dt
             th = wrap_angle(th + w * dt)
@@ -113,7 +137,8 @@ def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP)
                 fixes.append((float(tf), mount.tag, float(gx), float(gy), outlier))
     fixes.sort(key=lambda f: f[0])
     commands.sort(key=lambda c: c[0])
-    return Run(t, truth, commands, fixes)
+    odometry.sort(key=lambda o: o[0])
+    return Run(t, truth, commands, fixes, odometry)
 
 
 class FilterpyTagTrack(TagTrack):
@@ -209,19 +234,29 @@ def raw_pose(body, latest: dict[str, tuple[float, float]]) -> tuple[float, float
 
 
 def evaluate(run: Run, cfg: TrackerConfig | None = None, body_map: BodyMap = DEFAULT_BODY_MAP,
-             track_cls: type[TagTrack] = TagTrack) -> dict:
+             track_cls: type[TagTrack] = TagTrack, odometry: bool = False) -> dict:
+    """Errors against the truth at every fix, and what each `on_fix` (and, with ``odometry``,
+    each `on_odometry`) cost."""
     tracker = Tracker(body_map, cfg or TrackerConfig(sigma_m=SIGMA_M))
     tracker.tracks = {tag: track_cls(tag, tracker.cfg) for tag in tracker.tracks}
     err = {b.name: {"pos": [], "head": [], "raw_pos": [], "raw_head": [], "raw_pos_inlier": []} for b in body_map.bodies}
     latest: dict[str, tuple[float, float]] = {}
     latest_outlier: dict[str, bool] = {}
     costs_ns: list[int] = []
-    ci = 0
+    odometry_costs_ns: list[int] = []
+    samples = run.odometry if odometry else []
+    ci = oi = 0
     for tf, tag, gx, gy, outlier in run.fixes:
         while ci < len(run.commands) and run.commands[ci][0] <= tf:
             tc, robot, v, w = run.commands[ci]
             tracker.on_command(robot, v, w, CMD_TTL_S, tc)
             ci += 1
+        while oi < len(samples) and samples[oi][0] <= tf:
+            to, robot, ox, oy, oth, segment = samples[oi]
+            t0 = time.perf_counter_ns()
+            tracker.on_odometry(robot, ox, oy, oth, segment, to)
+            odometry_costs_ns.append(time.perf_counter_ns() - t0)
+            oi += 1
         t0 = time.perf_counter_ns()
         tracker.on_fix(tag, gx, gy, tf)
         costs_ns.append(time.perf_counter_ns() - t0)
@@ -244,7 +279,7 @@ def evaluate(run: Run, cfg: TrackerConfig | None = None, body_map: BodyMap = DEF
         e["raw_head"].append(wrap_angle(raw[2] - tth))
         if not any(latest_outlier.get(m.tag, False) for m in body.mounts):
             e["raw_pos_inlier"].append(e["raw_pos"][-1])
-    return {"errors": err, "costs_ns": costs_ns, "counts": dict(tracker.counts)}
+    return {"errors": err, "costs_ns": costs_ns, "odometry_costs_ns": odometry_costs_ns, "counts": dict(tracker.counts)}
 
 
 def _rms(values) -> float:
@@ -264,7 +299,10 @@ def run(args: argparse.Namespace) -> dict:
     wall0 = time.perf_counter()
     pooled = {k: [] for k in ("robot_pos", "robot_head", "robot_raw_pos", "robot_raw_head", "robot_raw_pos_inlier",
                               "box_pos", "box_head", "box_raw_pos", "box_raw_head", "box_raw_pos_inlier")}
+    fused_pooled = {k: [] for k in ("robot_pos", "robot_head", "box_pos", "box_head")}
     costs: list[int] = []
+    fused_costs: list[int] = []
+    odometry_costs: list[int] = []
     reference_costs: list[int] = []
     differs_m = 0.0  # the most a position error differs from the reference filter's
     counts: dict[str, int] = {}
@@ -275,7 +313,15 @@ def run(args: argparse.Namespace) -> dict:
         outliers += sum(1 for f in sim.fixes if f[4])
         reference = evaluate(sim, track_cls=FilterpyTagTrack)
         result = evaluate(sim)
+        # the fixes here arrive without the hub's latency: a SIP is SIP_LATENCY_S older than they are
+        fused = evaluate(sim, TrackerConfig(sigma_m=SIGMA_M, odom_latency_s=SIP_LATENCY_S), odometry=True)
         costs += result["costs_ns"]
+        fused_costs += fused["costs_ns"]
+        odometry_costs += fused["odometry_costs_ns"]
+        for body, e in fused["errors"].items():
+            kind = "box" if body == "box" else "robot"
+            fused_pooled[f"{kind}_pos"] += e["pos"]
+            fused_pooled[f"{kind}_head"] += e["head"]
         reference_costs += reference["costs_ns"]
         for body, e in result["errors"].items():
             pos, ref = np.asarray(e["pos"]), np.asarray(reference["errors"][body]["pos"])
@@ -323,5 +369,29 @@ def run(args: argparse.Namespace) -> dict:
         and out["update_ratio"] <= 0.5
         and out["reference_max_pos_diff_m"] <= 1e-9
     )
+    out.update(_fused_figures(fused_pooled, fused_costs, odometry_costs, out["update_p50_us"]))
     out["wall_s"] = round(time.perf_counter() - wall0, 1)
+    return out
+
+
+def _fused_figures(pooled: dict[str, list[float]], costs_ns: list[int], odometry_costs_ns: list[int],
+                   alone_p50_us: float) -> dict:
+    """The UWB + odometry tracker's figures, and issue #21's targets for them."""
+    p50 = round(float(np.percentile(np.asarray(costs_ns) / 1e3, 50)), 1)
+    out = {
+        "fused_robot_pos_rms_m": round(_rms(pooled["robot_pos"]), 4),
+        "fused_robot_heading_rms_deg": round(math.degrees(_rms(pooled["robot_head"])), 2),
+        "fused_box_pos_rms_m": round(_rms(pooled["box_pos"]), 4),
+        "fused_box_heading_rms_deg": round(math.degrees(_rms(pooled["box_head"])), 2),
+        "fused_update_p50_us": p50,
+        "fused_update_ratio": round(p50 / alone_p50_us, 3),
+        "odometry_update_p50_us": round(float(np.percentile(np.asarray(odometry_costs_ns) / 1e3, 50)), 1),
+    }
+    out["fused_targets_met"] = bool(
+        out["fused_robot_pos_rms_m"] <= 0.02
+        and out["fused_robot_heading_rms_deg"] <= 1.5
+        and out["fused_box_pos_rms_m"] <= 0.035
+        and out["fused_box_heading_rms_deg"] <= 0.8
+        and out["fused_update_ratio"] <= 1.5
+    )
     return out

@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 
 class OdomPose(NamedTuple):
-    t_s: float  # when the sample arrived, on the tracker's clock
+    t_s: float  # when the robot was there, on the tracker's clock (arrival less the link's latency)
     x_m: float  # odometry frame
     y_m: float
     theta_rad: float  # continuous within a segment

@@ -74,11 +74,16 @@ class TrackerConfig:
     # of a skid-steer robot, which the fixes then correct) and to the time (what the encoders
     # never see: pushes off axis, the extrapolation between SIPs).
     odom_stale_s: float = 0.5  # without a SIP for this long: back to the commands
+    # how much older a SIP is on arrival than a fix arriving with it: its 25 bytes at 9600 baud
+    # (26 ms) and the radio's 30 ms against the hub's 50 ms
+    odom_latency_s: float = 0.01
     odom_distance_var_m2_per_m: float = 1e-4  # along the robot, per metre driven (1 % scale: ~1e-4)
     odom_lateral_var_m2_per_m: float = 1e-4  # across it: lateral skid the encoders cannot see
-    odom_turn_var_rad2_per_rad: float = 5e-4  # heading, per radian turned (3 % track error)
+    odom_turn_var_rad2_per_rad: float = 1e-4  # heading, per radian turned (skid varies from turn to turn)
+    odom_turn_scale_sigma: float = 0.05  # prior on the turn-scale error k (the track's: 3 % a robot)
+    odom_turn_scale_q_per_s: float = 1e-6  # k's random walk, per second (load, floor)
     odom_heading_var_rad2_per_m: float = 2e-5  # heading, per metre driven (left/right mismatch)
-    odom_pos_q_m2_s: float = 5e-5  # position, per second
+    odom_pos_q_m2_s: float = 2e-5  # position, per second
     odom_heading_q_rad2_s: float = 2e-5  # heading, per second
 
     def __post_init__(self) -> None:
@@ -441,15 +446,19 @@ class RobotFilter(BodyFilter):
     """Unicycle EKF on (x, y, θ, v, ω, b), driven by the commanded (v, ω): v and ω relax to
     the command (time constant `robot_tau_s`), ω to the commanded ω plus a slowly varying
     turn-rate bias b (skid in turns, uneven wheels; `robot_bias_tau_s`). While the robot's
-    odometry is usable, its increments drive (x, y, θ) instead (`_odometry_step`)."""
+    odometry is usable, its increments drive (x, y, θ) instead (`_odometry_step`), and the
+    sixth state is the odometry's turn-scale error k in b's place: b waits aside, k is kept
+    aside while the commands drive (a robot's track error stays with it)."""
 
     def __init__(self, body: Body, cfg: TrackerConfig) -> None:
         super().__init__(body, cfg)
         self.odo_ref: tuple[int, OdomPose] | None = None  # (segment, odometry pose at t_state)
+        self.aside = (0.0, cfg.odom_turn_scale_sigma**2)  # the sixth state not in use: k, or b
 
     def seed(self, points: dict[str, tuple[float, float]], var_m2: float, now: float) -> None:
+        turn_scale = (self.x[5], self.P_upper[20]) if self.odo_ref is not None else self.aside
         super().seed(points, var_m2, now)
-        self.odo_ref = None
+        self.odo_ref, self.aside = None, turn_scale  # seeded on the commands; k is the robot's still
 
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         c = self.cfg
@@ -461,20 +470,34 @@ class RobotFilter(BodyFilter):
         the last extrapolation when a new sample came), else on the commands."""
         if self.t_state is None:
             return
-        if odometry is None or not odometry.usable(now):
-            self.odo_ref = None
+        usable = odometry is not None and odometry.usable(now)
+        if self.odo_ref is not None and (not usable or self.odo_ref[0] != odometry.segment):
+            self.odo_ref = None  # the increments end here: back to b
+            self.aside = self._swap_sixth(self.aside)
+        if not usable:
             self._predict_on_commands(now, command)
             return
         t = max(now, self.t_state)
         target = odometry.pose_at(t)
-        ref = self.odo_ref
-        if ref is None or ref[0] != odometry.segment:  # the first moment of a segment: no increment yet
+        if self.odo_ref is None:  # the first moment of a segment: no increment yet
             self._predict_on_commands(t, command)
+            self.aside = self._swap_sixth(self.aside)
         else:
-            forward, left, turn = relative_pose(ref[1], target)
+            forward, left, turn = relative_pose(self.odo_ref[1], target)
             self._odometry_step(forward, left, turn, t - self.t_state, odometry.rates())
             self.t_state = t
         self.odo_ref = (odometry.segment, target)
+
+    def _swap_sixth(self, value_var: tuple[float, float]) -> tuple[float, float]:
+        """Put (value, variance) in the sixth state, uncorrelated with the rest; return what was there."""
+        p = list(self.P_upper)
+        out = (self.x[5], p[20])
+        self.x[5] = value_var[0]
+        for i in (5, 10, 14, 17, 19):  # p05, p15, p25, p35, p45
+            p[i] = 0.0
+        p[20] = value_var[1]
+        self.P_upper = tuple(p)
+        return out
 
     def _predict_on_commands(self, now: float, command: Command | None) -> None:
         while now - self.t_state > 1e-9:
@@ -552,38 +575,43 @@ class RobotFilter(BodyFilter):
 
     def _odometry_step(self, forward: float, left: float, turn: float, dt: float, rates: tuple[float, float]) -> None:
         """The odometry motion model: the increment (forward, left, turn) in the robot's frame
-        at the start, rotated into the world by the heading estimate θ:
-            x' = x + c·f − s·l,  y' = y + s·f + c·l,  θ' = θ + Δθ   (c, s = cos θ, sin θ)
-        F is the identity on (x, y, θ) but for ∂x'/∂θ = −(y' − y), ∂y'/∂θ = x' − x; the
-        increment's noise is diag(σ_f², σ_l², σ_θ²) in the robot's frame, each growing with the
-        motion and the time (`odom_*` settings), so the fixes correct the drift. The rates are
-        the odometry's (v, ω), uncorrelated with the pose: they drive nothing here; the
-        turn-rate bias b waits, unchanged, for the commands to need it again."""
+        at the start, rotated into the world by the heading estimate θ, its turn corrected by
+        the turn-scale error k (the sixth state here):
+            x' = x + c·f − s·l,  y' = y + s·f + c·l,  θ' = θ + (1 + k)·Δθ   (c, s = cos θ, sin θ)
+        F is the identity on (x, y, θ, k) but for ∂x'/∂θ = −(y' − y), ∂y'/∂θ = x' − x,
+        ∂θ'/∂k = Δθ; the increment's noise is diag(σ_f², σ_l², σ_θ²) in the robot's frame, each
+        growing with the motion and the time (`odom_*` settings), so the fixes correct the
+        drift. The rates are the odometry's (v, ω), uncorrelated with the pose: they drive
+        nothing here."""
         cfg = self.cfg
-        x, y, th, _, _, bias = self.x
+        x, y, th, _, _, k = self.x
         c, s = math.cos(th), math.sin(th)
         dx, dy = c * forward - s * left, s * forward + c * left
-        self.x = [x + dx, y + dy, wrap_angle(th + turn), rates[0], rates[1], bias]
+        self.x = [x + dx, y + dy, wrap_angle(th + (1.0 + k) * turn), rates[0], rates[1], k]
         dist = abs(forward)
         var_f = cfg.odom_distance_var_m2_per_m * dist + cfg.odom_pos_q_m2_s * dt
         var_l = cfg.odom_lateral_var_m2_per_m * dist + cfg.odom_pos_q_m2_s * dt
         var_th = (cfg.odom_turn_var_rad2_per_rad * abs(turn) + cfg.odom_heading_var_rad2_per_m * dist
                   + cfg.odom_heading_q_rad2_s * dt)
-        f02, f12 = -dy, dx
+        f02, f12, f25 = -dy, dx, turn
         p = self.P_upper
-        p00, p01, p02, p05, p11, p12, p15, p22, p25 = p[0], p[1], p[2], p[5], p[6], p[7], p[10], p[11], p[14]
-        # F P Fᵀ + Q with F = diag(F_pose, 0, 0, 1): v and ω are replaced by the odometry's
-        # (variance: the command model's spreads), b carries on unchanged
+        p00, p01, p02, p05, p11, p12, p15, p22, p25, p55 = (p[0], p[1], p[2], p[5], p[6], p[7], p[10], p[11],
+                                                            p[14], p[20])
+        # F P on rows x, y, θ, k (the rows of v and ω are zero: the odometry's replace them)
+        fp00, fp01, fp02, fp05 = p00 + f02 * p02, p01 + f02 * p12, p02 + f02 * p22, p05 + f02 * p25
+        fp11, fp12, fp15 = p11 + f12 * p12, p12 + f12 * p22, p15 + f12 * p25
+        fp22, fp25 = p22 + f25 * p25, p25 + f25 * p55
+        # (F P) Fᵀ + Q, upper triangle; v and ω get the command model's spreads
         self.P_upper = (
-            p00 + 2.0 * f02 * p02 + f02 * f02 * p22 + c * c * var_f + s * s * var_l,
-            p01 + f02 * p12 + f12 * p02 + f02 * f12 * p22 + c * s * (var_f - var_l),
-            p02 + f02 * p22, 0.0, 0.0, p05 + f02 * p25,
-            p11 + 2.0 * f12 * p12 + f12 * f12 * p22 + s * s * var_f + c * c * var_l,
-            p12 + f12 * p22, 0.0, 0.0, p15 + f12 * p25,
-            p22 + var_th, 0.0, 0.0, p25,
+            fp00 + f02 * fp02 + c * c * var_f + s * s * var_l,
+            fp01 + f12 * fp02 + c * s * (var_f - var_l),
+            fp02 + f25 * fp05, 0.0, 0.0, fp05,
+            fp11 + f12 * fp12 + s * s * var_f + c * c * var_l,
+            fp12 + f25 * fp15, 0.0, 0.0, fp15,
+            fp22 + f25 * fp25 + var_th, 0.0, 0.0, fp25,
             cfg.robot_v_sigma_m_s**2, 0.0, 0.0,
             cfg.robot_omega_sigma_rad_s**2, 0.0,
-            p[20],
+            p55 + cfg.odom_turn_scale_q_per_s * dt,
         )
 
     def velocity(self) -> tuple[float, float, float]:
@@ -710,7 +738,8 @@ class Tracker:
         if track is None:
             track = self.odometry[robot] = OdometryTrack(self.cfg.odom_stale_s)
         now = float(now)  # as in on_command
-        if not track.add(OdomPose(now, float(x_m), float(y_m), float(theta_rad)), int(segment)):
+        sampled = now - self.cfg.odom_latency_s  # on the fixes' time line: extrapolated to now below
+        if not track.add(OdomPose(sampled, float(x_m), float(y_m), float(theta_rad)), int(segment)):
             self.counts["odometry_segments"] += 1
         self.counts["odometry"] += 1
         if bf.t_state is not None:

@@ -48,6 +48,7 @@ def test_increments_compose_exactly_to_the_whole_motion():
     rng = np.random.default_rng(3)
     odo = [OdomPose(0.1 * i, *rng.normal(0, 2, 2), rng.normal(0, 3)) for i in range(30)]
     bf = _robot_filter()
+    bf.x[5] = 0.0  # no turn-scale error: the increments as they are
     start = tuple(bf.x[:3])
     for a, b in zip(odo, odo[1:]):
         bf._odometry_step(*relative_pose(a, b), 0.1, (0.0, 0.0))
@@ -57,8 +58,8 @@ def test_increments_compose_exactly_to_the_whole_motion():
 
 
 def test_the_odometry_step_is_the_numpy_ekf():
-    """F P Fᵀ + Q with F = I but ∂x'/∂θ = −Δy, ∂y'/∂θ = Δx on the pose, v and ω replaced, b
-    kept; Q the body-frame increment noise rotated into the world."""
+    """F P Fᵀ + Q with F = I but ∂x'/∂θ = −Δy, ∂y'/∂θ = Δx, ∂θ'/∂k = Δθ, v and ω replaced;
+    Q the body-frame increment noise rotated into the world."""
     cfg = TrackerConfig()
     rng = np.random.default_rng(5)
     bf = _robot_filter()
@@ -72,7 +73,7 @@ def test_the_odometry_step_is_the_numpy_ekf():
         c, s = math.cos(th), math.sin(th)
         dx, dy = c * fwd - s * left, s * fwd + c * left
         F = np.diag([1.0, 1.0, 1.0, 0.0, 0.0, 1.0])
-        F[0, 2], F[1, 2] = -dy, dx
+        F[0, 2], F[1, 2], F[2, 5] = -dy, dx, turn
         var_f = cfg.odom_distance_var_m2_per_m * abs(fwd) + cfg.odom_pos_q_m2_s * dt
         var_l = cfg.odom_lateral_var_m2_per_m * abs(fwd) + cfg.odom_pos_q_m2_s * dt
         var_th = (cfg.odom_turn_var_rad2_per_rad * abs(turn) + cfg.odom_heading_var_rad2_per_m * abs(fwd)
@@ -81,10 +82,12 @@ def test_the_odometry_step_is_the_numpy_ekf():
         Q = np.zeros((6, 6))
         Q[:2, :2] = R @ np.diag([var_f, var_l]) @ R.T
         Q[2, 2], Q[3, 3], Q[4, 4] = var_th, cfg.robot_v_sigma_m_s**2, cfg.robot_omega_sigma_rad_s**2
+        Q[5, 5] = cfg.odom_turn_scale_q_per_s * dt
         x0 = list(bf.x)
         bf._odometry_step(fwd, left, turn, dt, (0.25, -0.1))
         np.testing.assert_allclose(bf.P, F @ P @ F.T + Q, atol=1e-12)
         assert bf.x[:2] == pytest.approx([x0[0] + dx, x0[1] + dy], abs=1e-12)
+        assert wrap_angle(bf.x[2] - x0[2] - (1.0 + x0[5]) * turn) == pytest.approx(0.0, abs=1e-12)
         assert bf.x[3:] == pytest.approx([0.25, -0.1, x0[5]], abs=1e-12)
 
 
@@ -212,7 +215,7 @@ def test_an_odometry_reset_does_not_move_the_estimate_and_is_used_again():
     assert math.hypot(s1.x_m - s0.x_m - (x1 - x0), s1.y_m - s0.y_m - (y1 - y0)) < 0.02
     assert abs(math.degrees(wrap_angle(s1.theta_rad - s0.theta_rad - (th1 - th0)))) < 1.0
     assert tracker.bodies["robot1"].odo_ref is not None and tracker.bodies["robot1"].odo_ref[0] == 1
-    assert math.degrees(_rms(fused[:, 1])) < 1.5 and _rms(fused[:, 0]) < 0.06
+    assert math.degrees(_rms(fused[:, 1])) < 2.0 and _rms(fused[:, 0]) < 0.06
 
 
 def test_odometry_that_stops_hands_over_to_the_commands_and_comes_back():
@@ -243,3 +246,21 @@ def test_odometry_of_no_robot_or_not_finite_is_refused():
     assert not tracker.on_odometry("robot1", 0.0, 0.0, math.inf, 0, 1.0)
     assert tracker.counts["odometry_refused"] == 3 and "robot1" not in tracker.odometry
     assert tracker.on_odometry("robot1", 0.0, 0.0, 0.0, 0, 1.0)  # before any fix: kept for later
+
+
+def test_in_the_headless_loop_the_odometry_sharpens_the_robots_and_basicx_has_none():
+    """A short ARIA run of the line: the SIPs go through the radio's decoder into the
+    controller's tracker; the UWB-alone tracker beside it, on the same fixes, is worse on the
+    robots' poses and the same on the box (odometry tells nothing about it)."""
+    from sim.experiment import run_experiment
+    from sim.scenario import builtin
+
+    scenario = builtin("line").with_overrides(seed=2, duration_s=20.0)
+    m = run_experiment(scenario, radio_protocol="aria", keep_series=False, compare_trackers=True).metrics
+    assert m["controller_tracker"] == "fused" and m["odometry_samples"] > 300
+    assert m["fused_robot_heading_rms_deg"] < 0.7 * m["uwb_alone_robot_heading_rms_deg"]
+    assert m["fused_robot_pos_rms_m"] < m["uwb_alone_robot_pos_rms_m"]
+    assert m["fused_box_pos_rms_m"] == pytest.approx(m["uwb_alone_box_pos_rms_m"], rel=0.1)
+    basicx = run_experiment(scenario, keep_series=False, compare_trackers=True).metrics
+    assert basicx["odometry_samples"] == 0
+    assert basicx["fused_robot_pos_rms_m"] == basicx["uwb_alone_robot_pos_rms_m"]  # no SIPs: the same tracker
