@@ -20,11 +20,11 @@ the controller's geofence has stopped the cluster and every body is at rest (a b
 workspace's edge is reported, `left_workspace` and how far, and the geofence decides).
 
 `run_experiment` returns an `ExperimentResult` (metrics via `analysis.metrics.run_metrics`, the time
-series, the real-time factor); with ``compare_trackers`` a second tracker runs beside the
-controller's on the same fixes and commands, with the odometry if that one has none and without
-it if it has, and the metrics gain both trackers' pose errors against the truth and their
-update costs (`fused_*`, `uwb_alone_*`). `write_figures` draws the thesis's Figures 4.2–4.7 with
-`analysis.figures`. Pure apart from reading the wall clock for the real-time factor.
+series, the real-time factor); with ``compare_trackers`` a second tracker, on UWB and commands
+alone, runs beside the controller's (which takes the odometry on ARIA links, and the plates'
+contact with ``use_contact``) on the same fixes and commands, and the metrics gain both
+trackers' pose errors against the truth and their update costs (`fused_*`, `uwb_alone_*`).
+`write_figures` draws the thesis's Figures 4.2–4.7 with `analysis.figures`. Pure apart from reading the wall clock for the real-time factor.
 """
 
 from __future__ import annotations
@@ -138,7 +138,7 @@ class _Run:
     """
 
     def __init__(self, scenario: Scenario, radio_protocol: str, parse_lines: bool, use_odometry: bool = True,
-                 compare_trackers: bool = False) -> None:
+                 compare_trackers: bool = False, use_contact: bool = False) -> None:
         self.scenario = scenario
         self.parse_lines = parse_lines
         params = ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
@@ -152,11 +152,9 @@ class _Run:
         self.parser = DartParser()
         self.frame = FrameTransform()
         self.tracker = Tracker(DEFAULT_BODY_MAP, TrackerConfig())
-        self.odometry_to = [self.tracker] if use_odometry else []  # the trackers that take the odometry
-        # the other tracker, for the comparison: without odometry beside one with, or with it
+        self.use_odometry, self.use_contact = use_odometry, use_contact
+        # for the comparison: a tracker on UWB and commands alone, fed the same
         self.shadow = Tracker(DEFAULT_BODY_MAP, TrackerConfig()) if compare_trackers else None
-        if self.shadow is not None and not use_odometry:
-            self.odometry_to.append(self.shadow)
         self.errors = {self.tracker: _TrackerErrors(), self.shadow: _TrackerErrors()} if compare_trackers else {}
         self.plates = Plates(LineFormat(), FilterConfig())
         self.safety = SafetyCore(ROBOTS, Limits(), period_s=0.1)
@@ -260,20 +258,24 @@ class _Run:
         unwrapped into odometry samples, into the trackers that take them."""
         for robot, data in self.world.take_radio_out():
             for _sip, sample in self.sip_readers[robot].feed(data, now):
-                for tracker in self.odometry_to:
-                    tracker.on_odometry(robot, sample.x_m, sample.y_m, sample.theta_rad, sample.segment, now)
+                if self.use_odometry:
+                    self.tracker.on_odometry(robot, sample.x_m, sample.y_m, sample.theta_rad, sample.segment, now)
 
     def on_plate_line(self, line: DeviceLine, now: float) -> None:
         """As the force service: a modem line → a plate's filtered force."""
         result = self.plates.on_line(line.data.rstrip(b"\r\n"), now, now)
         if result.force is not None:
             self.forces[result.force.robot] = ForceInput(result.force.force_n, now, result.force.stale)
+            if self.use_contact:
+                self.tracker.on_force(result.force.robot, result.force.force_n, now, result.force.stale)
 
     def plate_tick(self, now: float) -> None:
         """The force service's staleness tick."""
         self.next_plate_tick = now + PLATE_TICK_S
         for stale in self.plates.on_tick(now, now):
             self.forces[stale.robot] = ForceInput(stale.force_n, now, True)
+            if self.use_contact:
+                self.tracker.on_force(stale.robot, stale.force_n, now, stale=True)
 
     # --- the controller -----------------------------------------------------------------------
 
@@ -441,28 +443,29 @@ class _Run:
         return metrics
 
     def _comparison(self) -> dict:
-        """Both trackers' pose errors and update costs, and the fused one's cost over the other's."""
-        fused_first = self.tracker in self.odometry_to
-        fused, alone = (self.tracker, self.shadow) if fused_first else (self.shadow, self.tracker)
-        out = {"controller_tracker": "fused" if fused_first else "uwb_alone",
-               **self.errors[fused].metrics("fused"), **self.errors[alone].metrics("uwb_alone")}
+        """Both trackers' pose errors and update costs, and the controller's cost over the other's."""
+        fused, alone = self.tracker, self.shadow
+        out = {**self.errors[fused].metrics("fused"), **self.errors[alone].metrics("uwb_alone")}
         a, b = out["fused_update_p50_us"], out["uwb_alone_update_p50_us"]
         out["fused_update_ratio"] = round(a / b, 3) if a and b else None
         out["odometry_samples"] = int(fused.counts.get("odometry", 0))
+        out["contact_applied"] = int(fused.counts.get("contact_applied", 0))
         return out
 
 
 def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_series: bool = True,
-                   parse_lines: bool = False, use_odometry: bool = True,
+                   parse_lines: bool = False, use_odometry: bool = True, use_contact: bool = False,
                    compare_trackers: bool = False) -> ExperimentResult:
     """One closed-loop run; see the module docstring for the chain. ``parse_lines`` sends every
     hub line through its text and the Dart parser (the same numbers arrive either way; the
     test suite checks that). On ARIA links the robots send their odometry back and the
-    controller's tracker fuses it unless ``use_odometry`` is False; ``compare_trackers`` runs
-    the other variant beside it (see the module docstring)."""
+    controller's tracker fuses it unless ``use_odometry`` is False; ``use_contact`` ties the
+    box to the robots while both plates feel force (off by default: the recorded BasicX runs
+    stay as they were); ``compare_trackers`` runs a UWB-alone tracker beside it (see the
+    module docstring)."""
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
-    run = _Run(scenario, radio_protocol, parse_lines, use_odometry, compare_trackers)
+    run = _Run(scenario, radio_protocol, parse_lines, use_odometry, compare_trackers, use_contact)
     world = run.world
     dt = scenario.physics.dt_s
     while run.running():

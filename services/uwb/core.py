@@ -7,7 +7,8 @@ or the reason the line was rejected. `begin_line` gives the pose first and the r
 `finish()`, for the service to send the pose before doing the rest. The chain: the hub
 format's parser → the frame transform → the workspace bounds → the body map (unknown tags are
 rejected) → the tracker.
-`on_command` feeds a robot's `cmd/<robot>` and `on_odometry` its `odom/<robot>`; `on_tick` returns coasting estimates and poses for
+`on_command` feeds a robot's `cmd/<robot>`, `on_odometry` its `odom/<robot>` and `on_force`
+its plate's `force/<robot>` (the contact with the box); `on_tick` returns coasting estimates and poses for
 tags and bodies that got no fix lately (stale ones once a second). `detail` is the status.
 
 Pure: the clocks are arguments (``now`` monotonic seconds for the filters and staleness,
@@ -21,7 +22,7 @@ from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from schemas.messages import Odometry, Pose2D, TagEstimate, TagFix, VelocityCommand
+from schemas.messages import Force, Odometry, Pose2D, TagEstimate, TagFix, VelocityCommand
 from services.uwb.bodies import BodyMap
 from services.uwb.frames import FrameTransform
 from services.uwb.hub import HubFix, HubParser, Ignored
@@ -181,6 +182,13 @@ class UwbCore:
             self.counts["odometry_mismatched"] += 1
             return False
         return self.tracker.on_odometry(robot, msg.x_m, msg.y_m, msg.theta_rad, msg.segment, now)
+
+    def on_force(self, robot: str, msg: Force, now: float) -> bool:
+        """A plate reading received on ``force/<robot>`` at ``now``: True if its contact moved the box."""
+        if msg.robot != robot:
+            self.counts["force_mismatched"] += 1
+            return False
+        return self.tracker.on_force(robot, msg.force_n, now, msg.stale)
 
     # --- coasting -----------------------------------------------------------------------------
 

@@ -7,7 +7,8 @@ dropped) and hands each, under the node lock, to `UwbCore`; what comes back is p
 few milliseconds later, or before the next input, with the tag's own filter update —
 `uwb/tag/<tag>/raw` and `uwb/tag/<tag>/est`, at the fix rate. Commands on
 `cmd/<robot>` feed the robots' motion models, and their odometry on `odom/<robot>` (ARIA
-links only) moves them between fixes. A 10 Hz tick publishes coasting estimates and
+links only) moves them between fixes; with `UWB_CONTACT=on` the plates' `force/<robot>` tie
+the box to the robots while both push. A 10 Hz tick publishes coasting estimates and
 poses for tags and bodies without fresh fixes; the status (link connected or not, line counts
 by rejection reason, bodies, reference-tag errors) is gathered when asked for. This file holds no
 parsing or filtering logic and never lets a bad line or message stop the service.
@@ -21,7 +22,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from schemas.messages import Odometry, Pose2D, TagEstimate, TagFix, VelocityCommand
+from schemas.messages import Force, Odometry, Pose2D, TagEstimate, TagFix, VelocityCommand
 from services.bus import Node, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_int, env_json, env_str
 from services.serial_link import Backoff, SerialLink, check_url
@@ -46,6 +47,7 @@ class UwbConfig:
     bounds: Bounds
     bodies: BodyMap
     tracker: TrackerConfig
+    contact: bool
 
     @classmethod
     def from_env(cls, env: Mapping[str, str]) -> "UwbConfig":
@@ -89,6 +91,8 @@ class UwbConfig:
             bounds=bounds,
             bodies=bodies,
             tracker=tracker,
+            contact=env_choice(env, "UWB_CONTACT", ("off", "on"), "off",
+                doc="`on`: while both plates feel force, tie the box's pose to the robots' (`force/<robot>`)") == "on",
         )
 
 
@@ -186,6 +190,11 @@ def serve(node: Node, cfg: UwbConfig) -> None:
             node.count("rejected")
             node.throttled.warning(f"odom:{robot}", f"ignored odometry on {key} (robot {msg.robot!r})")
 
+    def on_force(msg: Force, key: str) -> None:
+        robot = key.rsplit("/", 1)[-1]
+        if core.on_force(robot, msg, time.monotonic()):
+            node.count("contacts")
+
     def update_status() -> None:
         now = time.monotonic()
         node.detail["link"] = link.status()
@@ -208,6 +217,8 @@ def serve(node: Node, cfg: UwbConfig) -> None:
         node.subscribe(f"cmd/{robot}", VelocityCommand, on_command, deferred=True)
         # Deferred too, so a pose never waits behind it; 3 ms on top of a SIP's ~70 ms on the link.
         node.subscribe(f"odom/{robot}", Odometry, on_odometry, deferred=True)
+        if cfg.contact:
+            node.subscribe(f"force/{robot}", Force, on_force, deferred=True)
     with link.reading(on_line, on_state, on_overlong):
         node.spin(TICK_S, tick)
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from services.scalar import wrap_angle
 from services.uwb.bodies import ROBOT, Body, BodyMap, Mount
+from services.uwb.contact import contact_residual
 from services.uwb.odometry import OdometryTrack, OdomPose, relative_pose
 
 # Verdicts of one fix at a tag track / a body filter.
@@ -85,6 +86,12 @@ class TrackerConfig:
     odom_heading_var_rad2_per_m: float = 2e-5  # heading, per metre driven (left/right mismatch)
     odom_pos_q_m2_s: float = 2e-5  # position, per second
     odom_heading_q_rad2_s: float = 2e-5  # heading, per second
+    # While both plates feel force, each plate's face on the box's back face ties the box to
+    # the robot (`contact.py`), a scalar measurement of the box at each force reading (2 Hz).
+    contact_sigma_m: float = 0.02  # the plate on the box, and the fixes' bias the robots' σ lacks
+    contact_min_force_n: float = 5.0  # a plate feels the box from this force on
+    contact_stale_s: float = 1.0  # a force reading older than this says nothing
+    contact_stiffness_n_m: float = 3000.0  # the plate's mount and the box wall: the compression
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
@@ -423,6 +430,22 @@ class BodyFilter:
     def velocity(self) -> tuple[float, float, float]:
         raise NotImplementedError
 
+    def update_scalar(self, residual: float, h_pose: tuple[float, float, float], var: float) -> bool:
+        """A scalar measurement z − h(x) = ``residual`` with ∂h/∂(x, y, θ) = ``h_pose`` and
+        variance ``var``; False if it is beyond the gate (and left out). Rare (a few a second):
+        numpy, not written out."""
+        P = self.P
+        ph = P[:, :3] @ np.asarray(h_pose)
+        s = float(np.dot(h_pose, ph[:3])) + var
+        if residual * residual / s > self.cfg.gate_d2:
+            return False
+        k = ph / s
+        self.x = [float(v) for v in np.asarray(self.x) + k * residual]
+        self.x[2] = wrap_angle(self.x[2])
+        P = P - np.outer(k, ph)
+        self.P_upper = tuple(float(v) for v in 0.5 * (P + P.T)[np.triu_indices(6)])
+        return True
+
     def state(self, now: float) -> BodyState:
         x = self.x
         P = self.P_upper
@@ -703,6 +726,7 @@ class Tracker:
         }
         self.commands: dict[str, Command] = {}
         self.odometry: dict[str, OdometryTrack] = {}
+        self.forces: dict[str, tuple[float, float]] = {}  # robot -> (plate force N, when)
         self.counts: Counter[str] = Counter()
 
     def _predict(self, bf: BodyFilter, now: float) -> None:
@@ -745,6 +769,37 @@ class Tracker:
         if bf.t_state is not None:
             self._predict(bf, now)
         return True
+
+    def on_force(self, robot: str, force_n: float, now: float, stale: bool = False) -> bool:
+        """A plate force reading of ``robot`` at ``now``. While both plates feel force, the
+        reading ties the box's pose to this robot's (`contact.py`): a scalar measurement of the
+        box, its variance `contact_sigma_m`² plus the robot's pose variance through the
+        geometry. True if it was applied."""
+        if stale or not math.isfinite(force_n) or not isinstance(self.bodies.get(robot), RobotFilter):
+            self.forces.pop(robot, None)
+            return False
+        now = float(now)
+        self.forces[robot] = (float(force_n), now)
+        if not self._in_contact(now):
+            return False
+        box, bf = self.bodies.get("box"), self.bodies[robot]
+        if box is None or not (box.live(now) and bf.live(now)):
+            return False
+        self._predict(box, now)
+        self._predict(bf, now)
+        r = contact_residual(tuple(box.x[:3]), tuple(bf.x[:3]), force_n, self.cfg.contact_stiffness_n_m)
+        P = bf.P[:3, :3]
+        var = self.cfg.contact_sigma_m**2 + float(np.asarray(r.d_robot) @ P @ np.asarray(r.d_robot))
+        applied = box.update_scalar(-r.g_m, r.d_box, var)
+        self.counts["contact_applied" if applied else "contact_gated"] += 1
+        return applied
+
+    def _in_contact(self, now: float) -> bool:
+        robots = [b.name for b in self.body_map.bodies if b.kind == ROBOT]
+        cfg = self.cfg
+        return len(robots) == 2 and all(
+            r in self.forces and self.forces[r][0] >= cfg.contact_min_force_n
+            and now - self.forces[r][1] <= cfg.contact_stale_s for r in robots)
 
     def on_fix(self, tag: str, x_m: float, y_m: float, now: float) -> FixOutcome:
         """One fix of a known tag (global metres) at ``now``. KeyError for an unknown tag,

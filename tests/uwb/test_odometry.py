@@ -257,7 +257,7 @@ def test_in_the_headless_loop_the_odometry_sharpens_the_robots_and_basicx_has_no
 
     scenario = builtin("line").with_overrides(seed=2, duration_s=20.0)
     m = run_experiment(scenario, radio_protocol="aria", keep_series=False, compare_trackers=True).metrics
-    assert m["controller_tracker"] == "fused" and m["odometry_samples"] > 300
+    assert m["odometry_samples"] > 300
     assert m["fused_robot_heading_rms_deg"] < 0.7 * m["uwb_alone_robot_heading_rms_deg"]
     assert m["fused_robot_pos_rms_m"] < m["uwb_alone_robot_pos_rms_m"]
     assert m["fused_box_pos_rms_m"] == pytest.approx(m["uwb_alone_box_pos_rms_m"], rel=0.1)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from schemas.messages import Odometry, Pose2D, ServiceStatus, TagEstimate, TagFix, VelocityCommand
+from schemas.messages import Force, Odometry, Pose2D, ServiceStatus, TagEstimate, TagFix, VelocityCommand
 from services.bus import SettingsError
 from services.uwb.bodies import DEFAULT_BODY_MAP
 from services.uwb.dart import encode_line
@@ -50,10 +50,10 @@ def hub():
     dev.stop()
 
 
-def scene_lines(rng, hub_time: float, sigma: float = 0.05) -> bytes:
+def scene_lines(rng, hub_time: float, sigma: float = 0.05, scene: dict | None = None) -> bytes:
     """One fix of every body tag and reference tag of the static scene, as a hub writes them."""
     out = []
-    for body, pose in SCENE.items():
+    for body, pose in (scene or SCENE).items():
         for tag, (x, y) in DEFAULT_BODY_MAP.tag_positions(body, *pose).items():
             nx, ny = rng.normal(0.0, sigma, 2)
             out.append(encode_line("R", tag, x + nx, y + ny, 0.3, hub_time_s=hub_time, gdop=0.8))
@@ -217,6 +217,34 @@ def test_odometry_turns_the_robot_between_fixes_and_stale_odometry_is_let_go(lab
     assert abs(r1.x_m - SCENE["robot1"][0]) < 0.1 and abs(r1.y_m - SCENE["robot1"][1]) < 0.1
     time.sleep(0.5)
     assert status(client).detail["bodies"]["robot1"]["odometry"] == "unused"
+
+
+def test_with_contact_on_the_plates_tie_the_box_to_the_robots(lab, hub):
+    """UWB_CONTACT=on: robots pushing in formation behind the box, both plates at 30 N — each
+    reading is a measurement of the box (`contacts`); a reading that names another robot is
+    refused, and one plate alone ties nothing."""
+    from sim.physics import BodyPose, formation_poses
+
+    box = BodyPose(1.0, -5.0, 0.0)
+    scene = {"box": (box.x_m, box.y_m, 0.0),
+             **{n: (r.x_m, r.y_m, r.theta_rad) for n, r in formation_poses(box, 1.0, gap_m=-0.01).items()}}
+    start_uwb(lab, hub, UWB_CONTACT="on")
+    client = lab.client()
+    plates = lab.client(who="force")
+    time.sleep(0.3)
+    rng = np.random.default_rng(9)
+    t0 = time.time()
+    for i in range(36):  # 3 s at 12 Hz; the plates at 2 Hz from 1 s on, robot2's from 2 s on
+        hub.send(scene_lines(rng, t0 + i / 12, scene=scene))
+        if i >= 12 and i % 6 == 0:
+            plates.put("force/robot1", Force(t=time.time(), robot="robot1", force_n=30.0, tare_n=0.0, stale=False))
+            if i >= 24:
+                plates.put("force/robot2", Force(t=time.time(), robot="robot2", force_n=30.0, tare_n=0.0, stale=False))
+        time.sleep(1 / 12)
+    plates.put("force/robot2", Force(t=time.time(), robot="robot1", force_n=30.0, tare_n=0.0, stale=False))
+    st = status(client)
+    assert st.detail["lines"]["force_mismatched"] == 1
+    assert 2 <= st.counters["contacts"] <= 4 and st.detail["tracker"]["contact_applied"] == st.counters["contacts"]
 
 
 def test_bursts_of_10000_bad_lines_are_counted_and_memory_stays_flat(lab, hub):
