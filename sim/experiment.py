@@ -243,7 +243,10 @@ class _Run:
         """The fix into both trackers, each timed and its pose held against the truth (from the
         path on); the controller's tracker's pose is returned."""
         out = None
-        for tracker, errors in self.errors.items():
+        pairs = list(self.errors.items())
+        if len(pairs[0][1].costs_ns) % 2:  # each goes first every other fix: the second one finds warm caches
+            pairs.reverse()
+        for tracker, errors in pairs:
             t0 = time.perf_counter_ns()
             b = tracker.on_fix(tag, gx, gy, now).body
             errors.costs_ns.append(time.perf_counter_ns() - t0)
