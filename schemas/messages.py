@@ -122,7 +122,7 @@ class ClusterPose:
 class ControlStatus:
     t: float
     seq: int = 0  # stamped by the Publisher
-    mode: str  # idle | approaching | pushing | done | stopped
+    mode: str  # idle | approaching | engaging | pushing | disengaging | done | stopped
     reason: str
     law: str  # thesis | best
     desired: ClusterPose | None

@@ -389,6 +389,24 @@ class LabPhysics:
         """Ground truth of ``robot``'s plate against the box during the last step."""
         return self._plate_contacts()[robot]
 
+    def touching(self) -> set[tuple[str, str]]:
+        """The pairs of parts in contact after the last step, as ("robot1 chassis", "box"),
+        ("robot1 plate", "box") or ("robot1 …", "robot2 …"): what a collision count reads."""
+        part = {self.box.shapes.__iter__().__next__(): "box"}
+        for r in self.robots.values():
+            part[r.plate_shape] = f"{r.name} plate"
+            part.update({shape: f"{r.name} chassis" for shape in r.body.shapes})
+        pairs: set[tuple[str, str]] = set()
+
+        def visit(arbiter: pymunk.Arbiter) -> None:
+            a, b = (part.get(shape) for shape in arbiter.shapes)
+            if a and b and arbiter.contact_point_set.points:
+                pairs.add(tuple(sorted((a, b))))  # type: ignore[arg-type]
+
+        for body in (self.box, *(r.body for r in self.robots.values()), *(r.plate for r in self.robots.values())):
+            body.each_arbiter(visit)
+        return pairs
+
     def setpoint(self, robot: str) -> tuple[float, float]:
         """The robot firmware's ramped (v, ω) setpoint."""
         r = self.robots[robot]

@@ -1,7 +1,8 @@
 """Experiment scenarios: the thesis's two experiments built in, and TOML files for others.
 
 A scenario says what is on the floor and what the controller is asked to do: the path, the
-box's start pose (the robots start square behind it, plates just short of its back face), the
+box's start pose, the robots' (square behind the box, plates just short of its back face; or
+at seeded random poses near it, or where the file says), the
 box's mass and floor friction, the sensors' noise, the plates' offset errors, which control
 law and which parameter overrides, the seed and the duration. Every field has a default except
 the path, so a file holds only what differs. A file with an unknown or badly typed field is
@@ -52,6 +53,10 @@ class Scenario:
     radio_baud: int = 9600  # the radio link's wire: a frame takes its bytes × 10 / baud
     command_period_s: float = 0.1  # the BasicX board re-sends its set-point to the Pioneer at 10 Hz
     odometry: OdometryParams = field(default_factory=OdometryParams)  # the Pioneers' SIPs on ARIA links
+    # the robots' start: "formation" (square behind the box), "random" (seeded, within
+    # robots_within_m of the box, clear of it and of each other) or (robot1, robot2) poses
+    robots_start: str | tuple[BodyPose, BodyPose] = "formation"
+    robots_within_m: float = 5.0
 
     def with_overrides(self, **changes: Any) -> "Scenario":
         """The command-line flags: seed, duration_s, noise (σ m), outliers (fraction),
@@ -142,7 +147,8 @@ def resolve(spec: str) -> Scenario:
 _TOP = {"name", "base", "duration_s", "seed", "controller", "path", "start", "box", "uwb", "force",
         "controller_params", "start_gap_m", "radio_latency_s", "radio_baud", "robot", "plate", "odometry"}
 _PATH_KEYS = {"kind", "points", "center", "radius_m", "clockwise"}
-_START_KEYS = {"box"}
+_START_KEYS = {"box", "robots", "robots_within_m"}
+ROBOT_STARTS = ("formation", "random")
 
 
 def load_scenario(file: FilePath | str) -> Scenario:
@@ -180,10 +186,14 @@ def parse_scenario(raw: dict, default_name: str = "scenario") -> Scenario:
     if "start" in raw:
         start = _table("start", raw["start"])
         _no_unknown("start.", start, _START_KEYS)
-        if "box" not in start:
+        if "box" in start:
+            changes["box_start"] = BodyPose(*_numbers("start.box", start["box"], 3))
+        elif base is None:
             raise ScenarioError("missing field 'start.box' ([x, y, theta_rad])")
-        x, y, theta = _numbers("start.box", start["box"], 3)
-        changes["box_start"] = BodyPose(x, y, theta)
+        if "robots" in start:
+            changes["robots_start"] = _robots_start(start["robots"])
+        if "robots_within_m" in start:
+            changes["robots_within_m"] = _positive("start.robots_within_m", start["robots_within_m"])
     if "duration_s" in raw:
         changes["duration_s"] = _positive("duration_s", raw["duration_s"])
     if "seed" in raw:
@@ -227,6 +237,17 @@ def parse_scenario(raw: dict, default_name: str = "scenario") -> Scenario:
     if "odometry" in raw:
         changes["odometry"] = _dataclass_table("odometry", raw["odometry"], s.odometry)
     return replace(s, **changes)
+
+
+def _robots_start(value: Any) -> str | tuple[BodyPose, BodyPose]:
+    """start.robots: "formation", "random" or [[x, y, theta_rad], [x, y, theta_rad]] (robot1, robot2)."""
+    if isinstance(value, str):
+        return _choice("start.robots", value, ROBOT_STARTS)
+    if not isinstance(value, list) or len(value) != 2:
+        raise ScenarioError('start.robots: "formation", "random" or [[x, y, theta_rad], [x, y, theta_rad]] '
+                            f"(robot1, robot2), not {value!r}")
+    one, two = (BodyPose(*_numbers(f"start.robots[{i}]", v, 3)) for i, v in enumerate(value))
+    return one, two
 
 
 def _firmware(value: Any, current: tuple[FirmwareParams, FirmwareParams]) -> tuple[FirmwareParams, FirmwareParams]:

@@ -60,7 +60,53 @@ def tag_mounts(body_map: BodyMap) -> list[TagMount]:
     return mounts
 
 
+RANDOM_START_CLEARANCE_M = 1.0  # a random robot start keeps its centre this far from the box's outline
+RANDOM_START_SEPARATION_M = 1.5  # ... and from the other robot's
+RANDOM_START_MARGIN_M = 1.0  # ... and inside the workspace's edge by this
+RANDOM_START_TRIES = 10_000
+
+
 def start_poses(scenario: Scenario, d_m: float) -> dict[str, BodyPose]:
+    """The box where the scenario says; the robots as its ``robots_start`` says: in formation
+    (`formation_start`), at seeded random poses (`random_robot_starts`) or where it lists them."""
+    start = scenario.robots_start
+    if start == "formation":
+        return formation_start(scenario, d_m)
+    one, two = random_robot_starts(scenario) if start == "random" else start
+    return {"box": scenario.box_start, "robot1": one, "robot2": two}
+
+
+def random_robot_starts(scenario: Scenario) -> tuple[BodyPose, BodyPose]:
+    """Two robot poses drawn from the scenario's seed (a stream of their own: the devices' draws
+    do not change): uniform within ``robots_within_m`` of the box's centre, any heading, each on
+    its own side of the line through the box's centre along its normal (robot 1 right of the
+    pushing direction, robot 2 left, as their slots: their ways round the box never cross),
+    centre RANDOM_START_CLEARANCE_M clear of the box, RANDOM_START_SEPARATION_M from the other
+    and RANDOM_START_MARGIN_M inside the workspace."""
+    rng = np.random.default_rng([scenario.seed, 0x5741])
+    box, ws, radius = scenario.box_start, scenario.physics.workspace, scenario.robots_within_m
+    half_depth = scenario.physics.box.depth_m / 2.0 + RANDOM_START_CLEARANCE_M
+    half_length = scenario.physics.box.length_m / 2.0 + RANDOM_START_CLEARANCE_M
+    poses: list[BodyPose] = []
+    for _ in range(RANDOM_START_TRIES):
+        x, y = box.x_m + rng.uniform(-radius, radius), box.y_m + rng.uniform(-radius, radius)
+        theta = float(rng.uniform(-math.pi, math.pi))
+        dx, dy = x - box.x_m, y - box.y_m
+        u = dx * math.cos(box.theta_rad) + dy * math.sin(box.theta_rad)
+        w = -dx * math.sin(box.theta_rad) + dy * math.cos(box.theta_rad)
+        side = -1.0 if not poses else 1.0  # robot 1 first, on the right (w < 0)
+        if (math.hypot(dx, dy) > radius or side * w <= 0.0 or (abs(u) < half_depth and abs(w) < half_length)
+                or abs(x) > ws.size_x_m / 2.0 - RANDOM_START_MARGIN_M or abs(y) > ws.size_y_m / 2.0 - RANDOM_START_MARGIN_M
+                or any(math.hypot(x - q.x_m, y - q.y_m) < RANDOM_START_SEPARATION_M for q in poses)):
+            continue
+        poses.append(BodyPose(float(x), float(y), theta))
+        if len(poses) == 2:
+            return poses[0], poses[1]
+    raise ScenarioError(f"start.robots = \"random\": no room for two robots within {radius:g} m of the box "
+                        f"in {RANDOM_START_TRIES} draws (raise start.robots_within_m or move the box)")
+
+
+def formation_start(scenario: Scenario, d_m: float) -> dict[str, BodyPose]:
     """The box where the scenario says; the robots square behind it in formation (cluster centre
     on the box's normal, d from it each, φ1 = φ2 = 0: the controller's kinematics place them),
     plates ``start_gap_m`` short of the box's back face."""
@@ -84,7 +130,8 @@ def check_start(scenario: Scenario, d_m: float) -> dict[str, BodyPose]:
     ws = scenario.physics.workspace
     for name, pose in poses.items():
         if not ws.contains(pose.x_m, pose.y_m):
-            where = "" if name == "box" else " (the robots start square behind the box, in formation)"
+            where = "" if name == "box" or scenario.robots_start != "formation" else \
+                " (the robots start square behind the box, in formation)"
             raise ScenarioError(
                 f"start: {name} would start at ({pose.x_m:.2f}, {pose.y_m:.2f}), outside the "
                 f"{ws.size_x_m:g} × {ws.size_y_m:g} m workspace (|x| ≤ {ws.size_x_m / 2:g} m, "

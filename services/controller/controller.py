@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from schemas.messages import Path as PathMessage
-from services.controller import laws
+from services.controller import laws, task
 from services.controller.kinematics import (
     ClusterVars,
     DegenerateClusterError,
@@ -53,9 +53,12 @@ from services.controller.paths import Circle, PathPoint, PathTracker, Polyline, 
 from services.scalar import wrap_angle
 from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
 
-MODES = ("idle", "approaching", "pushing", "done", "stopped")
+MODES = ("idle", "approaching", "engaging", "pushing", "disengaging", "done", "stopped")
 DT_MAX_S = 0.5  # a longer gap between steps is integrated as this (no jump after a pause)
 BOX_RATE_TAU_S = 0.3  # low-pass of the box's yaw rate when the pose carries none
+APPROACH_GAP_M = 0.05  # the task's approach ends with the plates this short of the box
+DISENGAGE_TOL_M = 0.02  # backed off: within this of the stand-off
+DISENGAGE_V_MIN_M_S = 0.05  # backing off never slower than this, so it arrives
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,6 +125,7 @@ class ControllerOutputs:
     force_desired_n: tuple[float, float] = (0.0, 0.0)
     force_measured_n: tuple[float, float] = (0.0, 0.0)  # 0.0 where no reading has arrived
     integrators: dict[str, float] = field(default_factory=dict)
+    task_state: str = ""  # services.controller.task's state ("" while idle)
 
 
 def _finite_pose(p: PoseInput) -> bool:
@@ -149,6 +153,8 @@ class Controller:
         self._box_prev: PoseInput | None = None
         self._box_omega_est = 0.0
         self._fenced: str | None = None  # why the geofence stopped the cluster, until a new path
+        self._task = task.TaskMachine()
+        self._waypoints: list[tuple[float, float] | None] = [None, None]  # approach: each robot's next waypoint
         self.mode = "idle"
         self.reason = "no path"
         if path is not None:
@@ -190,6 +196,7 @@ class Controller:
         self._tracker = PathTracker(path) if path is not None else None
         self._crosstrack_i.reset()
         self._fenced = None
+        self._task.reset()
 
     # --- the tick ---------------------------------------------------------------------------------
 
@@ -223,18 +230,21 @@ class Controller:
             return self._halt(now_s, "stopped", reason, measured, measured_rates, f_meas)
         if self._tracker is None:
             return self._halt(now_s, "idle", "no path", measured, measured_rates, f_meas)
+        point = self._tracker.update(box.x_m, box.y_m, p.lookahead_m) if box_ok and not self._tracker.done else None
         if self._tracker.done:
-            return self._halt(now_s, "done", "the box passed the end of the path", measured, measured_rates, f_meas)
-        point = self._tracker.update(box.x_m, box.y_m, p.lookahead_m) if box_ok else None
-        if point is not None and point.done:
-            return self._halt(now_s, "done", "the box passed the end of the path", measured, measured_rates, f_meas, point)
+            self._task.finish_path(self._task_limits())
+        if self._task.state in ("done", "aborted"):
+            return self._halt(now_s, self._task.mode, self._task.reason, measured, measured_rates, f_meas, point)
         if self._fenced is None:
             self._fenced = self._outside_fence(inputs)
         if self._fenced is not None:
             return self._halt(now_s, "stopped", self._fenced, measured, measured_rates, f_meas, point)
         if problem is not None:
             return self._halt(now_s, "stopped", problem, measured, measured_rates, f_meas, point)
-        assert box is not None and r1 is not None and r2 is not None and measured is not None and point is not None
+        assert box is not None and r1 is not None and r2 is not None and measured is not None
+        if self._task.state == "disengage":
+            return self._disengage(now_s, dt, box, r1, r2, measured, measured_rates, f_meas)
+        assert point is not None
         return self._active(now_s, dt, box, box_omega, r1, r2, measured, measured_rates, f_meas, point)
 
     # --- pieces of the tick -------------------------------------------------------------------------
@@ -317,6 +327,7 @@ class Controller:
             curvature_1_m=point.curvature_1_m if point else None,
             lookahead_xy=point.lookahead_xy if point else None,
             segment=self.segment, force_measured_n=(f_meas[0], f_meas[1]), integrators=self._integrators(),
+            task_state=self._task.state if self._tracker is not None else "",
         )
 
     def _integrators(self) -> dict[str, float]:
@@ -347,7 +358,11 @@ class Controller:
         desired = laws.formation_from_box(bx, by, bth, p.formation_r_m, p.formation_d_m)
         slots = inverse_position(desired)
         errors, head_errors = _slot_errors(slots, bth, r1, r2)
-        pushing = self._choose_mode(errors, head_errors)
+        formed = self._choose_mode(errors, head_errors)
+        state = self._task.step(now_s, task.TaskView(formed, (f_meas[0], f_meas[1]), False), self._task_limits())
+        if state == "aborted":
+            return self._halt(now_s, "stopped", self._task.reason, measured, measured_rates, f_meas, point)
+        pushing = formed and state in ("engage", "transport")  # engaging drives the push law into the box
         lever1 = laws.lever_arm(r1.x_m, r1.y_m, bx, by, bth)
         lever2 = laws.lever_arm(r2.x_m, r2.y_m, bx, by, bth)
         v_ref = max(0.0, 0.5 * (self._v_prev[0] + self._v_prev[1]))  # what the box is being pushed at
@@ -362,7 +377,7 @@ class Controller:
                 v_force = self._force_loop(f_des, f_meas, omega_cmd, lever1, lever2, dt)
                 selection = laws.PUSHING
             else:
-                motions = self._approach_motions(slots, bth, r1, r2)
+                motions = self._approach_motions(slots, box, r1, r2, plan=state == "approach")
                 for pi in self._force_pi:
                     pi.reset()
                 v_force = [0.0, 0.0]
@@ -372,17 +387,55 @@ class Controller:
                 laws.LoopOutputs(motions[1].v_m_s, motions[1].omega_rad_s, v_force[1]),
             )
             requests = [laws.select(loops[0], selection), laws.select(loops[1], selection)]
-        commands = self._commands(requests, pushing, dt)
+        if pushing and state == "engage":
+            requests = self._engage_requests(requests, f_meas)
+        commands = self._commands(requests, pushing, dt, r1, r2)
 
-        reason = self._push_reason(point) if pushing else self._approach_reason(errors, head_errors)
-        self.mode, self.reason = ("pushing" if pushing else "approaching"), reason
+        if pushing:
+            self.mode = "pushing" if state == "transport" else "engaging"
+            reason = self._push_reason(point) if state == "transport" else self._engage_reason(f_meas)
+        else:
+            self.mode, reason = "approaching", self._approach_reason(errors, head_errors)
+        self.reason = reason
         return ControllerOutputs(
             t_s=now_s, mode=self.mode, reason=reason, law=p.law, robot1=commands[0], robot2=commands[1],
             loops=loops, selection=selection, desired=desired, measured=measured, measured_rates=measured_rates,
             theta_d_rad=theta_d, psi_rad=psi, crosstrack_m=point.crosstrack_m, bearing_rad=point.bearing_rad,
             curvature_1_m=point.curvature_1_m, lookahead_xy=point.lookahead_xy, torque_nm=torque, segment=point.segment,
             lever_m=(lever1, lever2), force_desired_n=f_des, force_measured_n=(f_meas[0], f_meas[1]),
-            integrators=self._integrators(),
+            integrators=self._integrators(), task_state=state,
+        )
+
+    def _task_limits(self) -> task.TaskLimits:
+        p = self._params
+        return task.TaskLimits(p.contact_n, p.engage_hold_s, p.contact_lost_n, p.contact_grace_s, p.disengage_m)
+
+    def _disengage(
+        self, now_s: float, dt: float, box: PoseInput, r1: PoseInput, r2: PoseInput, measured: ClusterVars,
+        measured_rates: ClusterVars | None, f_meas: tuple[float, ...],
+    ) -> ControllerOutputs:
+        """Disengaging: each robot backs straight off the box, square to it, until its plate is
+        disengage_m from the back face; then done (zero commands)."""
+        p = self._params
+        requests, left = [], []
+        for pose in (r1, r2):
+            u = (pose.x_m - box.x_m) * math.cos(box.theta_rad) + (pose.y_m - box.y_m) * math.sin(box.theta_rad)
+            to_go = p.disengage_m - (-u - p.formation_r_m)  # the plate's stand-off still to gain, m
+            left.append(to_go)
+            v = 0.0 if to_go <= DISENGAGE_TOL_M else -min(p.approach_v_max_m_s, max(DISENGAGE_V_MIN_M_S, p.k_approach * to_go))
+            requests.append((v, laws.heading_rate(box.theta_rad, pose.theta_rad, p.k_heading, p.omega_max_rad_s)))
+        view = task.TaskView(False, (f_meas[0], f_meas[1]), max(left) <= DISENGAGE_TOL_M)
+        if self._task.step(now_s, view, self._task_limits()) == "done":
+            return self._halt(now_s, "done", self._task.reason, measured, measured_rates, f_meas)
+        for pi in self._force_pi:
+            pi.reset()
+        commands = self._commands(requests, False, dt, r1, r2)
+        self.mode = "disengaging"
+        self.reason = f"disengaging: {max(left[0], 0.0):.2f} / {max(left[1], 0.0):.2f} m still to back off"
+        return ControllerOutputs(
+            t_s=now_s, mode=self.mode, reason=self.reason, law=p.law, robot1=commands[0], robot2=commands[1],
+            measured=measured, measured_rates=measured_rates, segment=self.segment,
+            force_measured_n=(f_meas[0], f_meas[1]), integrators=self._integrators(), task_state="disengage",
         )
 
     # --- the steps of an active tick --------------------------------------------------------------
@@ -490,13 +543,26 @@ class Controller:
         requests = [(m.v_m_s, m.omega_rad_s) for m in motions["hybrid"]]
         return loops, requests, laws.Selection(v=selection.push, omega=selection.turn)
 
-    def _approach_motions(self, slots: RobotPair, bth: float, r1: PoseInput, r2: PoseInput) -> list[laws.RobotMotion]:
-        """The position loop while approaching: each robot's staged way into its slot (v and ω)."""
+    def _approach_motions(self, slots: RobotPair, box: PoseInput, r1: PoseInput, r2: PoseInput, plan: bool) -> list[laws.RobotMotion]:
+        """The position loop while approaching: each robot's staged way into its slot (v and ω);
+        with ``plan`` (the task's approach, not a re-forming), first round the box to behind it."""
         p = self._params
+        bth = box.theta_rad
         gains = laws.ApproachGains(p.k_approach, p.approach_v_max_m_s, p.k_heading, p.omega_max_rad_s,
                                    p.approach_stage_m, p.approach_arrive_m, p.approach_lateral_ok_m)
+        shape = task.BoxShape(p.box_depth_m / 2.0, p.box_length_m / 2.0, p.approach_clearance_m)
         motions = []
+        self._waypoints = [None, None]
+        if plan:  # stop the plates short of the box: engaging closes the gap with both robots there
+            c, s = math.cos(bth), math.sin(bth)
+            slots = slots._replace(x1=slots.x1 - APPROACH_GAP_M * c, y1=slots.y1 - APPROACH_GAP_M * s,
+                                   x2=slots.x2 - APPROACH_GAP_M * c, y2=slots.y2 - APPROACH_GAP_M * s)
         for k, (pose, sx, sy) in enumerate(((r1, slots.x1, slots.y1), (r2, slots.x2, slots.y2))):
+            waypoint = task.approach_waypoint(pose.x_m, pose.y_m, box.x_m, box.y_m, bth, task.ROBOT_SIDE[k], shape) if plan else None
+            if waypoint is not None:
+                self._waypoints[k], self._closing[k] = waypoint, False
+                motions.append(laws.waypoint_motion(pose.x_m, pose.y_m, pose.theta_rad, *waypoint, gains))
+                continue
             motion, self._closing[k] = laws.approach_motion(pose.x_m, pose.y_m, pose.theta_rad, sx, sy, bth, self._closing[k], gains)
             motions.append(motion)
         return motions
@@ -528,15 +594,21 @@ class Controller:
             trims.append(self._force_pi[k].step(e[k], e_i[k], dt, p.force_kp, p.force_ki, p.force_pi_v_max_m_s, high, low))
         return trims
 
-    def _commands(self, requests: list[tuple[float, float]], pushing: bool, dt: float) -> list[RobotCommand]:
-        """The selected (v, ω) requests, clamped (a pusher never backs away from the box) and
-        rate-limited; notes which way each saturated for the force PI's anti-windup."""
+    def _commands(self, requests: list[tuple[float, float]], pushing: bool, dt: float, r1: PoseInput,
+                  r2: PoseInput) -> list[RobotCommand]:
+        """The selected (v, ω) requests, clamped (a pusher never backs away from the box),
+        rate-limited and guarded (no speed that closes on the other robot within
+        min_separation_m, whatever the law asked); notes which way each saturated for the force
+        PI's anti-windup."""
         p = self._params
+        limited = [laws.rate_limit(self._v_prev[k], laws.clamp(requests[k][0], 0.0 if pushing else -p.v_max_m_s, p.v_max_m_s),
+                                   p.accel_max_m_s2 * dt) for k in (0, 1)]
+        guarded = task.separation_guard(((r1.x_m, r1.y_m, r1.theta_rad), (r2.x_m, r2.y_m, r2.theta_rad)),
+                                        (limited[0], limited[1]), p.min_separation_m)
         commands = []
         for k in (0, 1):
             v_req, w = requests[k]
-            v_lo = 0.0 if pushing else -p.v_max_m_s
-            v = laws.rate_limit(self._v_prev[k], laws.clamp(v_req, v_lo, p.v_max_m_s), p.accel_max_m_s2 * dt)
+            v = guarded[k]
             self._saturated[k] = (v < v_req - 1e-9, v > v_req + 1e-9)
             self._v_prev[k] = v
             commands.append(RobotCommand(v, w))
@@ -547,8 +619,23 @@ class Controller:
             return f"pushing along segment {point.segment}"
         return "pushing around the circle"
 
+    def _engage_requests(self, requests: list[tuple[float, float]], f_meas: tuple[float, ...]) -> list[tuple[float, float]]:
+        """Engaging: creep onto the box at push_v_min (whatever the law's turn would ask of the
+        speed), and stand once the plate feels it, so the first robot in contact does not push
+        the box round before the other arrives; ω stays the push law's (square to the box)."""
+        p = self._params
+        return [(0.0 if f_meas[k] >= p.contact_n else p.push_v_min_m_s, w) for k, (_v, w) in enumerate(requests)]
+
+    def _engage_reason(self, f_meas: tuple[float, ...]) -> str:
+        return (f"engaging: plates at {f_meas[0]:.0f} / {f_meas[1]:.0f} N, contact at "
+                f"{self._params.contact_n:g} N on both for {self._params.engage_hold_s:g} s")
+
     def _approach_reason(self, errors: tuple[float, float], head_errors: tuple[float, float]) -> str:
-        """The robot farther from its slot (distance plus heading error), and its phase."""
+        """A robot going round the box and where to, or the robot farther from its slot
+        (distance plus heading error) and its phase."""
+        for k, waypoint in enumerate(self._waypoints):
+            if waypoint is not None:
+                return f"approaching: robot{k + 1} going round the box, to ({waypoint[0]:.2f}, {waypoint[1]:.2f})"
         worst = 0 if errors[0] + head_errors[0] >= errors[1] + head_errors[1] else 1
         phase = "closing in" if self._closing[worst] else "lining up"
         return (f"approaching: robot{worst + 1} {phase}, {errors[worst]:.2f} m from its slot, "

@@ -200,6 +200,17 @@ def approach_motion(
     return RobotMotion(v, heading_rate(target, theta, g.k_heading, g.omega_max_rad_s), target), True
 
 
+def waypoint_motion(x: float, y: float, theta: float, target_x: float, target_y: float, g: ApproachGains) -> RobotMotion:
+    """Forward to a waypoint on the way round the box: head for it, speed k·distance within
+    v_max, scaled by cos² of the heading error (a robot facing away turns in place first, so
+    it never sweeps sideways toward the box)."""
+    dx, dy = target_x - x, target_y - y
+    target = math.atan2(dy, dx)
+    aligned = max(0.0, math.cos(wrap_angle(target - theta)))
+    v = min(g.k_m_s_per_m * math.hypot(dx, dy), g.v_max_m_s) * aligned * aligned
+    return RobotMotion(v, heading_rate(target, theta, g.k_heading, g.omega_max_rad_s), target)
+
+
 def robot_velocities(measured: ClusterVars, cluster_cmd: ClusterVars) -> tuple[float, float, float, float]:
     """Cluster velocity command → each robot's desired planar velocity through the inverse
     Jacobian (eq. 2.28, corrected): (vx1, vy1, vx2, vy2)."""

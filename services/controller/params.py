@@ -53,6 +53,17 @@ class ControllerParams:
     formation_heading_tol_rad: float = 0.35  # ... and this well aligned with the box
     formation_exit_m: float = 0.7  # pushing → approaching when a robot strays this far (hysteresis)
 
+    # the task (services.controller.task): the approach round the box, engage, disengage
+    box_length_m: float = 4.0  # the box the approach goes round (sim.physics geometry)
+    box_depth_m: float = 0.21
+    approach_clearance_m: float = 0.8  # going round the box, a robot's centre keeps half this from it
+    contact_n: float = 10.0  # contact felt: both plates at least this ...
+    engage_hold_s: float = 0.3  # ... for this long (engage → transport)
+    contact_lost_n: float = 2.0  # while pushing, a plate under this for longer than contact_grace_s
+    contact_grace_s: float = 2.0  # has lost the box: abort (the plates dip to 2–4 N for up to 1 s)
+    disengage_m: float = 0.0  # at the path's end, back off this far from the box, then done; 0: stop there
+    min_separation_m: float = 1.0  # robot centres nearer than this: no speed that closes the gap
+
     # line controller, thesis law (eqs. 2.29–2.31)
     k_ct: float = 0.6  # ψ = k_CT·e_CT, rad/m
     psi_max_rad: float = math.pi / 2  # ψ limited to ±90°
@@ -139,6 +150,8 @@ class ControllerParams:
                 problems.append(f"force_max_n {self.force_max_n:g} N must be below force_limit_n {self.force_limit_n:g} N")
             if self.formation_tol_m >= self.formation_exit_m:
                 problems.append(f"formation_tol_m {self.formation_tol_m:g} must be below formation_exit_m {self.formation_exit_m:g}")
+            if self.contact_lost_n >= self.contact_n:
+                problems.append(f"contact_lost_n {self.contact_lost_n:g} N must be below contact_n {self.contact_n:g} N")
             if self.push_v_min_m_s > self.v_fwd_m_s:
                 problems.append(f"push_v_min_m_s {self.push_v_min_m_s:g} exceeds v_fwd_m_s {self.v_fwd_m_s:g}")
             if self.v_fwd_m_s > self.v_max_m_s:
@@ -175,6 +188,15 @@ _NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
     "formation_tol_m": (0.0, 2.0, True),
     "formation_heading_tol_rad": (0.0, math.pi, True),
     "formation_exit_m": (0.0, 5.0, True),
+    "box_length_m": (0.2, 10.0, False),
+    "box_depth_m": (0.01, 2.0, False),
+    "approach_clearance_m": (0.3, 3.0, False),
+    "contact_n": (0.0, 100.0, True),
+    "engage_hold_s": (0.0, 5.0, False),
+    "contact_lost_n": (0.0, 100.0, False),
+    "contact_grace_s": (0.0, 30.0, False),
+    "disengage_m": (0.0, 3.0, False),
+    "min_separation_m": (0.0, 3.0, False),
     "k_ct": (0.0, 10.0, False),
     "psi_max_rad": (0.0, math.pi / 2, True),
     "k_h": (0.0, 1000.0, False),
