@@ -162,5 +162,6 @@ def separation_guard(poses: tuple[tuple[float, float, float], tuple[float, float
     if math.hypot(x2 - x1, y2 - y1) >= min_m:
         return speeds
     to_2 = math.atan2(y2 - y1, x2 - x1)
-    closing = (speeds[0] * math.cos(th1 - to_2) > 0.0, speeds[1] * math.cos(th2 - to_2 - math.pi) > 0.0)
+    # a heading within ~90° of the other robot closes on it (1e-9: exactly sideways does not)
+    closing = (speeds[0] * math.cos(th1 - to_2) > 1e-9, speeds[1] * math.cos(th2 - to_2 - math.pi) > 1e-9)
     return tuple(0.0 if closes else v for v, closes in zip(speeds, closing))  # type: ignore[return-value]

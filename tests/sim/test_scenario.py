@@ -62,6 +62,11 @@ def test_a_full_file_without_base(tmp_path):
         ('[path]\nkind = "spiral"\n[start]\nbox = [0, 0, 0]\n', "path.kind"),
         ('base = "line"\n[force]\noffset_n = [1, 2, 3]\n', "force.offset_n"),
         ('base = "line"\n[force]\ngain = 2\n', "force.'gain'"),
+        ('base = "line"\n[start]\nrobots = "scattered"\n', "start.robots"),
+        ('base = "line"\n[start]\nrobots = [[0, 0, 0]]\n', "start.robots"),
+        ('base = "line"\n[start]\nrobots = [[0, 0, 0], [1, 1]]\n', "start.robots[1]"),
+        ('base = "line"\n[start]\nrobots_within_m = 0\n', "start.robots_within_m"),
+        ('base = "line"\n[start]\nrobot = "random"\n', "start.'robot'"),
     ],
 )
 def test_bad_fields_are_named(tmp_path, text, field):
@@ -108,3 +113,16 @@ def test_the_shipped_scenario_files_load():
         assert s.name == f.stem
     line = load_scenario(files[[f.stem for f in files].index("experiment1")])
     assert line.path == builtin("line").path and line.box_start == builtin("line").box_start
+
+
+def test_robot_starts_formation_random_or_listed():
+    from sim.physics import BodyPose
+
+    assert builtin("line").robots_start == "formation"  # the thesis's runs: square behind the box
+    random = parse_scenario({"base": "line", "start": {"robots": "random", "robots_within_m": 4.0}})
+    assert random.robots_start == "random" and random.robots_within_m == 4.0
+    assert random.box_start == builtin("line").box_start  # the base's box stays
+    listed = parse_scenario({"base": "line", "start": {"robots": [[1, 2, 0.5], [3, 4, -0.5]]}})
+    assert listed.robots_start == (BodyPose(1.0, 2.0, 0.5), BodyPose(3.0, 4.0, -0.5))
+    fetch = resolve(str(__import__("pathlib").Path(__file__).resolve().parents[2] / "sim" / "scenarios" / "fetch.toml"))
+    assert fetch.robots_start == "random" and fetch.controller_params["disengage_m"] > 0
