@@ -18,17 +18,23 @@ omega_rad_s)`), both loops' requests and the selection between them, desired and
 cluster, θ_D, ψ, e_CT, bearing, curvature, lookahead point, T_O, levers, desired and measured
 forces, integrator states.
 
-Modes: **idle** (no path) → **approaching** (robots drive to their slots behind the box; v and ω
-from the position loop) → **pushing** (v from the force loop, ω from the position loop; with
-the hybrid law both from both, through the selection over the cluster's rates) →
-**done** (the box passed the end of an open path; latched until a new path). **stopped**: e-stop
+Modes, from the task's states (`task.TaskMachine`): **idle** (no path) → **approaching**
+(robots go round the box to their slots behind it; v and ω from the position loop; also a
+re-forming while transporting) → **engaging** (creep onto the box until both plates feel it) →
+**pushing** (v from the force loop, ω from the position loop; with the hybrid law both from
+both, through the selection over the cluster's rates) → **disengaging** (back off to
+`disengage_m`, when it is set) → **done** (the box passed the end of an open path; latched until
+a new path). A cluster in formation at its first tick starts pushing. **stopped**: e-stop
 engaged, a pose older than `pose_stale_s` (0.5 s) or flagged stale, a force older than
 `force_stale_s` (1.5 s) or flagged stale, a non-finite input, a degenerate cluster, or a plate
 force over `force_limit_n`, or a body estimated more than `geofence_m` (0.5 m) past the
-workspace's edge. Stopped and idle/done command v = ω = 0 at once (no ramp), reset the force
+workspace's edge, or a plate that lost the box while pushing (`contact_lost_n` for longer than
+`contact_grace_s`). Whatever the law asks, no speed closes on the other robot within
+`min_separation_m`. Stopped and idle/done command v = ω = 0 at once (no ramp), reset the force
 integrators, hold the crosstrack integral, and say why in `reason`; stopped resumes by itself
 only when the cause clears (e-stop released, fresh data, force back under the limit) — except
-the geofence, which holds until a new path is put (the cluster would push on outward).
+the geofence, which holds until a new path is put (the cluster would push on outward), and a
+lost contact, which does too.
 """
 
 from __future__ import annotations
