@@ -63,6 +63,7 @@ MODES = ("idle", "approaching", "engaging", "pushing", "disengaging", "done", "s
 DT_MAX_S = 0.5  # a longer gap between steps is integrated as this (no jump after a pause)
 BOX_RATE_TAU_S = 0.3  # low-pass of the box's yaw rate when the pose carries none
 APPROACH_GAP_M = 0.05  # the task's approach ends with the plates this short of the box
+ENGAGE_SQUARE_RAD = 0.1  # engaging: creep onto the box only this square to it (6°)
 DISENGAGE_TOL_M = 0.02  # backed off: within this of the stand-off
 DISENGAGE_V_MIN_M_S = 0.05  # backing off never slower than this, so it arrives
 
@@ -394,7 +395,7 @@ class Controller:
             )
             requests = [laws.select(loops[0], selection), laws.select(loops[1], selection)]
         if pushing and state == "engage":
-            requests = self._engage_requests(requests, f_meas)
+            requests = self._engage_requests(f_meas, bth, r1, r2)
         commands = self._commands(requests, pushing, dt, r1, r2)
 
         if pushing:
@@ -625,12 +626,18 @@ class Controller:
             return f"pushing along segment {point.segment}"
         return "pushing around the circle"
 
-    def _engage_requests(self, requests: list[tuple[float, float]], f_meas: tuple[float, ...]) -> list[tuple[float, float]]:
-        """Engaging: creep onto the box at push_v_min (whatever the law's turn would ask of the
-        speed), and stand once the plate feels it, so the first robot in contact does not push
-        the box round before the other arrives; ω stays the push law's (square to the box)."""
+    def _engage_requests(self, f_meas: tuple[float, ...], bth: float, r1: PoseInput, r2: PoseInput) -> list[tuple[float, float]]:
+        """Engaging: turn square to the box, creep onto it at push_v_min once square within
+        ENGAGE_SQUARE_RAD (a robot turned further meets the face with a chassis corner before its
+        plate), and stand once the plate feels it, so the first robot in contact does not push
+        the box round before the other arrives."""
         p = self._params
-        return [(0.0 if f_meas[k] >= p.contact_n else p.push_v_min_m_s, w) for k, (_v, w) in enumerate(requests)]
+        requests = []
+        for force, pose in zip(f_meas, (r1, r2)):
+            square = abs(wrap_angle(bth - pose.theta_rad)) <= ENGAGE_SQUARE_RAD
+            v = p.push_v_min_m_s if square and force < p.contact_n else 0.0
+            requests.append((v, laws.heading_rate(bth, pose.theta_rad, p.k_heading, p.omega_max_rad_s)))
+        return requests
 
     def _engage_reason(self, f_meas: tuple[float, ...]) -> str:
         return (f"engaging: plates at {f_meas[0]:.0f} / {f_meas[1]:.0f} N, contact at "
