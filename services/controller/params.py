@@ -60,7 +60,8 @@ class ControllerParams:
     contact_n: float = 10.0  # contact felt: both plates at least this ...
     engage_hold_s: float = 0.3  # ... for this long (engage → transport)
     contact_lost_n: float = 2.0  # while pushing, a plate under this for longer than contact_grace_s
-    contact_grace_s: float = 2.0  # has lost the box: abort (the plates dip to 2–4 N for up to 1 s)
+    contact_grace_s: float = 8.0  # has lost the box: abort. On the circle a plate reads under 2 N for
+    # up to 5.1 s while the formation holds (20 seeds, each law: the robots slide along the box)
     disengage_m: float = 0.0  # at the path's end, back off this far from the box, then done; 0: stop there
     min_separation_m: float = 1.0  # robot centres nearer than this: no speed that closes the gap
 

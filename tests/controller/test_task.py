@@ -166,7 +166,7 @@ def test_every_abort_stops_the_robots_with_its_reason(kind, reason):
     ctl = Controller(ControllerParams(), LINE)
     assert run(ctl, 0.0, 2.0)[-1].robot1.v_m_s > 0  # pushing
     if kind == "contact lost":
-        outs = run(ctl, 2.0, 3.0, force=(0.5, 27.0))
+        outs = run(ctl, 2.0, ctl.params.contact_grace_s + 1.0, force=(0.5, 27.0))
         assert outs[0].mode == "pushing" and outs[-1].mode == "stopped"
         out = outs[-1]
     else:
