@@ -224,3 +224,17 @@ def test_force_inputs_are_required_while_disengaging_too():
     inp.force1 = ForceInput(27.0, -5.0)
     out = ctl.step(1.1, inp)
     assert out.mode == "stopped" and out.reason.startswith("stale force") and stopped(out)
+
+
+@pytest.mark.parametrize("min_m, robot1_moves", [(1.0, False), (0.0, True)])
+def test_the_controller_keeps_the_robots_apart_whatever_the_approach_asks(min_m, robot1_moves):
+    ctl = Controller(ControllerParams(min_separation_m=min_m), LINE)
+    ctl.step(0.0, in_formation(0.0, offset=(-1.0, 0.0)))
+    outs = []
+    for k in range(20):  # robot 1 heading straight for its staging point; robot 2 0.7 m ahead, in its way
+        now = 0.1 + 0.1 * k
+        inp = in_formation(now, box=(-3.0, -7.5, 0.0), force=(0.0, 0.0))
+        inp.robot1, inp.robot2 = _robot_pose(-5.3, -8.5, 0.0, now), _robot_pose(-4.6, -8.5, math.pi / 2, now)
+        outs.append(ctl.step(now, inp))
+    assert all(o.mode == "approaching" for o in outs)
+    assert (max(o.robot1.v_m_s for o in outs) > 0.0) == robot1_moves  # the guard, and without it
