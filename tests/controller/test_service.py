@@ -319,3 +319,28 @@ def test_a_path_or_params_older_than_the_ones_in_force_are_refused(controller):
         time.sleep(0.05)
     counters = _status(client).counters
     assert counters["path_rejected"] == 1 and counters["params_rejected"] == 1 and counters["paths"] == 2
+
+
+def test_the_task_through_the_service_approach_engage_push_and_a_lost_contact(controller):
+    client, watch, make_feeder = controller
+    client.put("control/params", ControlParams(t=1.0, values={"contact_grace_s": 1.0}))
+    feeder = make_feeder()
+    in_slots = dict(feeder.poses)
+    feeder.poses = {b: (x - 0.6 if b != "box" else x, y, th) for b, (x, y, th) in in_slots.items()}  # 0.6 m behind
+    time.sleep(0.3)  # the poses in formation it published first are gone: the path's first tick sees these
+    client.put("control/path", LINE)
+    try:
+        s = watch.wait_for(lambda s: s.mode == "approaching", what="approaching")
+        assert "from its slot" in s.reason
+        feeder.poses = in_slots
+        s = watch.wait_for(lambda s: s.mode == "engaging", timeout=3, what="engaging")
+        assert s.reason.startswith("engaging: plates at")
+        watch.wait_for(lambda s: s.mode == "pushing", timeout=3, what="pushing once contact is felt")
+        feeder.force_n = 0.5  # both plates off the box
+        s = watch.wait_for(lambda s: s.mode == "stopped", timeout=5, what="the lost-contact abort")
+        assert s.reason.startswith("contact lost: robot") and s.command_v_m_s == [0.0, 0.0]
+        feeder.force_n = 27.0  # latched: only a new path releases it
+        time.sleep(0.5)
+        assert watch.status.mode == "stopped" and watch.last_cmd("robot1").v_m_s == 0.0
+    finally:
+        feeder.close()
