@@ -238,3 +238,18 @@ def test_the_controller_keeps_the_robots_apart_whatever_the_approach_asks(min_m,
         outs.append(ctl.step(now, inp))
     assert all(o.mode == "approaching" for o in outs)
     assert (max(o.robot1.v_m_s for o in outs) > 0.0) == robot1_moves  # the guard, and without it
+
+
+def test_a_waypoint_is_driven_to_forward_and_a_robot_facing_away_turns_in_place_first():
+    from services.controller.laws import ApproachGains, waypoint_motion
+
+    g = ApproachGains(k_m_s_per_m=0.8, v_max_m_s=0.6, k_heading=2.0, omega_max_rad_s=1.2, stage_m=0.5,
+                      arrive_m=0.12, lateral_ok_m=0.1)
+    far = waypoint_motion(0.0, 0.0, 0.0, 3.0, 0.0, g)
+    assert far.v_m_s == pytest.approx(0.6) and far.omega_rad_s == 0.0  # min(0.8 · 3 m, 0.6)
+    near = waypoint_motion(0.0, 0.0, 0.0, 0.5, 0.0, g)
+    assert near.v_m_s == pytest.approx(0.4)  # 0.8 · 0.5 m
+    askew = waypoint_motion(0.0, 0.0, 0.0, 2.0, 2.0, g)  # 45° off: cos² = 0.5
+    assert askew.v_m_s == pytest.approx(0.3) and askew.omega_rad_s == pytest.approx(min(2.0 * math.pi / 4, 1.2))
+    away = waypoint_motion(0.0, 0.0, math.pi, 3.0, 0.1, g)
+    assert away.v_m_s == 0.0 and abs(away.omega_rad_s) == pytest.approx(1.2)

@@ -56,3 +56,18 @@ def test_a_fetch_run_approaches_engages_pushes_and_backs_off():
     gap = np.hypot(*(np.asarray(s.robot1_xy) - np.asarray(s.robot2_xy)).T)
     assert gap.min() > 1.0  # the robots never near each other
     assert m["formation_breaks"] == 0
+
+
+def test_listed_robot_starts_are_where_the_world_puts_them():
+    from dataclasses import replace
+
+    from sim.physics import BodyPose
+    from sim.world import SimWorld
+
+    one, two = BodyPose(-1.0, -6.0, 0.3), BodyPose(2.0, 1.0, -2.0)
+    world = SimWorld(replace(load_scenario(FETCH), robots_start=(one, two)))
+    for name, want in (("robot1", one), ("robot2", two)):
+        got = world.truth(name)
+        assert (got.x_m, got.y_m, got.theta_rad) == pytest.approx((want.x_m, want.y_m, want.theta_rad))
+    with pytest.raises(ScenarioError, match="robot2 would start at"):
+        SimWorld(replace(load_scenario(FETCH), robots_start=(one, BodyPose(9.0, 0.0, 0.0))))
