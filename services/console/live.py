@@ -102,7 +102,7 @@ class LiveView:
         trail = self.trails.setdefault(frame, deque())
         if trail and t - trail[-1][0] < TRAIL_SPACING_S:
             return
-        trail.append((t, x, y))
+        trail.append((t, round(x, 2), round(y, 2)))  # rounded once, not at every push
         while trail and trail[0][0] < t - TRAIL_WINDOW_S:
             trail.popleft()
 
@@ -147,7 +147,7 @@ class LiveView:
         fixes = [[round(x, 3), round(y, 3), round((now_ns - ns) / 1e9, 2)]
                  for tag in sorted(self.scene.raw) for ns, x, y in self.scene.raw[tag] if now_ns - ns <= 1_000_000_000]
         estimates = [[round(e["x_m"], 3), round(e["y_m"], 3)] for _tag, e in sorted(self.scene.estimates.items())]
-        trails = {frame: [[round(x, 2), round(y, 2)] for _t, x, y in trail] for frame, trail in sorted(self.trails.items())}
+        trails = {frame: [(x, y) for _t, x, y in trail] for frame, trail in sorted(self.trails.items())}
         return {"bodies": bodies, "plates": plates, "path": path, "fixes": fixes, "estimates": estimates,
                 "trails": trails, "geofence_m": self.scene.geofence_m}
 

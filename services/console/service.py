@@ -58,7 +58,7 @@ class ConsoleConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     tls: str = "auto"
-    push_hz: float = 20.0
+    push_hz: float = 10.0
     passwords: Path | None = None
     session_h: float = 8.0
     recordings_dir: Path = Path("recordings")
@@ -74,7 +74,7 @@ class ConsoleConfig:
         host, port, tls = env_web_server(env, "CONSOLE", 8080, "the web server", "http")
         return cls(
             host=host, port=port, tls=tls,
-            push_hz=env_float(env, "CONSOLE_PUSH_HZ", 20.0, lo=10.0, hi=50.0,
+            push_hz=env_float(env, "CONSOLE_PUSH_HZ", 10.0, lo=10.0, hi=50.0,
                               doc="each page is sent the lab's state at least this often, and at once on each box pose"),
             passwords=passwords,
             session_h=env_float(env, "CONSOLE_SESSION_H", 8.0, lo=0.01, hi=168.0, doc="how long a login lasts, hours"),

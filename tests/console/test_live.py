@@ -46,7 +46,7 @@ def test_the_map_holds_bodies_truth_plates_path_fixes_and_trails():
     assert plate["force_n"] == 42.0
     assert m["path"] == {"points": [[-6, -5], [6, -5]], "closed": False}
     assert [f[:2] for f in m["fixes"]] == [[1.0, 0.0], [2.0, 0.0]]  # the fix 1.5 s old is gone
-    assert m["trails"] == {"robot1": [[1.0, -2.0]], "truth/robot1": [[1.05, -2.0]]}
+    assert orjson.loads(orjson.dumps(m["trails"])) == {"robot1": [[1.0, -2.0]], "truth/robot1": [[1.05, -2.0]]}
     view.update("control/path", {"t": 2.0, "kind": "circle", "center": [0, 0], "radius_m": 2.5, "clockwise": False}, 101.0)
     circle = view.map(101.0)["path"]
     assert circle["closed"] and all(math.hypot(x, y) == pytest.approx(2.5, abs=1e-3) for x, y in circle["points"])

@@ -1,5 +1,5 @@
 """The console's pushes, read by a plain WebSocket client beside the live lab of conftest.py:
-their rate (at least 10 Hz; 20 Hz and at each box pose here), how long a box pose takes from the
+their rate (at least 10 Hz, and at each box pose), how long a box pose takes from the
 bus to a page (the test's own subscriber on the bus beside it), and that a page that stops
 reading, a 10 MB body and a burst of requests leave every other page served on time — and the
 lab's run unharmed: no robot stopped on a stale command, no controller stop on a stale input,
@@ -94,7 +94,7 @@ def test_pages_get_at_least_10_pushes_a_second_and_each_box_pose_at_once(live, w
     live.node.subscribe("pose/box", Pose2D, on_pose)
     with open_page(live) as ws, open_page(live) as other:  # two pages open, as the issue's CPU figure has it
         hello = json.loads(ws.recv(timeout=5))
-        assert hello["type"] == "hello" and hello["push_hz"] == 20.0 and "crosstrack_m" in hello["series"]
+        assert hello["type"] == "hello" and hello["push_hz"] == 10.0 and "crosstrack_m" in hello["series"]
         reader = threading.Thread(target=read_pushes, args=(other, 5.0))
         reader.start()
         cpu_before, wall_before = cpu_s(live.console.pid), time.monotonic()
