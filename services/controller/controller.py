@@ -234,6 +234,7 @@ class Controller:
 
         if inputs.estop_engaged:
             reason = f"e-stop engaged: {inputs.estop_reason or 'no reason given'}"
+            self._task.pause()
             return self._halt(now_s, "stopped", reason, measured, measured_rates, f_meas)
         if self._tracker is None:
             return self._halt(now_s, "idle", "no path", measured, measured_rates, f_meas)
@@ -247,6 +248,7 @@ class Controller:
         if self._fenced is not None:
             return self._halt(now_s, "stopped", self._fenced, measured, measured_rates, f_meas, point)
         if problem is not None:
+            self._task.pause()
             return self._halt(now_s, "stopped", problem, measured, measured_rates, f_meas, point)
         assert box is not None and r1 is not None and r2 is not None and measured is not None
         if self._task.state == "disengage":

@@ -56,6 +56,11 @@ class TaskMachine:
         self._armed = False  # transport: contact felt since the formation last (re)formed
         self._low_since: list[float | None] = [None, None]  # transport: plate under contact_lost_n since
 
+    def pause(self) -> None:
+        """A stop that resumes by itself (e-stop, stale input, overload) held the robots: the
+        plates going light meanwhile is no lost contact, so the check waits to be armed again."""
+        self._armed, self._low_since = False, [None, None]
+
     @property
     def mode(self) -> str:
         return MODE_OF_STATE[self.state]

@@ -85,6 +85,18 @@ def test_contact_lost_beyond_the_grace_time_aborts_and_latches():
     assert task.state == "approach"
 
 
+def test_a_stop_that_resumes_disarms_the_contact_check():
+    task = TaskMachine()
+    task.step(0.0, view(), LIMITS)  # in formation at the start: transport
+    task.step(0.5, view(), LIMITS)  # contact felt: armed
+    task.step(1.0, view(forces=(27.0, 1.0)), LIMITS)  # a plate goes light ...
+    task.pause()  # ... while a stale input holds the robots
+    assert task.step(10.0, view(forces=(27.0, 1.0)), LIMITS) == "transport"  # resumed: not armed yet
+    task.step(11.0, view(), LIMITS)  # contact felt again: armed
+    task.step(12.0, view(forces=(27.0, 1.0)), LIMITS)
+    assert task.step(12.0 + LIMITS.contact_grace_s + 0.1, view(forces=(27.0, 1.0)), LIMITS) == "aborted"
+
+
 def test_re_forming_disarms_the_contact_check():
     task = TaskMachine()
     task.step(0.0, view(), LIMITS)

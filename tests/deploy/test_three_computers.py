@@ -37,7 +37,7 @@ import zenoh
 
 from ops.launcher import free_port
 from schemas import codec
-from schemas.messages import ControlStatus, RadioFrame, ServiceStatus
+from schemas.messages import ControlParams, ControlStatus, RadioFrame, ServiceStatus
 from services.bus import BusSettings, Node
 from tests.deploy import docker
 from tests.support.poll import wait_for
@@ -287,6 +287,14 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         radio = RadioWatch(node3)
         wait_mode(node2, "pushing", timeout_s=120)
         radio.first_after(time.monotonic(), moving=True, timeout_s=10)
+        # The controller cannot tell the radio's silence from a lost contact: while computer 3
+        # is cut off it still commands the push, the plates go light as the radio's watchdog
+        # stops the robots, and past contact_grace_s (8 s, shorter than the cut) it would stop
+        # with "contact lost" until a new path (tests/controller covers that). This test is
+        # about the links: the grace is made longer than the cut.
+        node2.put("control/params", ControlParams(t=time.time(), values={"contact_grace_s": 30.0}))
+        wait_for(lambda: node2.get("control/params", ControlParams)[0][1].values["contact_grace_s"] == 30.0, 10,
+                 "the controller taking the longer contact grace", 0.2)
 
         # 1. computer 3 loses the LAN for longer than zenoh's 10 s lease: no commands reach the
         # radio, which stops both robots; its router says what it lacks; healed, the lab
