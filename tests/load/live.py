@@ -187,9 +187,11 @@ def _lab_state(node: Node) -> dict:
 
 
 METRICS = ("rms_crosstrack_m",)
-# A bad client may only delay a run: one that ends sooner is the live run's own jitter (runs of
-# one seed beside harmless clients ended 15.2–16.1 s), so completion is held one-sided.
-DONE_LATE = 1.05
+# A bad client may only delay a run: one that ends sooner is the live run's own jitter, so
+# completion is held one-sided, and by that jitter: runs of one seed beside harmless clients
+# ended 15.2–16.1 s, 6 % apart (CI once: quiet 15.21 s, beside a slow client 16.01 s, with the
+# same RMS within 1 % and no stale stop). The stall this guards against cost ~10 s (65 %).
+DONE_LATE = 1.08
 # The radio repeats the command in force every 0.1 s (10 Hz) when no new one came: whether more
 # than 1 % of frames are such repeats, at an age of one period, flips a quiet run's p99 between
 # ~0.002 s and ~0.1 s. So the quiet p99 is taken as at least one period.
