@@ -156,12 +156,13 @@ class Clients:
             pass
 
     def _crowd_connect(self):
-        """Connects as Foxglove does: a handshake the bridge dropped is tried again (twenty at once
-        on a loaded 2-core machine lose one at times: the server closes before its HTTP reply)."""
+        """Connects as Foxglove does: a connection the bridge refused or dropped is tried again
+        (twenty at once on a 2-core machine lose one at times: the server closes before its HTTP
+        reply, and once in CI one was refused)."""
         for attempt in range(CROWD_ATTEMPTS):
             try:
                 return open_client(self.url, self.ca, open_timeout=30.0)
-            except websockets.exceptions.InvalidMessage:
+            except (websockets.exceptions.InvalidMessage, ConnectionRefusedError):
                 if attempt == CROWD_ATTEMPTS - 1:
                     raise
                 self.crowd_retries += 1
