@@ -24,7 +24,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from ops.bench.foxglove import Latencies, cpu_s, peer_bare, peer_pub, read_commands
+from ops.bench.foxglove import Latencies, cpu_s, peer_bare, peer_pub, read_commands, start_peer, stop_peers
 from ops.launcher import Stack, free_port
 
 TARGET_PAGE_LOAD_S = 1.0
@@ -77,11 +77,7 @@ def rss_mb(pid: int) -> float:
 
 
 def _peer(args: list[str], env: dict) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "ops.bench.console", *args], env=env, stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)
-    if not proc.stdout.readline().strip():
-        raise RuntimeError(f"the benchmark's {args[0]} process did not start")
-    return proc
+    return start_peer("ops.bench.console", args, env)[0]
 
 
 def _send(procs: list[subprocess.Popen], line: str) -> list[dict]:
@@ -124,13 +120,7 @@ def run(args: argparse.Namespace) -> dict:
         cpu1, wall1 = cpu_s(pid), time.monotonic()
         baseline, via_page, _other = _send([bare, *pages], "report")
     finally:
-        for proc in peers:
-            proc.stdin.close()
-        for proc in peers:
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_peers(peers)
         stack.stop()
     return figures(loads, via_page, baseline, 100.0 * (cpu1 - cpu0) / (wall1 - wall0), rss, seconds)
 

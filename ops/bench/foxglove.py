@@ -184,13 +184,29 @@ def peer_ws(url: str, channels_expected: int) -> None:
                 lat.take(raw[13:])
 
 
-def _peer(args: list[str], env: dict) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen([sys.executable, "-m", "ops.bench.foxglove", *args], env=env, stdin=subprocess.PIPE,
+def start_peer(module: str, args: list[str], env: dict) -> tuple[subprocess.Popen, str]:
+    """``python -m module *args``, driven over its stdin; returns it and its first line."""
+    proc = subprocess.Popen([sys.executable, "-m", module, *args], env=env, stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)
     first = proc.stdout.readline().strip()
     if not first:
         raise RuntimeError(f"the benchmark's {args[0]} process did not start")
     return proc, first
+
+
+def stop_peers(peers: list[subprocess.Popen]) -> None:
+    """Closing its stdin ends a peer; one that does not end within 10 s is killed."""
+    for proc in peers:
+        proc.stdin.close()
+    for proc in peers:
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def _peer(args: list[str], env: dict) -> tuple[subprocess.Popen, str]:
+    return start_peer("ops.bench.foxglove", args, env)
 
 
 def _ask(proc: subprocess.Popen, line: str) -> dict:
@@ -236,13 +252,7 @@ def run(args: argparse.Namespace) -> dict:
         cpu1, wall1 = cpu_s(bridge.proc.pid), time.monotonic()
         via_bridge, baseline = _ask(ws, "report"), _ask(bare, "report")
     finally:
-        for proc in peers:
-            proc.stdin.close()
-        for proc in peers:
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_peers(peers)
         stack.stop()
     rate_hz = sum(1.0 / period for _k, period in schedule())
     cpu_percent = round(100.0 * (cpu1 - cpu0) / (wall1 - wall0), 2)
