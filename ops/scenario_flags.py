@@ -3,7 +3,8 @@
 (ops/sim_devices.py) and the benchmarks share them, so one flag means one thing everywhere.
 
 --seed, --duration, --noise (UWB σ, m), --outliers (fraction), --mass (box, kg), --friction
-(floor μ), --start X,Y,THETA (box pose; robots start behind it), --controller thesis|best|hybrid;
+(floor μ), --start X,Y,THETA (box pose; robots start behind it), --radio-protocol basicx|aria
+(the robots' link; aria carries their odometry back), --controller thesis|best|hybrid;
 --set NAME=VALUE overrides a controller parameter (repeatable; the same names as
 `lab/control/params`). A bad scenario file or flag is a CommandError naming the field. Nothing
 here runs a simulation.
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 
 from ops import CommandError
+from services.radio.encoders import PROTOCOLS as RADIO_PROTOCOLS
 from sim.scenario import CONTROLLERS, ScenarioError, resolve
 from sim.scenario import parse_start as scenario_start  # ValueError -> CommandError here
 
@@ -50,6 +52,9 @@ def add_world_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mass", type=float, help="box mass, kg (default 13.6)")
     p.add_argument("--friction", type=float, help="box floor friction coefficient μ (default 0.41)")
     p.add_argument("--start", help="box start pose X,Y,THETA (m, m, rad); the robots start behind it")
+    p.add_argument("--radio-protocol", choices=RADIO_PROTOCOLS,
+                   help="the robots' link: basicx boards on one modem (default) or aria, one link per Pioneer, "
+                        "which sends its odometry back")
 
 
 def add_scenario_flags(p: argparse.ArgumentParser) -> None:

@@ -41,7 +41,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--uwb-port", type=int)
     p.add_argument("--force-port", type=int)
     p.add_argument("--radio-port", type=int)
-    p.add_argument("--radio-protocol", choices=("basicx", "aria"))
     p.add_argument("--replay", help="an MCAP recording: replay its raw uwb and force lines instead of simulating")
     p.add_argument("--loop", action="store_true", help="with --replay: start over at the end")
     p.set_defaults(func=cmd_sim)
