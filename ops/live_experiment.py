@@ -62,13 +62,16 @@ def service_envs(scenario, args: argparse.Namespace, ports: dict[str, int], stat
     from services.controller.params import ControllerParams
 
     params = ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
+    protocol = radio_protocol(args)
     sim_env = {
         "SIM_SCENARIO": args.scenario,
         "SIM_SEED": str(scenario.seed),
         "SIM_UWB_PORT": str(ports["uwb"]),
         "SIM_FORCE_PORT": str(ports["force"]),
         "SIM_RADIO_PORT": str(ports["radio"]),
+        **({"SIM_RADIO2_PORT": str(ports["radio2"])} if "radio2" in ports else {}),
         "SIM_D_M": str(params.formation_d_m),
+        "SIM_RADIO_PROTOCOL": protocol,
     }
     for flag, var in (("noise", "SIM_NOISE"), ("outliers", "SIM_OUTLIERS"), ("mass", "SIM_MASS"), ("friction", "SIM_FRICTION"),
                       ("start", "SIM_START")):
@@ -82,10 +85,29 @@ def service_envs(scenario, args: argparse.Namespace, ports: dict[str, int], stat
                   "FORCE_STATE_FILE": os.path.join(state_dir, "force-tare.json")},
         "controller": {"CONTROL_PARAMS": json.dumps({"law": scenario.controller, **scenario.controller_params})},
         # a simulated run starts from clean state: no tare, no e-stop latched by an earlier run
-        "radio": {"RADIO_SERIAL_URL": f"socket://127.0.0.1:{ports['radio']}", "RADIO_PROTOCOL": "basicx",
+        "radio": {**radio_links(protocol, ports), "RADIO_PROTOCOL": protocol,
                   "RADIO_STATE_FILE": os.path.join(state_dir, "radio-estop.json")},
         "recorder": {"RECORDER_AUTOSTART": recording_name(scenario)},
     }
+
+
+def radio_protocol(args: argparse.Namespace) -> str:
+    return getattr(args, "radio_protocol", None) or "basicx"
+
+
+def device_ports(protocol: str) -> dict[str, int]:
+    """A free port per simulated device; on ARIA links robot 2 has a radio port of its own."""
+    return {k: free_port() for k in (*DEVICES, *(("radio2",) if protocol == "aria" else ()))}
+
+
+def radio_links(protocol: str, ports: dict[str, int]) -> dict[str, str]:
+    """The radio's link variables: the shared modem (basicx) or one link per Pioneer (aria)."""
+    from services.radio.service import url_variable
+
+    if protocol == "basicx":
+        return {"RADIO_SERIAL_URL": f"socket://127.0.0.1:{ports['radio']}"}
+    return {url_variable("robot1"): f"socket://127.0.0.1:{ports['radio']}",
+            url_variable("robot2"): f"socket://127.0.0.1:{ports['radio2']}"}
 
 
 def recordings_dir(env: Mapping[str, str]) -> Path:
@@ -175,7 +197,7 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
     # not the devices' usual 5117-5119: anything else on this machine that dials those (another
     # lab, a test) would join our simulated modems, and a second radio's stop frames would halt
     # our robots. The ports are printed.
-    ports = {k: free_port() for k in DEVICES}
+    ports = device_ports(radio_protocol(args))
     names = live_services(args)
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
@@ -191,7 +213,8 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
                 stack.start(name, env=envs.get(name, {}))
             stack.wait_alive(["router", *names], timeout_s=STARTUP_S)
             stack.say("lab", f"up: router on {stack.endpoint} + {', '.join(names)}; simulated devices on "
-                             f"uwb :{ports['uwb']}, force :{ports['force']}, radio :{ports['radio']}")
+                             f"uwb :{ports['uwb']}, force :{ports['force']}, radio :{ports['radio']}"
+                             + (f" and :{ports['radio2']} (aria)" if "radio2" in ports else ""))
             stack.say_where_served(names)  # where to watch the run live
             metrics = _experiment(stack, scenario, args, stop)
             if metrics is None:

@@ -143,3 +143,24 @@ def test_lab_up_sim_only_adds_to_what_pushes_the_box():
     assert live_services(argparse.Namespace(only="console")) == ["sim", "uwb", "force", "controller", "radio", "console"]
     with pytest.raises(CommandError, match="--only: no service consle; known: sim, uwb"):
         live_services(argparse.Namespace(only="consle,recorder"))
+
+
+@pytest.mark.parametrize("protocol", ["basicx", "aria"])
+def test_lab_up_sim_wires_the_radio_protocol_to_the_sim_and_the_radio(tmp_path, protocol):
+    from ops.live_experiment import device_ports, service_envs
+    from ops.scenario_flags import build_scenario
+    from services.radio.service import RadioConfig
+    from services.sim.service import SimConfig
+
+    args = argparse.Namespace(scenario="line", seed=None, duration=None, noise=None, outliers=None, mass=None,
+                              friction=None, start=None, controller=None, set=None, radio_protocol=protocol)
+    ports = device_ports(protocol)
+    envs = service_envs(build_scenario(args), args, ports, str(tmp_path))
+    sim, radio = SimConfig.from_env(envs["sim"]), RadioConfig.from_env(envs["radio"])
+    assert sim.radio_protocol == radio.protocol == protocol
+    links = dict(radio.links)
+    if protocol == "aria":  # one link per Pioneer, each on a port of the simulator's
+        assert (sim.radio_port, sim.radio2_port) == (ports["radio"], ports["radio2"])
+        assert links == {"robot1": f"socket://127.0.0.1:{ports['radio']}", "robot2": f"socket://127.0.0.1:{ports['radio2']}"}
+    else:
+        assert "radio2" not in ports and set(links.values()) == {f"socket://127.0.0.1:{ports['radio']}"}

@@ -18,6 +18,7 @@ import os
 
 from ops.launcher import free_port
 from services.controller.params import LAWS
+from services.radio.encoders import PROTOCOLS as RADIO_PROTOCOLS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -25,12 +26,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--controller", choices=LAWS, default="best")
     p.add_argument("--duration", type=float, help="seconds (default 18, --long the whole scenario)")
+    p.add_argument("--radio-protocol", choices=RADIO_PROTOCOLS, default="basicx",
+                   help="the robots' link in both runs (aria: with their odometry)")
 
 
 def _namespace(args: argparse.Namespace, duration: float | None) -> argparse.Namespace:
     return argparse.Namespace(
         scenario=args.scenario, seed=args.seed, duration=duration, noise=None, outliers=None, mass=None,
-        friction=None, start=None, controller=args.controller, set=None, out=None, no_figures=True,
+        friction=None, start=None, radio_protocol=args.radio_protocol, controller=args.controller, set=None, out=None,
+        no_figures=True,
         forever=False, quiet=True, port=free_port(), prefix="lab",
     )
 
@@ -42,7 +46,7 @@ def run(args: argparse.Namespace) -> dict:
 
     duration = args.duration if args.duration is not None else (None if args.long else 18.0)
     ns = _namespace(args, duration)
-    headless = run_experiment(build_scenario(ns), keep_series=False).metrics
+    headless = run_experiment(build_scenario(ns), radio_protocol=args.radio_protocol, keep_series=False).metrics
     with open(os.devnull, "w") as quiet:
         live, status = live_metrics(ns, out=quiet)
     if live is None:
@@ -54,7 +58,8 @@ def run(args: argparse.Namespace) -> dict:
         return round(abs(a - b) / max(abs(b), 1e-9), 3)
 
     keys = ("rms_crosstrack_m", "settle_time_s", "rms_crosstrack_settled_m", "max_force_n", "completed")
-    out = {"scenario": args.scenario, "controller": args.controller, "seed": args.seed, "duration_s": live["duration_s"]}
+    out = {"scenario": args.scenario, "controller": args.controller, "seed": args.seed,
+           "radio_protocol": args.radio_protocol, "duration_s": live["duration_s"]}
     for k in keys:
         out[f"live_{k}"] = live.get(k)
         out[f"inprocess_{k}"] = headless.get(k)
