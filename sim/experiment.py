@@ -38,7 +38,7 @@ from pathlib import Path as FilePath
 import numpy as np
 
 from analysis import figures
-from analysis.metrics import run_metrics
+from analysis.metrics import SETTLE_BAND_M, run_metrics
 from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput
 from services.controller.params import ControllerParams
 from services.controller.paths import Circle, PathTracker, path_from_message
@@ -68,6 +68,10 @@ DONE_TAIL_S = 1.0  # keep running this long after the path is done
 AT_REST_M_S = 0.01
 MAX_WARMUP_S = 10.0  # the sensors must be publishing within this
 PATH_DELAY_S = 2.0  # the path is given this long after every pose and force first arrived
+# A plate's contact counts as lost while transporting when the truth has it off the box at two
+# samples in a row (0.1 s apart): a bounce of a step or two is not a lost contact.
+CONTACT_LOST_SAMPLES = 2
+COMING_MODES = ("approaching", "engaging")  # the robots on their way to the box: collisions counted
 
 
 @dataclass
@@ -83,6 +87,8 @@ class Series:
     force_desired_n: list[tuple[float, float]] = field(default_factory=list)
     force_measured_n: list[tuple[float, float]] = field(default_factory=list)
     force_true_n: list[tuple[float, float]] = field(default_factory=list)
+    plate_power_w: list[float] = field(default_factory=list)  # both plates' work on the box, per second
+    chassis_power_w: list[float] = field(default_factory=list)  # both chassis' (a corner on the box)
     mode: list[str] = field(default_factory=list)
 
 
@@ -128,6 +134,59 @@ def _rms(values: list[float]) -> float:
     return float(np.sqrt(np.mean(np.square(values)))) if values else math.nan
 
 
+def path_length_m(xy) -> float:
+    """The length of a polyline of (x, y) samples, metres: a body's travel."""
+    a = np.asarray(xy, dtype=float).reshape(-1, 2)
+    return float(np.sum(np.hypot(*np.diff(a, axis=0).T))) if len(a) > 1 else 0.0
+
+
+def lost_contacts(in_contact, transporting, min_samples: int = CONTACT_LOST_SAMPLES) -> int:
+    """How many times a contact was lost while transporting: runs of at least ``min_samples``
+    samples in which ``transporting`` holds and ``in_contact`` does not."""
+    count, run = 0, 0
+    for touching, moving in zip(in_contact, transporting):
+        run = run + 1 if moving and not touching else 0
+        count += run == min_samples
+    return count
+
+
+def count_collisions(before: set[tuple[str, str]], touching: set[tuple[str, str]], counts: dict[str, int]
+                     ) -> set[tuple[str, str]]:
+    """Adds to ``counts`` ("robot_box", "robot_robot") the collisions among ``touching`` (the
+    physics' pairs of parts in contact) that were not in ``before``: a chassis on the box, or
+    any part of one robot on the other (a plate is meant to touch the box). Returns them, the
+    ``before`` of the next call."""
+    colliding = {(a, b) for a, b in touching if a != "box" or b.endswith("chassis")}
+    for a, _b in colliding - before:
+        counts["robot_box" if a == "box" else "robot_robot"] += 1
+    return colliding
+
+
+def transport_metrics(series: Series, band_m: float = SETTLE_BAND_M) -> dict:
+    """What a run cost and how well it held on, from its series: each body's travel, the work
+    the plates and, where a corner touches it, the chassis did on the box (energy, J: their
+    power summed over the samples; with the floor's friction it adds up to μ·m·g times the
+    distance each part of the box slid), the worst
+    crosstrack once the box had first come within the settle band (the capture), the plate force
+    tracking (desired − measured, both plates) while pushing, and the contacts lost while
+    pushing (`lost_contacts`, per plate, from the truth)."""
+    e = np.abs(np.asarray(series.crosstrack_true_m, dtype=float))
+    inside = np.flatnonzero(e <= band_m)
+    pushing = np.asarray([m == "pushing" for m in series.mode], dtype=bool)
+    error = (np.asarray(series.force_desired_n, dtype=float) - np.asarray(series.force_measured_n, dtype=float)).reshape(-1, 2)
+    true_n = np.asarray(series.force_true_n, dtype=float).reshape(-1, 2)
+    return {
+        "robot1_travel_m": round(path_length_m(series.robot1_xy), 3),
+        "robot2_travel_m": round(path_length_m(series.robot2_xy), 3),
+        "box_travel_m": round(path_length_m(series.box_xy), 3),
+        "plate_work_j": round(float(np.sum(series.plate_power_w)) * SAMPLE_PERIOD_S, 1),
+        "chassis_work_j": round(float(np.sum(series.chassis_power_w)) * SAMPLE_PERIOD_S, 1),
+        "max_crosstrack_captured_m": round(float(np.nanmax(e[inside[0]:])), 4) if inside.size else None,
+        "force_tracking_rms_pushing_n": round(_rms(error[pushing].ravel().tolist()), 3) if pushing.any() else None,
+        "contact_lost": sum(lost_contacts(true_n[:, k] > 0.0, pushing) for k in range(2)),
+    }
+
+
 class _Run:
     """One run's world, the services' cores on its path, and what they keep between steps.
 
@@ -138,7 +197,7 @@ class _Run:
     """
 
     def __init__(self, scenario: Scenario, radio_protocol: str, parse_lines: bool, use_odometry: bool = True,
-                 compare_trackers: bool = False, use_contact: bool = False) -> None:
+                 compare_trackers: bool = False, use_contact: bool = False, pose_errors: bool = False) -> None:
         self.scenario = scenario
         self.parse_lines = parse_lines
         params = ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
@@ -155,7 +214,9 @@ class _Run:
         self.use_odometry, self.use_contact = use_odometry, use_contact
         # for the comparison: a tracker on UWB and commands alone, fed the same
         self.shadow = Tracker(DEFAULT_BODY_MAP, TrackerConfig()) if compare_trackers else None
-        self.errors = {self.tracker: _TrackerErrors(), self.shadow: _TrackerErrors()} if compare_trackers else {}
+        self.errors = {self.tracker: _TrackerErrors()} if compare_trackers or pose_errors else {}
+        if self.shadow is not None:
+            self.errors[self.shadow] = _TrackerErrors()
         self.plates = Plates(LineFormat(), FilterConfig())
         self.safety = SafetyCore(ROBOTS, Limits(), period_s=0.1)
         addrs = self.world.radio_addrs
@@ -190,6 +251,8 @@ class _Run:
         self.formation_breaks = 0
         self.circle_turned_rad = 0.0  # circle: angle travelled around the centre
         self.circle_last_rad: float | None = None
+        self.collisions = {"robot_box": 0, "robot_robot": 0}  # while coming to the box (COMING_MODES)
+        self.touching: set[tuple[str, str]] = set()
 
     # --- the loop's clock ---------------------------------------------------------------------
 
@@ -240,8 +303,8 @@ class _Run:
         return b.body == "box"
 
     def _measured_fix(self, tag: str, gx: float, gy: float, now: float):
-        """The fix into both trackers, each timed and its pose held against the truth (from the
-        path on); the controller's tracker's pose is returned."""
+        """The fix into the trackers (both when comparing, each timed), their poses held against
+        the truth from the path on; the controller's tracker's is returned."""
         out = None
         pairs = list(self.errors.items())
         if len(pairs[0][1].costs_ns) % 2:  # each goes first every other fix: the second one finds warm caches
@@ -369,15 +432,27 @@ class _Run:
         fm = last_out.force_measured_n if last_out is not None else (0.0, 0.0)
         s.force_desired_n.append((float(fd[0]), float(fd[1])))
         s.force_measured_n.append((float(fm[0]), float(fm[1])))
-        s.force_true_n.append((world.contact("robot1").force_n, world.contact("robot2").force_n))
+        c1, c2 = world.contact("robot1"), world.contact("robot2")
+        s.force_true_n.append((c1.force_n, c2.force_n))
+        s.plate_power_w.append(c1.power_w + c2.power_w)
+        s.chassis_power_w.append(c1.chassis_power_w + c2.chassis_power_w)
         mode = last_out.mode if last_out is not None else "idle"
         s.mode.append(mode)
+        if mode in COMING_MODES:
+            self._count_collisions()
+        elif self.touching:
+            self.touching = set()
         if self.pushing_since is not None and mode == "stopped":
             self.stopped_after_push_s += SAMPLE_PERIOD_S
         if self.pushing_since is not None and mode == "approaching":
             self.reforming_s += SAMPLE_PERIOD_S
         if isinstance(self.path, Circle):
             self._unwrap_circle(box)
+
+    def _count_collisions(self) -> None:
+        """Collisions begun since the last sample, only while the robots come to the box: the
+        look at every contact costs about as much as a physics step."""
+        self.touching = count_collisions(self.touching, self.world.touching(), self.collisions)
 
     def _watch_workspace(self, bodies: tuple[BodyPose, ...], now: float) -> None:
         """How far past the workspace's edge any body came, when the geofence stopped the
@@ -440,9 +515,15 @@ class _Run:
             realtime_factor_cpu=round(world.time_s / cpu, 1) if cpu > 0 else None,
             tracker_gated=int(self.tracker.counts.get("gated", 0)),
             radio_rejected=world.radio_rejected,
+            collisions_robot_box=self.collisions["robot_box"],
+            collisions_robot_robot=self.collisions["robot_robot"],
         )
-        if self.errors:
+        metrics.update(transport_metrics(series))
+        if self.shadow is not None:
             metrics.update(self._comparison())
+        elif self.errors:
+            errors = self.errors[self.tracker].metrics("estimate")
+            metrics.update({k: v for k, v in errors.items() if not k.endswith("_us")})
         return metrics
 
     def _comparison(self) -> dict:
@@ -458,17 +539,18 @@ class _Run:
 
 def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_series: bool = True,
                    parse_lines: bool = False, use_odometry: bool = True, use_contact: bool = False,
-                   compare_trackers: bool = False) -> ExperimentResult:
+                   compare_trackers: bool = False, pose_errors: bool = False) -> ExperimentResult:
     """One closed-loop run; see the module docstring for the chain. ``parse_lines`` sends every
     hub line through its text and the Dart parser (the same numbers arrive either way; the
     test suite checks that). On ARIA links the robots send their odometry back and the
     controller's tracker fuses it unless ``use_odometry`` is False; ``use_contact`` ties the
     box to the robots while both plates feel force (off by default: the recorded BasicX runs
     stay as they were); ``compare_trackers`` runs a UWB-alone tracker beside it (see the
-    module docstring)."""
+    module docstring); ``pose_errors`` holds the controller's tracker alone against the truth
+    (``estimate_*``)."""
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
-    run = _Run(scenario, radio_protocol, parse_lines, use_odometry, compare_trackers, use_contact)
+    run = _Run(scenario, radio_protocol, parse_lines, use_odometry, compare_trackers, use_contact, pose_errors)
     world = run.world
     dt = scenario.physics.dt_s
     while run.running():

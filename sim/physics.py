@@ -161,6 +161,10 @@ class ContactTruth:
     in_contact: bool
     force_n: float  # normal contact force on the plate face, N
     lever_m: float | None  # contact point along the box from its centre, + toward its left end
+    # the rate the plate does work on the box, W: its whole contact force on the box (normal and
+    # friction) times the box's velocity at the contact point; negative when the box drags it
+    power_w: float = 0.0
+    chassis_power_w: float = 0.0  # the same for the robot's chassis, when a corner touches the box
 
 
 @dataclass
@@ -198,6 +202,7 @@ class LabPhysics:
             "robot2": self._add_robot("robot2", params.robot, robot2, group=2),
         }
         self._plate_owner = {r.plate_shape: r for r in self.robots.values()}
+        self._chassis_owner = {shape: r for r in self.robots.values() for shape in r.body.shapes}
         self._contacts: dict[str, ContactTruth] | None = None
 
     # --- building ------------------------------------------------------------------------------
@@ -330,28 +335,38 @@ class LabPhysics:
             return self._contacts
         impulse = {name: 0.0 for name in self.robots}
         moment = {name: 0.0 for name in self.robots}
+        work = {name: 0.0 for name in self.robots}  # impulse on the box · its velocity there
+        chassis_work = dict(work)
         box = self.box
-        owner = self._plate_owner
+        owner, chassis_owner = self._plate_owner, self._chassis_owner
 
         def visit(arbiter: pymunk.Arbiter) -> None:
             a, b = arbiter.shapes
             robot = owner.get(a) or owner.get(b)
+            j = arbiter.total_impulse
             if robot is None:
+                robot = chassis_owner.get(a) or chassis_owner.get(b)
+                points = arbiter.contact_point_set.points if robot is not None else None
+                if points:
+                    chassis_work[robot.name] += j.dot(box.velocity_at_world_point(_midpoint(points)))
                 return
-            jn = abs(arbiter.total_impulse.dot(arbiter.normal))
+            jn = abs(j.dot(arbiter.normal))
             if jn <= 0.0:
                 return
             points = arbiter.contact_point_set.points
             if points:
-                px = sum(p.point_a.x + p.point_b.x for p in points) / (2 * len(points))
-                py = sum(p.point_a.y + p.point_b.y for p in points) / (2 * len(points))
-                moment[robot.name] += jn * box.world_to_local((px, py)).y
+                point = _midpoint(points)
+                moment[robot.name] += jn * box.world_to_local(point).y
+                # the box's arbiters list the box's shape first; the impulse is the one on it
+                work[robot.name] += j.dot(box.velocity_at_world_point(point))
             impulse[robot.name] += jn
 
         box.each_arbiter(visit)
         dt = self.params.dt_s
         self._contacts = {
-            name: ContactTruth(impulse[name] > 0.0, impulse[name] / dt, moment[name] / impulse[name] if impulse[name] > 0 else None)
+            name: ContactTruth(impulse[name] > 0.0, impulse[name] / dt,
+                               moment[name] / impulse[name] if impulse[name] > 0 else None, work[name] / dt,
+                               chassis_work[name] / dt)
             for name in self.robots
         }
         return self._contacts
@@ -411,6 +426,12 @@ class LabPhysics:
         """The robot firmware's ramped (v, ω) setpoint."""
         r = self.robots[robot]
         return r.v_set, r.omega_set
+
+
+def _midpoint(points) -> tuple[float, float]:
+    """The mean of a contact's points, each halfway between the two shapes' surfaces."""
+    n = 2 * len(points)
+    return sum(p.point_a.x + p.point_b.x for p in points) / n, sum(p.point_a.y + p.point_b.y for p in points) / n
 
 
 def _set_pose(body: pymunk.Body, pose: BodyPose) -> None:

@@ -419,6 +419,10 @@ class SimWorld:
     def contact(self, robot: str) -> ContactTruth:
         return self.physics.contact(robot)
 
+    def touching(self) -> set[tuple[str, str]]:
+        """The parts in contact after the last step (`LabPhysics.touching`)."""
+        return self.physics.touching()
+
     def in_workspace(self) -> bool:
         ws = self.scenario.physics.workspace
         return all(ws.contains(p.x_m, p.y_m) for p in self.physics.poses().values())

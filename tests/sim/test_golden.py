@@ -1,7 +1,9 @@
 """A headless run's metrics, for a seed, are the ones recorded from the code before it was made
 faster (issue 17: the tag filter on floats, the loop's own costs): a change meant to speed
 things up must not move a single figure. Recorded on 2026-12-17 from commit b1f9336; a change
-that means to alter the run records them anew, saying why in its commit."""
+that means to alter the run records them anew, saying why in its commit. The travel, work,
+contact and collision figures were added on 2026-12-17 from the same runs (reading them moved
+none of the others)."""
 
 from __future__ import annotations
 
@@ -19,6 +21,9 @@ GOLDEN = {
         "reforming_s": 0.0, "rms_crosstrack_m": 0.9193, "rms_crosstrack_measured_m": 0.9099,
         "rms_crosstrack_settled_m": 0.0674, "scenario": "line", "seed": 1, "settle_time_s": 16.7,
         "stopped_after_push_s": 0.0, "tracker_gated": 83,
+        "collisions_robot_box": 0, "collisions_robot_robot": 0, "robot1_travel_m": 11.561, "robot2_travel_m": 11.817,
+        "box_travel_m": 11.715, "plate_work_j": 595.1, "chassis_work_j": 54.4, "max_crosstrack_captured_m": 0.2948,
+        "force_tracking_rms_pushing_n": 10.813, "contact_lost": 2,
     },
     ("circle", "thesis", 1): {
         "completed": True, "controller": "thesis", "done_at_s": None, "duration_s": 150.0, "final_mode": "pushing",
@@ -28,6 +33,9 @@ GOLDEN = {
         "reforming_s": 22.0, "rms_crosstrack_m": 0.6726, "rms_crosstrack_measured_m": 0.6816,
         "rms_crosstrack_settled_m": None, "scenario": "circle", "seed": 1, "settle_time_s": None,
         "stopped_after_push_s": 0.0, "tracker_gated": 218,
+        "collisions_robot_box": 10, "collisions_robot_robot": 0, "robot1_travel_m": 22.126, "robot2_travel_m": 42.754,
+        "box_travel_m": 31.967, "plate_work_j": 1633.6, "chassis_work_j": 120.9, "max_crosstrack_captured_m": 1.1815,
+        "force_tracking_rms_pushing_n": 10.567, "contact_lost": 6,
     },
 }
 TIMING = {"wall_s", "realtime_factor", "realtime_factor_cpu"}  # the machine's, not the run's
