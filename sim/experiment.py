@@ -19,8 +19,10 @@ scenario's duration, a second after the controller reports the end of an open pa
 the controller's geofence has stopped the cluster and every body is at rest (a body past the
 workspace's edge is reported, `left_workspace` and how far, and the geofence decides).
 
-`run_experiment` returns an `ExperimentResult` (metrics via `analysis.metrics.run_metrics`, the time
-series, the real-time factor); with ``compare_trackers`` a second tracker, on UWB and commands
+`run_experiment` returns an `ExperimentResult` (metrics via `analysis.metrics.run_metrics` and
+`transport_metrics` — travel, work on the box, lost contacts —, the collisions while the robots
+come to the box, the time series, the real-time factor); with ``pose_errors`` the controller's
+tracker is held against the truth (`estimate_*`); with ``compare_trackers`` a second tracker, on UWB and commands
 alone, runs beside the controller's (which takes the odometry on ARIA links, and the plates'
 contact with ``use_contact``) on the same fixes and commands, and the metrics gain both
 trackers' pose errors against the truth and their update costs (`fused_*`, `uwb_alone_*`).

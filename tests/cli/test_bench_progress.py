@@ -23,11 +23,13 @@ def test_progress_line(capsys):
 
 
 def _stand_in(job):
-    name, law, seed, _sets, _noise_free = job
-    return {"scenario": name, "controller": law, "seed": seed, "settle_time_s": 10.0 + seed,
-            "rms_crosstrack_m": 0.1, "rms_crosstrack_settled_m": 0.02, "completed": True,
-            "realtime_factor_cpu": 80.0, "max_force_n": 50.0, "pushing_from_s": 0.5, "formation_breaks": 0,
-            "reforming_s": 0.0, "world_only_realtime_factor_cpu": 100.0}
+    name, law, seed, _sets, _noise_free, sensing = job
+    run = {field: 0 for field in experiments.RUN_FIELDS}
+    run.update({"scenario": name, "controller": law, "seed": seed, "sensing": sensing, "settle_time_s": 10.0 + seed,
+                "rms_crosstrack_m": 0.1, "rms_crosstrack_settled_m": 0.02, "completed": True,
+                "realtime_factor_cpu": 80.0, "max_force_n": 50.0, "pushing_from_s": 0.5,
+                "world_only_realtime_factor_cpu": 100.0})
+    return run | {field: 0.01 for field in experiments.ESTIMATE_FIELDS}
 
 
 class _Threads(ThreadPoolExecutor):
@@ -39,12 +41,57 @@ def test_experiments_bench_prints_a_line_per_run_on_stderr(monkeypatch, capsys):
     monkeypatch.setattr(experiments, "ProcessPoolExecutor", _Threads)
     monkeypatch.setattr(experiments, "_one", _stand_in)
     monkeypatch.setattr(experiments, "_world_only_rtf", lambda seconds=30.0: 100.0)
-    args = argparse.Namespace(seeds=3, long=False, laws="thesis,best", set=None, noise_free=False, jobs=2, json=True)
+    args = argparse.Namespace(seeds=3, long=False, laws="thesis,best", beyond_laws="best", scenarios=None, set=None,
+                              noise_free=False, jobs=2, json=True)
     ops.bench._run("ops.bench.experiments", args)
     out = capsys.readouterr()
     result = json.loads(out.out)  # stdout: one JSON object, nothing else
-    assert result["runs"] == 12 and [r["seed"] for r in result["per_run"]][:3] == [1, 2, 3]  # in job order
+    # line and circle with both laws, and the line's three other sensing variants with the best
+    assert result["runs"] == 21 and [r["seed"] for r in result["per_run"]][:3] == [1, 2, 3]  # in job order
     assert result["realtime_factor_to_world_mean"] == 0.8  # each run against the world alone in its process
     lines = out.err.splitlines()
-    assert len(lines) == 12
-    assert all(re.fullmatch(rf"experiments: {i}/12 runs, \d+ s", line) for i, line in enumerate(lines, 1)), lines
+    assert len(lines) == 21
+    assert all(re.fullmatch(rf"experiments: {i}/21 runs, \d+ s", line) for i, line in enumerate(lines, 1)), lines
+
+
+def _args(**changes):
+    args = dict(seeds=None, long=False, laws="thesis,best,hybrid", beyond_laws="best", scenarios=None, set=None,
+                noise_free=False)
+    return argparse.Namespace(**(args | changes))
+
+
+def test_the_default_run_is_small_and_the_long_one_has_every_scenario_and_sensing_variant():
+    default = experiments.plan(_args())
+    assert sorted((n, law, s) for n, law, _seed, _sets, _nf, s in default) == sorted(
+        [("circle", "best", "uwb")] + [("line", law, "uwb") for law in ("thesis", "best", "hybrid")]
+        + [("line", "best", s) for s in ("uwb_odometry", "uwb_contact", "uwb_contact_odometry")])
+    assert default[0][0] == "circle"  # the longest first
+    long = experiments.plan(_args(long=True))
+    assert len(long) == 20 * (3 + 3 + 4 + 3)
+    assert {(n, law) for n, law, *_ in long if n not in ("line", "circle")} == {
+        (n, "best") for n in ("dogleg", "scurve", "fetch", "heavy")}
+    heavy = experiments.job_scenario("heavy", "best", 4, {})
+    assert (heavy.name, heavy.physics.box.mass_kg, heavy.physics.box.mu_floor, heavy.seed) == ("heavy", 17.0, 0.5, 4)
+    assert experiments.job_scenario("fetch", "hybrid", 1, {}).robots_start == "random"
+
+
+def _runs(name, law, n, **fields):
+    base = {f: 0 for f in experiments.RUN_FIELDS} | {"scenario": name, "controller": law, "completed": True}
+    return [base | fields for _ in range(n)]
+
+
+def test_a_target_is_met_by_the_best_of_the_laws_and_says_no_when_none_meets_it():
+    groups = {
+        ("circle", "best"): _runs("circle", "best", 20, reforming_s=30.0, formation_breaks=3, rms_crosstrack_m=0.08),
+        ("circle", "hybrid"): _runs("circle", "hybrid", 20, reforming_s=1.5, formation_breaks=0, rms_crosstrack_m=0.12),
+        ("heavy", "best"): _runs("heavy", "best", 19) + _runs("heavy", "best", 1, completed=False),
+    }
+    out = experiments._flat(groups) | {"realtime_factor_cpu_min": 60.0, "realtime_factor_to_world_mean": 0.45}
+    rows = {row["target"]: row for row in experiments.targets(groups, [], out)}
+    assert rows["circle_reforming_s"] == {"target": "circle_reforming_s", "goal": "≤ 2", "by": "hybrid",
+                                          "value": 1.5, "met": True}
+    assert rows["circle_formation_breaks_per_20_runs"]["value"] == 0 and rows["circle_formation_breaks_per_20_runs"]["met"]
+    assert rows["circle_rms_m_mean"]["by"] == "best" and not rows["circle_rms_m_mean"]["met"]  # 0.08 > 0.06
+    assert rows["heavy_completed"]["value"] == "19/20" and not rows["heavy_completed"]["met"]
+    assert rows["realtime_factor"]["met"] and not rows["realtime_factor_to_world"]["met"]
+    assert "line_settle_s" not in rows and "fetch_approach_s" not in rows  # not run: not listed
