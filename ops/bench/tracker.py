@@ -22,6 +22,16 @@ every 100 ms, reaching the tracker SIP_LATENCY_S later through the radio's decod
 unwrapper (`services.radio.sip.RobotOdometry`). The `fused_*` figures are that tracker's, on the
 same fixes as the UWB-alone figures above it; `fused_update_ratio` is its `on_fix` p50 over the
 UWB-alone tracker's, measured in the same run.
+
+And the contact scenario (`simulate_pushing`, PUSH_SECONDS a run, the same seeds): the two
+robots pushing the box on its back face — the plates creeping and now and then sliding along
+it, a robot now and then backing off — with the plates' 2 Hz readings, the same fix model, the
+commands and the SIPs. Each run goes through three trackers on the same inputs: UWB and commands
+alone (`contact_alone_*`, the baseline), with the plates' contact (`contact_basicx_*`: no
+odometry, as the thesis's boards) and with contact and odometry (`contact_*`);
+`contact_update_ratio` is the last one's `on_fix` p50 over the first's, and `contact_counts`
+its velocity ties (tied, sliding, lost) and position ties (applied, gated). `fused_targets_met`
+holds issue #21's targets: the robots' from the odometry runs, the box's from the pushing runs.
 """
 
 from __future__ import annotations
@@ -29,14 +39,16 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from services.radio.sip import RobotOdometry
 from services.scalar import wrap_angle
+from services.scene import PLATE_MOUNT_X_M
 from services.uwb.bodies import DEFAULT_BODY_MAP, BodyMap
+from services.uwb.contact import CONTACT_OFFSET_M
 from services.uwb.tracker import TagState, TagTrack, Tracker, TrackerConfig
 from sim.odometry import OdometryParams, SkidSteerOdometry
 
@@ -68,6 +80,7 @@ class Run:
     commands: list[tuple[float, str, float, float]]  # (t, robot, v, omega)
     fixes: list[tuple[float, str, float, float, bool]]  # (t, tag, x, y, is_outlier)
     odometry: list[tuple[float, str, float, float, float, int]]  # (t, robot, x, y, θ, segment) as decoded
+    forces: list[tuple[float, str, float]] = field(default_factory=list)  # (t, robot, N) plate readings as received
 
 
 def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP) -> Run:
@@ -120,6 +133,127 @@ def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP)
             y += v * math.sin(th) * dt
             th = wrap_angle(th + w * dt)
         truth[body.name] = pose
+    fixes = _fixes(t, truth, body_map, rng)
+    commands.sort(key=lambda c: c[0])
+    odometry.sort(key=lambda o: o[0])
+    return Run(t, truth, commands, fixes, odometry)
+
+
+# The pushing runs (the contact scenario): the box driven along a gently turning course, both
+# robots behind it with their plates on its back face, each plate creeping along the face
+# (mostly it sticks), now and then sliding, and a robot now and then backing off the box.
+PUSH_V_M_S = (0.08, 0.2)  # the box's speed, per 4–10 s segment
+PUSH_OMEGA_RAD_S = 0.08  # its turn rate, at most (a 4 m box pushed by two robots turns slowly)
+PUSH_FORCE_MEAN_N, PUSH_FORCE_SIGMA_N, PUSH_FORCE_TAU_S = 30.0, 8.0, 1.0  # each plate's load
+PUSH_CREEP_M_S, PUSH_CREEP_TAU_S = 0.005, 2.0  # the plate's speed along the face while it sticks, 1σ
+PUSH_SLIDE_RATE_HZ, PUSH_SLIDE_M_S, PUSH_SLIDE_S = 1 / 30, (0.02, 0.05), (1.0, 3.0)  # a plate sliding along
+PUSH_BACKOFF_RATE_HZ, PUSH_BACKOFF_M_S, PUSH_BACKOFF_S = 1 / 45, 0.1, (1.0, 2.0)  # a robot backing off
+PUSH_TURN_TAU_S = 0.3  # a robot's heading follows its plate's direction of travel
+PLATE_PERIOD_S, PLATE_NOISE_N, PLATE_LATENCY_S = 0.5, 0.5, 0.04  # the firmware's 500 ms average, the modem
+PUSH_SECONDS, PUSH_SECONDS_LONG = 60.0, 300.0  # each pushing run (three trackers each: the bench's 30 s)
+
+
+def simulate_pushing(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP) -> Run:
+    """A pushing run: fixes, commands and SIPs as `simulate` makes them, of a box pushed by the
+    two robots, and the plates' readings (``forces``). While a plate touches the box the truth
+    keeps `services.uwb.contact`'s geometry (the plate's centre half a plate behind the back
+    face, the mount compressed by the force); the plate's position along the face creeps and
+    slides; a robot drives where its plate goes (its heading lags the plate's direction of
+    travel, so it is off square by a few degrees); a robot backing off opens a gap at
+    PUSH_BACKOFF_M_S and comes back, its force zero meanwhile."""
+    rng = np.random.default_rng([seed, 22])
+    n = int(duration_s * SIM_HZ) + 1
+    t = np.arange(n) / SIM_HZ
+    dt = 1.0 / SIM_HZ
+    box, box_v = np.zeros((n, 3)), np.zeros((n, 3))  # pose; (vx, vy, ω)
+    x, y, th, v, w = -2.0, -5.0, 0.3, 0.0, 0.0
+    seg_end = v_cmd = w_cmd = 0.0
+    lag = math.exp(-dt / ROBOT_LAG_S)
+    for i in range(n):
+        if t[i] >= seg_end:
+            seg_end = t[i] + rng.uniform(4.0, 10.0)
+            v_cmd = rng.uniform(*PUSH_V_M_S)
+            w_cmd = 0.0 if rng.random() < 0.4 else rng.uniform(-PUSH_OMEGA_RAD_S, PUSH_OMEGA_RAD_S)
+        v, w = lag * v + (1 - lag) * v_cmd, lag * w + (1 - lag) * w_cmd
+        box[i], box_v[i] = (x, y, th), (v * math.cos(th), v * math.sin(th), w)
+        x, y, th = x + v * math.cos(th) * dt, y + v * math.sin(th) * dt, wrap_angle(th + w * dt)
+    truth = {"box": box}
+    forces_true: dict[str, np.ndarray] = {}
+    stiffness = TrackerConfig().contact_stiffness_n_m
+    a_f, a_c, a_h = (math.exp(-dt / tau) for tau in (PUSH_FORCE_TAU_S, PUSH_CREEP_TAU_S, PUSH_TURN_TAU_S))
+    for name, side in (("robot1", -1.0), ("robot2", 1.0)):
+        along, creep, gap, force = side * 1.0, 0.0, 0.0, PUSH_FORCE_MEAN_N
+        slide_until = backoff_until = -1.0
+        slide_v = 0.0
+        rth = box[0, 2]
+        pose, f_true = np.zeros((n, 3)), np.zeros(n)
+        for i in range(n):
+            ti = t[i]
+            if ti > WARMUP_S and ti >= max(slide_until, backoff_until):
+                if rng.random() < PUSH_SLIDE_RATE_HZ * dt:
+                    slide_until = ti + rng.uniform(*PUSH_SLIDE_S)
+                    slide_v = rng.choice((-1.0, 1.0)) * rng.uniform(*PUSH_SLIDE_M_S)
+                elif rng.random() < PUSH_BACKOFF_RATE_HZ * dt:
+                    backoff_until = ti + rng.uniform(*PUSH_BACKOFF_S)
+            creep = a_c * creep + rng.normal(0.0, PUSH_CREEP_M_S * math.sqrt(1 - a_c * a_c))
+            along_v = creep + (slide_v if ti < slide_until else 0.0)
+            if not 0.6 <= side * (along + along_v * dt) <= 1.4:  # the formation keeps its plates on the box
+                along_v = 0.0
+            along += along_v * dt
+            force = a_f * force + (1 - a_f) * PUSH_FORCE_MEAN_N + rng.normal(0.0, PUSH_FORCE_SIGMA_N * math.sqrt(1 - a_f * a_f))
+            gap = gap + PUSH_BACKOFF_M_S * dt if ti < backoff_until else max(0.0, gap - PUSH_BACKOFF_M_S * dt)
+            f = 0.0 if gap > 0.0 else max(force, 0.0)
+            bx, by, bth = box[i]
+            c, s = math.cos(bth), math.sin(bth)
+            back = -(CONTACT_OFFSET_M + gap)
+            px, py = bx + c * back - s * along, by + s * back + c * along
+            # where the plate's contact point goes along with the box and the face: the heading's aim
+            vx, vy, om = box_v[i]
+            travel = math.atan2(vy + om * (c * back - s * along) + c * along_v, vx - om * (s * back + c * along) - s * along_v)
+            rth = wrap_angle(rth + (1 - a_h) * wrap_angle(travel - rth))
+            reach = PLATE_MOUNT_X_M - f / stiffness
+            pose[i] = (px - reach * math.cos(rth), py - reach * math.sin(rth), rth)
+            f_true[i] = f
+        truth[name], forces_true[name] = pose, f_true
+    commands, odometry, forces = _pushing_inputs(t, truth, forces_true, rng, seed)
+    order = ("robot1", "robot2", "box")
+    return Run(t, {b: truth[b] for b in order}, commands, _fixes(t, truth, body_map, rng), odometry, forces)
+
+
+def _pushing_inputs(t, truth, forces_true, rng, seed):
+    """The robots' commands (their true motion, disobeyed as in `simulate`), SIPs and plate readings."""
+    dt = 1.0 / SIM_HZ
+    commands, odometry, forces = [], [], []
+    odo_rng = np.random.default_rng([seed, 23])
+    sip_every = round(ODOMETRY.sip_period_s * SIM_HZ)
+    plate_every = round(PLATE_PERIOD_S * SIM_HZ)
+    for name in ("robot1", "robot2"):
+        pose, f_true = truth[name], forces_true[name]
+        encoders, decoder = SkidSteerOdometry(ODOMETRY, odo_rng), RobotOdometry()
+        v_scale = w_scale = 1.0
+        bias = 0.0
+        for i in range(len(t) - 1):
+            d = pose[i + 1] - pose[i]
+            c, s = math.cos(pose[i, 2]), math.sin(pose[i, 2])
+            v, w = (c * d[0] + s * d[1]) / dt, wrap_angle(d[2]) / dt
+            if i % round(5.0 * SIM_HZ) == 0:  # the commands disobeyed afresh every 5 s
+                v_scale, w_scale = 1 + rng.normal(0, V_SCALE_SIGMA), 1 + rng.normal(0, OMEGA_SCALE_SIGMA)
+                bias = rng.normal(0.0, OMEGA_BIAS_SIGMA_RAD_S)
+            if i % round(SIM_HZ / CMD_HZ) == 0:
+                commands.append((float(t[i]), name, v / v_scale, (w - bias) / w_scale))
+            encoders.advance(dt, v, w, f_true[i])
+            if i % sip_every == sip_every - 1:
+                for _, sample in decoder.feed(encoders.sip(), t[i] + dt + SIP_LATENCY_S):
+                    odometry.append((sample.t_s, name, sample.x_m, sample.y_m, sample.theta_rad, sample.segment))
+            if i % plate_every == plate_every - 1:
+                reading = float(np.mean(f_true[i + 1 - plate_every:i + 1])) + rng.normal(0.0, PLATE_NOISE_N)
+                forces.append((float(t[i]) + dt + PLATE_LATENCY_S, name, reading))
+    return sorted(commands), sorted(odometry), sorted(forces)
+
+
+def _fixes(t, truth, body_map, rng) -> list[tuple[float, str, float, float, bool]]:
+    """Every tag fixed at FIX_HZ, σ SIGMA_M per axis, OUTLIER_RATE outliers 1–5 m off."""
+    n, duration_s = len(t), t[-1]
     fixes: list[tuple[float, str, float, float, bool]] = []
     for body in body_map.bodies:
         for mount in body.mounts:
@@ -136,9 +270,7 @@ def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP)
                     gx, gy = gx + rng.normal(0.0, SIGMA_M), gy + rng.normal(0.0, SIGMA_M)
                 fixes.append((float(tf), mount.tag, float(gx), float(gy), outlier))
     fixes.sort(key=lambda f: f[0])
-    commands.sort(key=lambda c: c[0])
-    odometry.sort(key=lambda o: o[0])
-    return Run(t, truth, commands, fixes, odometry)
+    return fixes
 
 
 class FilterpyTagTrack(TagTrack):
@@ -234,9 +366,9 @@ def raw_pose(body, latest: dict[str, tuple[float, float]]) -> tuple[float, float
 
 
 def evaluate(run: Run, cfg: TrackerConfig | None = None, body_map: BodyMap = DEFAULT_BODY_MAP,
-             track_cls: type[TagTrack] = TagTrack, odometry: bool = False) -> dict:
+             track_cls: type[TagTrack] = TagTrack, odometry: bool = False, contact: bool = False) -> dict:
     """Errors against the truth at every fix, and what each `on_fix` (and, with ``odometry``,
-    each `on_odometry`) cost."""
+    each `on_odometry`) cost; with ``contact`` the plates' readings go in too."""
     tracker = Tracker(body_map, cfg or TrackerConfig(sigma_m=SIGMA_M))
     tracker.tracks = {tag: track_cls(tag, tracker.cfg) for tag in tracker.tracks}
     err = {b.name: {"pos": [], "head": [], "raw_pos": [], "raw_head": [], "raw_pos_inlier": []} for b in body_map.bodies}
@@ -245,7 +377,8 @@ def evaluate(run: Run, cfg: TrackerConfig | None = None, body_map: BodyMap = DEF
     costs_ns: list[int] = []
     odometry_costs_ns: list[int] = []
     samples = run.odometry if odometry else []
-    ci = oi = 0
+    readings = run.forces if contact else []
+    ci = oi = fi = 0
     for tf, tag, gx, gy, outlier in run.fixes:
         while ci < len(run.commands) and run.commands[ci][0] <= tf:
             tc, robot, v, w = run.commands[ci]
@@ -257,6 +390,10 @@ def evaluate(run: Run, cfg: TrackerConfig | None = None, body_map: BodyMap = DEF
             tracker.on_odometry(robot, ox, oy, oth, segment, to)
             odometry_costs_ns.append(time.perf_counter_ns() - t0)
             oi += 1
+        while fi < len(readings) and readings[fi][0] <= tf:
+            tr, robot, force = readings[fi]
+            tracker.on_force(robot, force, tr)
+            fi += 1
         t0 = time.perf_counter_ns()
         tracker.on_fix(tag, gx, gy, tf)
         costs_ns.append(time.perf_counter_ns() - t0)
@@ -370,7 +507,58 @@ def run(args: argparse.Namespace) -> dict:
         and out["reference_max_pos_diff_m"] <= 1e-9
     )
     out.update(_fused_figures(fused_pooled, fused_costs, odometry_costs, out["update_p50_us"]))
+    out.update(_contact_figures(args.seed, seeds, PUSH_SECONDS_LONG if args.long else PUSH_SECONDS))
+    out["fused_targets_met"] = bool(
+        out["fused_robot_pos_rms_m"] <= 0.02
+        and out["fused_robot_heading_rms_deg"] <= 1.5
+        and out["contact_box_pos_rms_m"] <= 0.035
+        and out["contact_box_heading_rms_deg"] <= 0.8
+        and out["fused_update_ratio"] <= 1.5
+        and out["contact_update_ratio"] <= 1.5
+    )
     out["wall_s"] = round(time.perf_counter() - wall0, 1)
+    return out
+
+
+CONTACT_VARIANTS = {  # name: evaluate()'s switches
+    "contact_alone": {},  # UWB and commands: the same run's baseline
+    "contact_basicx": {"contact": True},  # no odometry: the thesis's boards send none
+    "contact": {"contact": True, "odometry": True},
+}
+
+
+def _contact_figures(first_seed: int, seeds: int, seconds: float) -> dict:
+    """The pushing runs (`simulate_pushing`), each through the UWB-alone tracker, the tracker
+    with the plates' contact and no odometry, and with both: the box's and the robots' RMS
+    errors, and the contact tracker's `on_fix` p50 over the UWB-alone one's."""
+    pooled = {v: {k: [] for k in ("robot_pos", "robot_head", "box_pos", "box_head")} for v in CONTACT_VARIANTS}
+    costs: dict[str, list[int]] = {v: [] for v in CONTACT_VARIANTS}
+    counts: dict[str, int] = {}
+    for seed in range(first_seed, first_seed + seeds):
+        sim = simulate_pushing(seed, seconds)
+        for variant, switches in CONTACT_VARIANTS.items():
+            result = evaluate(sim, TrackerConfig(sigma_m=SIGMA_M, odom_latency_s=SIP_LATENCY_S), **switches)
+            costs[variant] += result["costs_ns"]
+            for body, e in result["errors"].items():
+                kind = "box" if body == "box" else "robot"
+                pooled[variant][f"{kind}_pos"] += e["pos"]
+                pooled[variant][f"{kind}_head"] += e["head"]
+            if variant == "contact":
+                for k, v in result["counts"].items():
+                    if k.startswith("contact_"):
+                        counts[k] = counts.get(k, 0) + v
+    out: dict = {}
+    for variant, p in pooled.items():
+        out[f"{variant}_box_pos_rms_m"] = round(_rms(p["box_pos"]), 4)
+        out[f"{variant}_box_heading_rms_deg"] = round(math.degrees(_rms(p["box_head"])), 2)
+        out[f"{variant}_robot_pos_rms_m"] = round(_rms(p["robot_pos"]), 4)
+        out[f"{variant}_robot_heading_rms_deg"] = round(math.degrees(_rms(p["robot_head"])), 2)
+    p50 = {v: float(np.percentile(np.asarray(c) / 1e3, 50)) for v, c in costs.items()}
+    out["contact_update_p50_us"] = round(p50["contact"], 1)
+    out["contact_alone_update_p50_us"] = round(p50["contact_alone"], 1)
+    out["contact_update_ratio"] = round(p50["contact"] / p50["contact_alone"], 3)
+    out["contact_update_mean_ratio"] = round(float(np.mean(costs["contact"]) / np.mean(costs["contact_alone"])), 3)
+    out["contact_counts"] = {k.removeprefix("contact_"): v for k, v in sorted(counts.items())}
     return out
 
 
@@ -387,11 +575,4 @@ def _fused_figures(pooled: dict[str, list[float]], costs_ns: list[int], odometry
         "fused_update_ratio": round(p50 / alone_p50_us, 3),
         "odometry_update_p50_us": round(float(np.percentile(np.asarray(odometry_costs_ns) / 1e3, 50)), 1),
     }
-    out["fused_targets_met"] = bool(
-        out["fused_robot_pos_rms_m"] <= 0.02
-        and out["fused_robot_heading_rms_deg"] <= 1.5
-        and out["fused_box_pos_rms_m"] <= 0.035
-        and out["fused_box_heading_rms_deg"] <= 0.8
-        and out["fused_update_ratio"] <= 1.5
-    )
     return out

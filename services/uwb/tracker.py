@@ -38,6 +38,7 @@ from typing import NamedTuple
 import numpy as np
 
 from services.scalar import wrap_angle
+from services.scene import PLATE_MOUNT_X_M
 from services.uwb.bodies import ROBOT, Body, BodyMap, Mount
 from services.uwb.contact import contact_residual
 from services.uwb.odometry import OdometryTrack, OdomPose, relative_pose
@@ -49,6 +50,9 @@ SEEDED = "seeded"  # first fix, or first after the track went stale
 REINIT = "reinit"  # re-seeded after reinit_after gated fixes in a row
 BODY_COUNTS = {v: f"body_{v}" for v in (ACCEPTED, GATED, SEEDED, REINIT)}  # a body's verdicts, as counted
 MAX_PREDICT_STEP_S = 0.1  # the unicycle model is integrated in steps no longer than this
+_UPPER6 = np.triu_indices(6)  # P_upper's order, built once (numpy builds it slowly)
+_PAIRS6 = tuple((i, j) for i in range(6) for j in range(i, 6))  # (row, column) of each entry of P_upper
+_AT6 = tuple(tuple(_PAIRS6.index((min(i, k), max(i, k))) for k in range(6)) for i in range(6))  # P[i, k] in P_upper
 
 
 @dataclass(frozen=True)
@@ -87,11 +91,22 @@ class TrackerConfig:
     odom_pos_q_m2_s: float = 2e-5  # position, per second
     odom_heading_q_rad2_s: float = 2e-5  # heading, per second
     # While both plates feel force, each plate's face on the box's back face ties the box to
-    # the robot (`contact.py`), a scalar measurement of the box at each force reading (2 Hz).
+    # the robot (`contact.py`): where the plate is (a scalar across the box, at each force
+    # reading, 2 Hz), and how it moves (the plate's velocity is the box's there, at most every
+    # contact_period_s; a plate that slides along the face keeps only the velocity across it).
     contact_sigma_m: float = 0.02  # the plate on the box, and the fixes' bias the robots' σ lacks
     contact_min_force_n: float = 5.0  # a plate feels the box from this force on
     contact_stale_s: float = 1.0  # a force reading older than this says nothing
     contact_stiffness_n_m: float = 3000.0  # the plate's mount and the box wall: the compression
+    # the velocity tie at most this often (on a box fix): the robots' rate errors last longer
+    # than a fix interval (0.1 s and 0.2 s gave the box 0.040 and 0.035 m in the pushing runs)
+    contact_period_s: float = 0.3
+    contact_normal_sigma_m_s: float = 0.02  # across the face: the mount's compression changing
+    contact_tangent_sigma_m_s: float = 0.015  # along it: a sticking plate's creep
+    contact_rate_sigma_m_s: float = 0.005  # the odometry's forward speed (scale, slip, the mm of a SIP)
+    contact_turn_sigma_rad_s: float = 0.01  # and its turn rate
+    contact_slide_tau_s: float = 1.0  # the box's fixes along its face, averaged over this ...
+    contact_slide_m: float = 0.06  # ... beyond this (3σ of that mean): the box slides past the plates
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
@@ -351,7 +366,7 @@ class BodyFilter:
     def P(self) -> np.ndarray:
         """The covariance as a symmetric 6x6 array, built on demand (for checks, not the filter)."""
         P = np.zeros((6, 6))
-        P[np.triu_indices(6)] = self.P_upper
+        P[_UPPER6] = self.P_upper
         return P + np.triu(P, 1).T
 
     def live(self, now: float) -> bool:
@@ -432,19 +447,28 @@ class BodyFilter:
 
     def update_scalar(self, residual: float, h_pose: tuple[float, float, float], var: float) -> bool:
         """A scalar measurement z − h(x) = ``residual`` with ∂h/∂(x, y, θ) = ``h_pose`` and
-        variance ``var``; False if it is beyond the gate (and left out). Rare (a few a second):
-        numpy, not written out."""
-        P = self.P
-        ph = P[:, :3] @ np.asarray(h_pose)
-        s = float(np.dot(h_pose, ph[:3])) + var
+        variance ``var``; False if it is beyond the gate (and left out)."""
+        ph, hph = self._project([*h_pose, 0.0, 0.0, 0.0])
+        s = hph + var
         if residual * residual / s > self.cfg.gate_d2:
             return False
-        k = ph / s
-        self.x = [float(v) for v in np.asarray(self.x) + k * residual]
-        self.x[2] = wrap_angle(self.x[2])
-        P = P - np.outer(k, ph)
-        self.P_upper = tuple(float(v) for v in 0.5 * (P + P.T)[np.triu_indices(6)])
+        self._apply(ph, s, residual)
         return True
+
+    def _project(self, h: list[float]) -> tuple[list[float], float]:
+        """P hᵀ and h P hᵀ for one measurement row ``h`` over the six states."""
+        P = self.P_upper
+        nz = [(k, hk) for k, hk in enumerate(h) if hk != 0.0]
+        ph = [sum(P[at[k]] * hk for k, hk in nz) for at in _AT6]
+        return ph, sum(hk * ph[k] for k, hk in nz)
+
+    def _apply(self, ph: list[float], s: float, residual: float) -> None:
+        """The Kalman update of one scalar measurement: K = P hᵀ / s, x += K·residual, P −= K (P hᵀ)ᵀ."""
+        k = [v / s for v in ph]
+        self.x = [xi + ki * residual for xi, ki in zip(self.x, k)]
+        self.x[2] = wrap_angle(self.x[2])
+        P = self.P_upper
+        self.P_upper = tuple(P[n] - k[i] * ph[j] for n, (i, j) in enumerate(_PAIRS6))
 
     def state(self, now: float) -> BodyState:
         x = self.x
@@ -683,6 +707,46 @@ class RigidFilter(BodyFilter):
     def velocity(self) -> tuple[float, float, float]:
         return self.x[3], self.x[4], self.x[5]
 
+    def update_contact_velocity(self, point: tuple[float, float], u: tuple[float, float],
+                                cov_u: tuple[float, float, float], cfg: TrackerConfig, along: bool = True) -> str:
+        """The box's velocity at ``point`` is ``u`` (covariance ``cov_u``: xx, xy, yy): h = (vx − ω·r_y,
+        vy + ω·r_x), r = point − p, taken across the back face (n = (cos θ, sin θ)) and along it
+        (t = (−sin θ, cos θ)) with `contact_normal_sigma_m_s` and `contact_tangent_sigma_m_s`
+        added. "tied" if both passed the gate, "sliding" if only the one across did (or
+        ``along`` is False: the box is known to slide), "lost" if neither."""
+        x0, x1, th, vx, vy, w = self.x
+        rx, ry = point[0] - x0, point[1] - x1
+        c, s = math.cos(th), math.sin(th)
+        ex, ey = u[0] - (vx - w * ry), u[1] - (vy + w * rx)
+        e_n, e_t = c * ex + s * ey, -s * ex + c * ey  # across the face, along it
+        # ∂h/∂(x, y, θ, vx, vy, ω) of h_x = vx − ω·r_y and h_y = vy + ω·r_x, turned the same way
+        h_n = [-s * w, c * w, 0.0, c, s, -c * ry + s * rx]
+        h_t = [-c * w, -s * w, 0.0, -s, c, s * ry + c * rx]
+        u00, u01, u11 = cov_u
+        r_nn = c * c * u00 + 2 * c * s * u01 + s * s * u11 + cfg.contact_normal_sigma_m_s**2
+        r_nt = (c * c - s * s) * u01 + c * s * (u11 - u00)
+        r_tt = s * s * u00 - 2 * c * s * u01 + c * c * u11 + cfg.contact_tangent_sigma_m_s**2
+        ph_n, s_nn = self._project(h_n)
+        ph_t, s_tt = self._project(h_t)
+        s_nn, s_tt = s_nn + r_nn, s_tt + r_tt
+        s_nt = sum(a * b for a, b in zip(h_n, ph_t)) + r_nt
+        det = s_nn * s_tt - s_nt * s_nt
+        if along and det > 0.0 and (s_tt * e_n * e_n - 2 * s_nt * e_n * e_t + s_nn * e_t * e_t) / det <= cfg.gate_d2:
+            verdict = "tied"
+        elif e_n * e_n / s_nn <= cfg.gate_d2:
+            verdict = "sliding"
+        else:
+            return "lost"
+        before = self.x
+        self._apply(ph_n, s_nn, e_n)
+        if verdict == "tied":  # then the along-face part, decorrelated from the across-face one by R's
+            a = r_nt / r_nn
+            h = [t - a * n for t, n in zip(h_t, h_n)]
+            moved = sum(hk * (x1 - x0) for hk, x1, x0 in zip(h, self.x, before))  # its prediction, updated
+            ph, hph = self._project(h)
+            self._apply(ph, hph + r_tt - a * r_nt, e_t - a * e_n - moved)
+        return verdict
+
 
 def _upper_of_diagonal(d: list[float]) -> tuple[float, ...]:
     """`BodyFilter.P_upper` of diag(d)."""
@@ -727,6 +791,10 @@ class Tracker:
         self.commands: dict[str, Command] = {}
         self.odometry: dict[str, OdometryTrack] = {}
         self.forces: dict[str, tuple[float, float]] = {}  # robot -> (plate force N, when)
+        self.holding: dict[str, bool] = {}  # robot -> its plate's velocity agreed across the face when last tied
+        self._tied_at = -math.inf  # the last velocity tie
+        self.sliding = False  # the box slides past the plates: no velocity tie along its face
+        self._slide_mean, self._slide_at = 0.0, None  # the box fixes' running mean along the face, when
         self.counts: Counter[str] = Counter()
 
     def _predict(self, bf: BodyFilter, now: float) -> None:
@@ -783,7 +851,7 @@ class Tracker:
         if not self._in_contact(now):
             return False
         box, bf = self.bodies.get("box"), self.bodies[robot]
-        if box is None or not (box.live(now) and bf.live(now)):
+        if box is None or not (box.live(now) and bf.live(now)) or not self.holding.get(robot, True):
             return False
         self._predict(box, now)
         self._predict(bf, now)
@@ -793,6 +861,70 @@ class Tracker:
         applied = box.update_scalar(-r.g_m, r.d_box, var)
         self.counts["contact_applied" if applied else "contact_gated"] += 1
         return applied
+
+    def _tie_velocities(self, box: "BodyFilter", now: float) -> None:
+        """While both plates push, at most every `contact_period_s`: each plate's velocity (its
+        robot's pose and rates: the odometry's while usable) is the box's at the plate's centre,
+        a 2-D measurement of the box's rates, in the box's frame across and along the face. A
+        plate whose velocity along the face disagrees slides: only the one across is kept
+        (``contact_sliding``); one that disagrees across too has left the face
+        (``contact_lost``), and its position tie waits for an agreement again."""
+        cfg = self.cfg
+        if now - self._tied_at < cfg.contact_period_s or not self._in_contact(now) or not box.live(now):
+            return
+        self._tied_at = now
+        self._predict(box, now)
+        for robot in self.body_map.robots:
+            bf = self.bodies[robot]
+            if not bf.live(now):
+                continue
+            self._predict(bf, now)
+            verdict = box.update_contact_velocity(*self._plate_motion(robot, bf, now), cfg, along=not self.sliding)
+            self.holding[robot] = verdict != "lost"
+            self.counts[f"contact_{verdict}"] += 1
+
+    def _watch_slide(self, box: "BodyFilter", mount: Mount, zx: float, zy: float, now: float) -> None:
+        """The box's fixes along its face, against the prediction: their running mean (over
+        `contact_slide_tau_s`) strays once the box slides past the plates, which the velocity
+        ties along the face, held by the ties themselves, cannot see; beyond `contact_slide_m`
+        the box slides (``sliding``) until the mean is back within half of that."""
+        cfg = self.cfg
+        x0, x1, th = box.x[0], box.x[1], box.x[2]
+        c, s = math.cos(th), math.sin(th)
+        hx, hy = x0 + c * mount.x_m - s * mount.y_m, x1 + s * mount.x_m + c * mount.y_m
+        along = max(-3 * cfg.sigma_m, min(3 * cfg.sigma_m, -s * (zx - hx) + c * (zy - hy)))
+        dt = now - self._slide_at if self._slide_at is not None else 0.0
+        self._slide_at = now
+        k = 1.0 - math.exp(-max(dt, 0.0) / cfg.contact_slide_tau_s)
+        self._slide_mean += k * (along - self._slide_mean)
+        if abs(self._slide_mean) > cfg.contact_slide_m:
+            self.sliding = True
+        elif abs(self._slide_mean) < 0.5 * cfg.contact_slide_m:
+            self.sliding = False
+
+    def _plate_motion(self, robot: str, bf: "BodyFilter", now: float):
+        """The plate's centre, its velocity and that velocity's covariance (2x2, from the robot's
+        heading and rates and their covariance), in the world frame."""
+        cfg = self.cfg
+        p = bf.P_upper
+        track = self.odometry.get(robot)
+        if track is not None and track.usable(now):
+            v, w = track.rates()
+            cov = ((p[11], 0.0, 0.0), (0.0, cfg.contact_rate_sigma_m_s**2, 0.0), (0.0, 0.0, cfg.contact_turn_sigma_rad_s**2))
+        else:
+            v, w = bf.x[3], bf.x[4]
+            cov = ((p[11], p[12], p[13]), (p[12], p[15], p[16]), (p[13], p[16], p[18]))  # over θ, v, ω
+        reach = PLATE_MOUNT_X_M - max(self.forces[robot][0], 0.0) / cfg.contact_stiffness_n_m
+        th = bf.x[2]
+        c, s = math.cos(th), math.sin(th)
+        centre = (bf.x[0] + reach * c, bf.x[1] + reach * s)
+        u = (v * c - w * reach * s, v * s + w * reach * c)
+        jx = (-v * s - w * reach * c, c, -reach * s)  # ∂u/∂(θ, v, ω)
+        jy = (v * c - w * reach * s, s, reach * c)
+        cjx = [sum(row[k] * jx[k] for k in range(3)) for row in cov]
+        cjy = [sum(row[k] * jy[k] for k in range(3)) for row in cov]
+        return centre, u, (sum(a * b for a, b in zip(jx, cjx)), sum(a * b for a, b in zip(jx, cjy)),
+                           sum(a * b for a, b in zip(jy, cjy)))
 
     def _in_contact(self, now: float) -> bool:
         robots = [b.name for b in self.body_map.bodies if b.kind == ROBOT]
@@ -829,6 +961,10 @@ class Tracker:
                 return fix
             body_verdict = SEEDED
         else:
+            if isinstance(bf, RigidFilter) and self.forces:
+                self._tie_velocities(bf, now)
+                self._predict(bf, now)
+                self._watch_slide(bf, owner[1], x_m, y_m, now)
             self._predict(bf, now)
             body_verdict = bf.update(owner[1], x_m, y_m, now)
             if body_verdict == REINIT:

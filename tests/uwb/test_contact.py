@@ -107,3 +107,137 @@ def test_in_the_headless_loop_contact_sharpens_the_box():
     assert m["contact_applied"] > 50  # 2 Hz a robot while both push
     assert m["fused_box_pos_rms_m"] < 0.95 * m["uwb_alone_box_pos_rms_m"]
     assert m["fused_box_heading_rms_deg"] < 0.95 * m["uwb_alone_box_heading_rms_deg"]
+
+
+# --- the velocity tie ------------------------------------------------------------------------
+
+
+def _box_filter(theta: float, P_diag=(0.01, 0.02, 0.003, 0.04, 0.05, 0.006), rates=(0.1, -0.05, 0.02)):
+    from services.uwb.tracker import RigidFilter, _upper_of_diagonal
+
+    f = RigidFilter(BODIES.body("box"), TrackerConfig())
+    f.x = [1.0, -5.0, theta, *rates]
+    P = np.diag(P_diag)
+    P[3, 0] = P[0, 3] = 0.004  # a correlation between position and rate: the update must carry it
+    f.P_upper = tuple(P[np.triu_indices(6)].tolist())
+    assert _upper_of_diagonal([1.0] * 6)  # the helper the filter seeds with, still there
+    return f, P
+
+
+def _kalman(x, P, H, R, e):
+    """The textbook update, x + K e and (I − K H) P with K = P Hᵀ (H P Hᵀ + R)⁻¹."""
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    return x + K @ e, (np.eye(6) - K @ H) @ P
+
+
+def test_the_velocity_tie_is_the_kalman_update_of_the_plate_velocity_in_the_box_frame():
+    cfg = TrackerConfig()
+    for theta in (0.0, 0.7, -2.5):
+        f, P = _box_filter(theta)
+        x0 = np.array(f.x)
+        point, u = (0.6, -4.2), (0.13, -0.02)
+        cov_u = (4e-4, 1e-4, 2e-4)  # correlated in the world frame: decorrelated across/along
+        assert f.update_contact_velocity(point, u, cov_u, cfg) == "tied"
+        _, _, th, vx, vy, w = x0
+        rx, ry = point[0] - x0[0], point[1] - x0[1]
+        c, s = math.cos(th), math.sin(th)
+        rot = np.array([[c, s], [-s, c]])
+        H = rot @ np.array([[0, w, 0, 1, 0, -ry], [-w, 0, 0, 0, 1, rx]])
+        R = rot @ np.array([[cov_u[0], cov_u[1]], [cov_u[1], cov_u[2]]]) @ rot.T + np.diag(
+            [cfg.contact_normal_sigma_m_s**2, cfg.contact_tangent_sigma_m_s**2])
+        e = rot @ np.array([u[0] - (vx - w * ry), u[1] - (vy + w * rx)])
+        x1, P1 = _kalman(x0, P, H, R, e)
+        assert f.x == pytest.approx(list(x1), abs=1e-12)
+        assert f.P == pytest.approx(P1, abs=1e-12)
+
+
+def test_the_position_tie_is_the_kalman_update_of_the_scalar():
+    f, P = _box_filter(0.4)
+    x0 = np.array(f.x)
+    h = np.array([0.9, 0.4, -0.7, 0.0, 0.0, 0.0])
+    assert f.update_scalar(0.03, tuple(h[:3]), 4e-4)
+    x1, P1 = _kalman(x0, P, h[None, :], np.array([[4e-4]]), np.array([0.03]))
+    assert f.x == pytest.approx(list(x1), abs=1e-12) and f.P == pytest.approx(P1, abs=1e-12)
+    assert not f.update_scalar(5.0, tuple(h[:3]), 4e-4)  # far beyond the gate: left out
+    assert f.x == pytest.approx(list(x1), abs=1e-12)
+
+
+def test_a_sliding_plate_keeps_only_the_velocity_across_and_one_leaving_keeps_none():
+    cfg = TrackerConfig()
+    f, _ = _box_filter(0.0, P_diag=(0.01, 0.01, 0.001, 1e-4, 1e-4, 1e-4), rates=(0.1, 0.0, 0.0))
+    before = list(f.x)
+    # the box pushed along +x at 0.1 m/s; this plate also slides along the face (+y) at 0.1 m/s
+    assert f.update_contact_velocity((0.6, -4.0), (0.1, 0.1), (1e-6, 0.0, 1e-6), cfg) == "sliding"
+    assert f.x[4] == pytest.approx(before[4], abs=1e-9)  # along the face: nothing taken
+    # a plate backing off the face at 0.1 m/s says nothing about the box
+    f, _ = _box_filter(0.0, P_diag=(0.01, 0.01, 0.001, 1e-4, 1e-4, 1e-4), rates=(0.1, 0.0, 0.0))
+    before, P_before = list(f.x), f.P_upper
+    assert f.update_contact_velocity((0.6, -4.0), (0.0, 0.0), (1e-6, 0.0, 1e-6), cfg) == "lost"
+    assert f.x == before and f.P_upper == P_before
+
+
+def _pushed(tracker, seconds, t0=0.0, v=0.1, forces=True, slide=0.0):
+    """The formation pushing the box along +x at ``v`` for ``seconds`` from ``t0``: noise-free
+    fixes at 12 Hz, the robots' commands and (``forces``) both plates' 30 N at 2 Hz; with
+    ``slide`` (m/s) the box slides along its face (+y) past the plates from ``t0`` on."""
+    dt = 1 / 12
+    k0 = round(t0 / dt)
+    for k in range(k0, k0 + round(seconds / dt)):
+        t = k * dt
+        box = BodyPose(BOX.x_m + v * t, BOX.y_m, 0.0)
+        poses = {"box": BodyPose(box.x_m, box.y_m + slide * (t - t0), 0.0), **formation_poses(box, 1.0, gap_m=-0.01)}
+        for robot in ("robot1", "robot2"):
+            tracker.on_command(robot, v, 0.0, 0.5, t)
+        if forces and k % 6 == 0:
+            for robot in ("robot1", "robot2"):
+                tracker.on_force(robot, 30.0, t)
+        for body, p in poses.items():
+            for tag, (x, y) in BODIES.tag_positions(body, p.x_m, p.y_m, p.theta_rad).items():
+                tracker.on_fix(tag, x, y, t)
+    return poses
+
+
+def test_the_velocity_tie_follows_the_pushing_robots_and_stale_contact_falls_back_then_recovers():
+    tracker = Tracker(BODIES)
+    _pushed(tracker, 6.0)
+    tied = tracker.counts["contact_tied"]
+    assert tied >= 30  # 2 robots, every contact_period_s from the first reading on
+    assert tracker.body_state("box", 6.0).vx_m_s == pytest.approx(0.1, abs=0.01)
+    # the plates go silent: once their readings are contact_stale_s old, nothing is tied ...
+    _pushed(tracker, 3.0, t0=6.0, forces=False)
+    quiet = tracker.counts["contact_tied"]
+    cfg = TrackerConfig()
+    assert quiet - tied <= 2 * math.ceil(cfg.contact_stale_s / cfg.contact_period_s) + 2
+    _pushed(tracker, 2.0, t0=9.0, forces=False)
+    assert tracker.counts["contact_tied"] == quiet  # UWB alone: the box still tracked
+    assert tracker.body_state("box", 11.0).x_m == pytest.approx(BOX.x_m + 0.1 * 11.0, abs=0.02)
+    _pushed(tracker, 2.0, t0=11.0)  # ... and readings again: tied again
+    assert tracker.counts["contact_tied"] > quiet
+
+
+def _slide_lags(cfg: TrackerConfig) -> tuple[list[float], Tracker]:
+    """The box estimate's lag along its face while the box slides past the plates at 0.1 m/s
+    for 6 s, after 5 s of pushing, at each fix of one box tag."""
+    tracker = Tracker(BODIES, cfg)
+    _pushed(tracker, 5.0)
+    lags = []
+    on_fix = tracker.on_fix
+
+    def watched(tag, x, y, t):
+        out = on_fix(tag, x, y, t)
+        if tag == BODIES.body("box").mounts[0].tag:
+            lags.append(abs(tracker.body_state("box", t).y_m - (BOX.y_m + 0.1 * (t - 5.0))))
+        return out
+
+    tracker.on_fix = watched
+    _pushed(tracker, 6.0, t0=5.0, slide=0.1)
+    return lags, tracker
+
+
+def test_a_box_sliding_past_the_plates_is_caught_and_its_fixes_still_move_it():
+    lags, tracker = _slide_lags(TrackerConfig())
+    assert tracker.counts["contact_sliding"] >= 5 and tracker.counts["body_reinit"] == 0
+    assert max(lags) < 0.13 and lags[-1] < 0.05  # caught within ~1.5 s, and caught up
+    # without the watch on the fixes along the face, the ties hold the box back for good
+    unwatched, _ = _slide_lags(TrackerConfig(contact_slide_m=100.0))
+    assert unwatched[-1] > 0.15
