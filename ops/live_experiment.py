@@ -309,6 +309,7 @@ def _experiment(stack: Stack, scenario, args: argparse.Namespace, stop: threadin
              completed=bool(completed), interrupted=interrupted, duration_s=round(t_end, 3),
              done_at_s=None if watch.done_at is None else round(watch.done_at, 3),
              laps=None if laps is None else round(laps, 3), final_mode=watch.modes[-1] if watch.modes else None,
+             pushing_from_s=next((round(t, 3) for t, mode in zip(watch.t, watch.modes) if mode == "pushing"), None),
              realtime_factor=1.0, _watch=watch)
     return m
 

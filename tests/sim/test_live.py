@@ -32,6 +32,7 @@ def test_lab_up_sim_runs_the_experiment_and_prints_metrics(tmp_path):
     assert m["live"] is True and m["completed"] is False and m["duration_s"] == pytest.approx(12.0, abs=0.5)
     assert m["rms_crosstrack_m"] < 2.5  # it started 2.5 m off the line and got closer
     assert m["max_force_n"] > 10.0  # the plates felt the box
+    assert 0.0 <= m["pushing_from_s"] < 5.0  # the line's robots start in formation: they push at once
     assert len(m["figures"]) == 3 and all(os.path.exists(f) for f in m["figures"])
     assert "path put" in proc.stdout and "stopped" in proc.stdout
     # where to watch: the URL, or why the service cannot serve (another lab has the default port)
