@@ -9,7 +9,8 @@ half a plate's thickness behind the back face, whose outward normal is the box's
     g = n_bᵀ (c − p_b) + (depth/2 + thickness/2) = 0,   n_b = (cos θ_b, sin θ_b)
 
 One scalar a robot: across the box (its pushing direction) and, with two robots 2 m apart,
-the box's heading; nothing along the box, where the plates slide. The geometry is the scene's
+the box's heading; nothing along the box, where a plate may slide (the tracker's velocity
+ties, `Tracker._tie_velocities`, carry the robots' motion along it while the plates stick). The geometry is the scene's
 (`services.scene`, which a test keeps equal to the simulator's).
 
 Pure: numbers in, numbers out; no I/O.

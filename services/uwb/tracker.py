@@ -14,7 +14,10 @@ Per body, an EKF whose measurements are the tag fixes themselves, h = p + R(θ)�
   apart at σ = 0.15 m give a heading of σ ≈ 24° per pair; the motion model is what makes the
   heading usable.
 - a rigid body (`RigidFilter`, the box): constant velocity on (x, y, θ, vx, vy, ω); its 4 m
-  baseline alone gives the heading to about 3° per pair of fixes.
+  baseline alone gives the heading to about 3° per pair of fixes. While both plates push, the
+  robots tie it (`contact.py`): each plate reading says where its plate is on the box's back
+  face, and every `contact_period_s` each plate's velocity is the box's there (gated: a plate
+  leaving the face or the box sliding past the plates ties nothing along it).
 A body is seeded from its tags' estimates once every tag of it has a live track, gates fixes
 on its own innovation too, and is stale after `coast_s` without an accepted fix. It is
 re-seeded from the tags' tracks once `reinit_after` fixes of any one of its tags gated in a

@@ -104,7 +104,7 @@ def test_in_the_headless_loop_contact_sharpens_the_box():
 
     scenario = builtin("line").with_overrides(seed=2, duration_s=25.0)
     m = run_experiment(scenario, keep_series=False, use_contact=True, compare_trackers=True).metrics
-    assert m["contact_applied"] > 50  # 2 Hz a robot while both push
+    assert m["contact_applied"] > 20  # 2 Hz a robot while both push (the last 10 s or more of the 25)
     assert m["fused_box_pos_rms_m"] < 0.95 * m["uwb_alone_box_pos_rms_m"]
     assert m["fused_box_heading_rms_deg"] < 0.95 * m["uwb_alone_box_heading_rms_deg"]
 
