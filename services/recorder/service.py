@@ -7,6 +7,11 @@ It subscribes with raw zenoh callbacks rather than `Node.subscribe`: the recorde
 bytes exactly as they were published, and decoding every message into a dataclass only to encode
 it again would halve its rate. Everything else goes through the bus layer. It never publishes on
 a recorded key.
+
+The keys the topic list lets the router shed (drop, data_low or background: raw readings,
+echoes, truth, status) come in on a second session of their own, so on a link of their own: a
+flood of raw fixes fills that link's queue and socket, never the one the poses, forces and
+commands come in on, which the router would otherwise shed behind it.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import zenoh
 from schemas import codec, key_matches
 from schemas.messages import ControlParams, Path, RecorderControl, RecorderSessions
 from services.bus import Node, QueryError, Request, run_service
+from services.bus.qos import Qos, key_qos
 from services.recorder.core import Recorder, RecorderConfig, SessionError
 from services.recorder.history import REPLY_BUDGET_BYTES, WindowError, history_reply, parse_window
 from services.recorder.lag import LagHistogram
@@ -33,6 +39,12 @@ ASK_AT_START = (("control/path", Path), ("control/params", ControlParams))
 ASKED_BY = "alive/controller"
 ASK_ROUNDS = 6  # a new token comes a moment before its queryables: ask again, 0.5 s apart
 ASK_RETRY_S = 0.5
+BULK_CONNECT_MS = 5000  # the router answered the node a moment ago
+
+
+def sheddable(qos: Qos) -> bool:
+    """A key the router may shed toward a slow consumer, at a priority below the lab's data."""
+    return qos.congestion == "drop" and qos.priority in ("data_low", "background")
 
 
 class _RecorderService:
@@ -44,6 +56,7 @@ class _RecorderService:
         self.config = config
         self.recorder = Recorder(config, prefix=node.settings.prefix, host=node.detail.get("host"))
         self.subscribers: list[zenoh.Subscriber] = []
+        self.bulk: zenoh.Session | None = None  # the sheddable keys' own session, opened by declare
         self.lag = LagHistogram()  # router timestamp -> handled, per sample
         self._lost_reported = 0
         self.problem: str | None = None  # why the last start failed (a bad directory): degraded, still serving
@@ -54,7 +67,8 @@ class _RecorderService:
         """The recorded key expressions (raw), recorder/control, recorder/sessions, history/**."""
         node = self.node
         for pattern in self.config.keys:
-            self.subscribers.append(node.session.declare_subscriber(node.key(pattern), self._on_sample_for(pattern)))
+            session = self._session_for(pattern)
+            self.subscribers.append(session.declare_subscriber(node.key(pattern), self._on_sample_for(pattern)))
         self.subscribers.append(node.session.liveliness().declare_subscriber(
             node.key(ASKED_BY), self._on_controller_token, history=True))
         node.subscribe("recorder/control", RecorderControl, self.on_control_put)
@@ -63,6 +77,13 @@ class _RecorderService:
         # Unlocked: it copies the window under the lock and decodes it outside, so a big reply
         # never holds up the recording.
         node.queryable("history/**", self.on_history, locked=False)
+
+    def _session_for(self, pattern: str) -> zenoh.Session:
+        if not sheddable(key_qos(pattern)):
+            return self.node.session
+        if self.bulk is None:
+            self.bulk = zenoh.open(self.node.settings.zenoh_config(BULK_CONNECT_MS, self.node.name))
+        return self.bulk
 
     def autostart(self) -> None:
         """A session at once when RECORDER_AUTOSTART names one."""
@@ -82,12 +103,14 @@ class _RecorderService:
         self.refresh()
 
     def close(self) -> None:
-        """Undeclare the raw subscribers, then close the session's file."""
+        """Undeclare the raw subscribers and close the bulk session, then the recording's file."""
         for sub in self.subscribers:
             try:
                 sub.undeclare()
             except zenoh.ZError as exc:
                 self.node.log.debug("undeclare: %s", exc)
+        if self.bulk is not None:
+            self.bulk.close()
         with self.node.lock:
             self.recorder.close(time.time())
             self.refresh()

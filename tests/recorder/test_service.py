@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path as Pathlib
 
@@ -316,6 +317,34 @@ def test_a_full_disk_degrades_the_recorder_and_the_session_resumes_when_there_is
         assert stopped["lost"] == 0
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)  # lazy: the recorder may hold it until teardown
+
+
+def test_a_flood_of_raw_fixes_from_another_process_costs_the_recorder_no_pose(recorder, poses, lab):
+    """The keys the router may shed come in on a session of their own: a raw-fix flood faster
+    than the recorder can take fills only that link; the poses, on their own QoS (drop), are
+    all recorded (#17 item 3)."""
+    _child, client, tmp_path = recorder
+    _control(client, "start", "flooded")
+    flood = subprocess.Popen([sys.executable, "-m", "ops.bench.overload", "flood"], text=True,
+                             env=lab.stack.child_env({"LAB_IDENTITY": "uwb"}), stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert flood.stdout.readline().strip() == "ready"
+        flood.stdin.write("flood 200000 3\n")
+        flood.stdin.flush()
+        pub = poses.publisher("pose/box", Pose2D)
+        for i in range(150):
+            pub.put(_pose(x=0.01 * i))
+            time.sleep(0.02)
+        flooded = json.loads(flood.stdout.readline())["sent"]
+    finally:
+        flood.stdin.close()
+        flood.wait(10)
+    time.sleep(1.0)  # the last poses through the recorder's backlog of fixes
+    _control(client, "stop")
+    rec = open_recording(tmp_path / "flooded.mcap")
+    fixes = sum(1 for m in rec.messages() if m.channel.topic == "lab/uwb/tag/FLOOD/raw")
+    assert [m.sequence for m in rec.messages() if m.channel.topic == "lab/pose/box"] == list(range(150)), \
+        f"{fixes} of {flooded} flooded fixes recorded"
 
 
 def test_log_time_is_the_routers_timestamp_of_each_sample(recorder, poses, lab):
