@@ -853,14 +853,22 @@ class Tracker:
         self.forces[robot] = (float(force_n), now)
         if not self._in_contact(now):
             return False
-        box, bf = self.bodies.get("box"), self.bodies[robot]
-        if box is None or not (box.live(now) and bf.live(now)) or not self.holding.get(robot, True):
+        box = self.bodies.get("box")
+        return box is not None and self._tie_position(box, robot, now)
+
+    def _tie_position(self, box: "BodyFilter", robot: str, now: float) -> bool:
+        """The plate of ``robot`` on the box's back face (`contact.py`), its variance
+        `contact_sigma_m`² plus the robot's pose covariance through the geometry."""
+        bf = self.bodies[robot]
+        if not (box.live(now) and bf.live(now)) or not self.holding.get(robot, True):
             return False
         self._predict(box, now)
         self._predict(bf, now)
-        r = contact_residual(tuple(box.x[:3]), tuple(bf.x[:3]), force_n, self.cfg.contact_stiffness_n_m)
-        P = bf.P[:3, :3]
-        var = self.cfg.contact_sigma_m**2 + float(np.asarray(r.d_robot) @ P @ np.asarray(r.d_robot))
+        r = contact_residual(tuple(box.x[:3]), tuple(bf.x[:3]), self.forces[robot][0], self.cfg.contact_stiffness_n_m)
+        p = bf.P_upper
+        dx, dy, dth = r.d_robot
+        var = (self.cfg.contact_sigma_m**2 + dx * dx * p[0] + dy * dy * p[6] + dth * dth * p[11]
+               + 2.0 * (dx * dy * p[1] + dx * dth * p[2] + dy * dth * p[7]))
         applied = box.update_scalar(-r.g_m, r.d_box, var)
         self.counts["contact_applied" if applied else "contact_gated"] += 1
         return applied
@@ -885,6 +893,7 @@ class Tracker:
             verdict = box.update_contact_velocity(*self._plate_motion(robot, bf, now), cfg, along=not self.sliding)
             self.holding[robot] = verdict != "lost"
             self.counts[f"contact_{verdict}"] += 1
+
 
     def _watch_slide(self, box: "BodyFilter", mount: Mount, zx: float, zy: float, now: float) -> None:
         """The box's fixes along its face, against the prediction: their running mean (over
