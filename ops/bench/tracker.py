@@ -148,7 +148,8 @@ PUSH_FORCE_MEAN_N, PUSH_FORCE_SIGMA_N, PUSH_FORCE_TAU_S = 30.0, 8.0, 1.0  # each
 PUSH_CREEP_M_S, PUSH_CREEP_TAU_S = 0.005, 2.0  # the plate's speed along the face while it sticks, 1σ
 PUSH_SLIDE_RATE_HZ, PUSH_SLIDE_M_S, PUSH_SLIDE_S = 1 / 30, (0.02, 0.05), (1.0, 3.0)  # a plate sliding along
 PUSH_BACKOFF_RATE_HZ, PUSH_BACKOFF_M_S, PUSH_BACKOFF_S = 1 / 45, 0.1, (1.0, 2.0)  # a robot backing off
-PUSH_TURN_TAU_S = 0.3  # a robot's heading follows its plate's direction of travel
+PUSH_SLIDE_TAU_S = 0.5  # how smoothly a slide starts and stops
+PUSH_TURN_TAU_S, PUSH_TURN_MAX_RAD_S = 0.3, 0.3  # a robot's heading follows its plate's direction of travel
 PLATE_PERIOD_S, PLATE_NOISE_N, PLATE_LATENCY_S = 0.5, 0.5, 0.04  # the firmware's 500 ms average, the modem
 PUSH_SECONDS, PUSH_SECONDS_LONG = 60.0, 300.0  # each pushing run (three trackers each: the bench's 30 s)
 
@@ -180,9 +181,10 @@ def simulate_pushing(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_B
     truth = {"box": box}
     forces_true: dict[str, np.ndarray] = {}
     stiffness = TrackerConfig().contact_stiffness_n_m
-    a_f, a_c, a_h = (math.exp(-dt / tau) for tau in (PUSH_FORCE_TAU_S, PUSH_CREEP_TAU_S, PUSH_TURN_TAU_S))
+    a_f, a_c, a_h, a_s = (math.exp(-dt / tau) for tau in (PUSH_FORCE_TAU_S, PUSH_CREEP_TAU_S, PUSH_TURN_TAU_S,
+                                                          PUSH_SLIDE_TAU_S))
     for name, side in (("robot1", -1.0), ("robot2", 1.0)):
-        along, creep, gap, force = side * 1.0, 0.0, 0.0, PUSH_FORCE_MEAN_N
+        along, creep, sliding, gap, force = side * 1.0, 0.0, 0.0, 0.0, PUSH_FORCE_MEAN_N
         slide_until = backoff_until = -1.0
         slide_v = 0.0
         rth = box[0, 2]
@@ -196,7 +198,8 @@ def simulate_pushing(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_B
                 elif rng.random() < PUSH_BACKOFF_RATE_HZ * dt:
                     backoff_until = ti + rng.uniform(*PUSH_BACKOFF_S)
             creep = a_c * creep + rng.normal(0.0, PUSH_CREEP_M_S * math.sqrt(1 - a_c * a_c))
-            along_v = creep + (slide_v if ti < slide_until else 0.0)
+            sliding = a_s * sliding + (1 - a_s) * (slide_v if ti < slide_until else 0.0)  # it starts and stops smoothly
+            along_v = creep + sliding
             if not 0.6 <= side * (along + along_v * dt) <= 1.4:  # the formation keeps its plates on the box
                 along_v = 0.0
             along += along_v * dt
@@ -210,7 +213,8 @@ def simulate_pushing(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_B
             # where the plate's contact point goes along with the box and the face: the heading's aim
             vx, vy, om = box_v[i]
             travel = math.atan2(vy + om * (c * back - s * along) + c * along_v, vx - om * (s * back + c * along) - s * along_v)
-            rth = wrap_angle(rth + (1 - a_h) * wrap_angle(travel - rth))
+            turn = (1 - a_h) * wrap_angle(travel - rth)
+            rth = wrap_angle(rth + max(-PUSH_TURN_MAX_RAD_S * dt, min(PUSH_TURN_MAX_RAD_S * dt, turn)))
             reach = PLATE_MOUNT_X_M - f / stiffness
             pose[i] = (px - reach * math.cos(rth), py - reach * math.sin(rth), rth)
             f_true[i] = f
