@@ -79,7 +79,8 @@ ESTIMATE_FIELDS = ("estimate_robot_pos_rms_m", "estimate_robot_heading_rms_deg",
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seeds", type=int, help="seeds per scenario and law (default 1, --long 20)")
+    p.add_argument("--seeds", type=int,
+                   help="seeds per scenario and law (default 1 and the circle with the best law alone; --long 20)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes (default: the cores)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter for every run")
     p.add_argument("--laws", default=",".join(LAWS), help="laws on the line and the circle (default thesis,best,hybrid)")
@@ -210,7 +211,8 @@ def run(args: argparse.Namespace) -> dict:
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in table:
         groups.setdefault((r["scenario"], r["controller"]), []).append(r)
-    out["laws"] = [_law_row(name, law, rows) for (name, law), rows in groups.items()]
+    order = sorted(groups, key=lambda key: (list(SCENARIOS).index(key[0]), LAWS.index(key[1])))
+    out["laws"] = [_law_row(name, law, groups[(name, law)]) for name, law in order]
     out.update(_flat(groups))
     sensing = [r for r in results if r["scenario"] == "line" and r["controller"] == SENSING_LAW]
     out["sensing"] = [_sensing_row(variant, [r for r in sensing if r["sensing"] == variant])
