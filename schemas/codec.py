@@ -17,6 +17,7 @@ import typing
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+import msgspec
 import orjson
 
 from schemas import load_schema
@@ -233,6 +234,7 @@ class MessageType:
     check: Check
     has_seq: bool
     build: Callable[[dict], Any]  # a checked dict -> the message
+    fast: Callable[[Any], Any] | None  # payload -> the message in one pass (msgspec), or None: see _fast_decoder
 
 
 def _compile_build(cls: type, fields: tuple[_Field, ...], required: frozenset[str]) -> Callable[[dict], Any]:
@@ -258,6 +260,200 @@ def _nested(cls: type, v: dict) -> Any:
     return cls(**{k: v[k] for k in (x.name for x in dataclasses.fields(cls))})
 
 
+# --- one-pass decoding (msgspec) --------------------------------------------------------------
+#
+# msgspec parses and validates in one pass in C: the schema becomes a msgspec.Struct whose
+# field types carry its constraints, and a generated function copies the Struct into the
+# dataclass (a 200-byte pose: ~2 us against ~5 us for orjson, the check and the build). It is a
+# fast path only: what it accepts the schema accepts, with the same values and types; anything
+# it rejects or cannot express goes to the reference path above, which gives the verdict and
+# its reason.
+
+
+class _Inexpressible(Exception):
+    """A schema construct the one-pass decoder does not mirror exactly."""
+
+
+_BOUNDS = {"minimum": "ge", "maximum": "le", "exclusiveMinimum": "gt", "exclusiveMaximum": "lt"}
+_MERE_WORDS = {"description", "title", "$schema", "$id", "$defs"}
+
+
+class _FastGen:
+    """Builds the msgspec type of a schema and the function that turns it into the dataclass."""
+
+    def __init__(self, root: dict) -> None:
+        self.root = root
+        self.n = 0
+        self.namespace: dict[str, Any] = {"new": object.__new__}
+        self.lines: list[str] = []
+
+    def resolve(self, node: dict) -> dict:
+        while "$ref" in node:
+            node = self.root["$defs"][node["$ref"][len("#/$defs/"):]]
+        return node
+
+    def struct(self, node: dict, cls: type, name: str, top: bool = False) -> tuple[type, str]:
+        """A Struct for an object schema ``node`` that becomes a ``cls``; returns it and the name
+        of the generated function building a ``cls`` from it (``top``: from the payload, parsed
+        by ``parse`` in the namespace, which saves a call per message)."""
+        if not dataclasses.is_dataclass(cls) or cls.__dataclass_params__.frozen or hasattr(cls, "__post_init__"):
+            raise _Inexpressible(f"{cls.__name__}: not a plain dataclass")
+        extra = node.get("additionalProperties", True)
+        if extra is not True and extra is not False:
+            raise _Inexpressible(f"{name}: properties beside typed additionalProperties")
+        props, required = node.get("properties", {}), set(node.get("required", ()))
+        if not required <= set(props):
+            raise _Inexpressible(f"{name}: a required field without a property")
+        hints = typing.get_type_hints(cls)
+        by_name = {f.name: f for f in dataclasses.fields(cls)}
+        if not set(by_name) <= set(props):
+            raise _Inexpressible(f"{name}: a field without a property")
+        specs, copies, patterns = [], [], []
+        for prop, sub in props.items():
+            f = by_name.get(prop)
+            nested = _nested_class(hints[prop]) if f is not None else None
+            sub = self.resolve(sub)
+            if "pattern" in sub and "enum" not in sub and sub.get("type") in ("string", ["string", "null"], ["null", "string"]):
+                patterns.append((prop, sub["pattern"]))  # matched in the build below, once per distinct value
+                sub = {k: v for k, v in sub.items() if k != "pattern"}
+            annotation, convert = self.annotation(sub, nested, f"{name}_{prop}")
+            if prop in required or (f is not None and f.default is dataclasses.MISSING
+                                    and f.default_factory is dataclasses.MISSING):
+                specs.append((prop, annotation))  # the dataclass cannot do without it either
+            elif f is not None and f.default_factory is not dataclasses.MISSING:
+                specs.append((prop, annotation, msgspec.field(default_factory=f.default_factory)))
+            else:
+                specs.append((prop, annotation, None if f is None else f.default))
+            if f is not None:
+                copies.append((prop, convert))
+        struct = msgspec.defstruct(name, specs, kw_only=True, forbid_unknown_fields=extra is False, gc=False)
+        self.n += 1
+        fn, self.namespace[f"cls_{self.n}"] = f"build_{self.n}", cls
+        body = [f"def {fn}(payload):", "    s = parse(payload)"] if top else [f"def {fn}(s):"]
+        for prop, pattern in patterns:
+            self.namespace[f"match_{self.n}_{prop}"] = _Matched(pattern)
+            body += [f"    if s.{prop} not in match_{self.n}_{prop}.seen:", f"        match_{self.n}_{prop}(s.{prop})"]
+        body.append(f"    o = new(cls_{self.n})")
+        for prop, convert in copies:
+            if convert is None:
+                body.append(f"    o.{prop} = s.{prop}")
+            else:
+                body += [f"    v = s.{prop}", f"    o.{prop} = None if v is None else {convert}(v)"]
+        self.lines += [*body, "    return o"]
+        return struct, fn
+
+    def annotation(self, node: dict, nested: type | None, name: str) -> tuple[Any, str | None]:
+        """The msgspec type of a property, and the builder its value needs (a nested message)."""
+        node = self.resolve(node)
+        types = node.get("type")
+        names = [types] if isinstance(types, str) else list(types or ())
+        if not names:
+            if set(node) - _MERE_WORDS:
+                raise _Inexpressible(f"{name}: keywords without a type")
+            return Any, None
+        nullable = "null" in names
+        kinds = [n for n in names if n != "null"]
+        if "enum" in node:
+            allowed = node["enum"]
+            strings = tuple(v for v in allowed if isinstance(v, str))
+            if kinds != ["string"] or set(node) - _MERE_WORDS - {"type", "enum"} or len(strings) + allowed.count(None) != len(allowed):
+                raise _Inexpressible(f"{name}: an enum of more than strings")
+            nullable = nullable and None in allowed
+            out: Any = typing.Literal[strings]
+        elif len(kinds) == 1:
+            out, convert = self.one_kind(node, kinds[0], nested, name)
+            return (out | None if nullable else out), convert
+        elif set(kinds) == {"number", "string", "boolean"} and not set(node) - _MERE_WORDS - {"type"}:
+            out = int | float | str | bool
+        else:
+            raise _Inexpressible(f"{name}: type {names}")
+        return (out | None if nullable else out), None
+
+    def one_kind(self, node: dict, kind: str, nested: type | None, name: str) -> tuple[Any, str | None]:
+        meta: dict[str, Any] = {}
+        if kind == "object":
+            if nested is not None:
+                if "properties" not in node:
+                    raise _Inexpressible(f"{name}: a nested message without properties")
+                struct, fn = self.struct(node, nested, name)
+                return struct, fn
+            if "properties" in node or node.get("additionalProperties", True) is False:
+                raise _Inexpressible(f"{name}: an object with properties held as a dict")
+            extra = node.get("additionalProperties", True)
+            value = Any if extra is True else self.annotation(extra, None, f"{name}_value")[0]
+            return dict[str, value], None  # type: ignore[valid-type]
+        if nested is not None:
+            raise _Inexpressible(f"{name}: a nested message that is not an object")
+        if kind in ("number", "integer"):
+            for word, key in _BOUNDS.items():
+                if word in node:
+                    if kind == "integer" and type(node[word]) is not int:
+                        raise _Inexpressible(f"{name}: a fractional bound on an integer")
+                    meta[key] = node[word]
+            if kind == "number":  # an int stays an int, as the reference parser leaves it
+                m = msgspec.Meta(**meta)
+                return (typing.Annotated[int, m] | typing.Annotated[float, m] if meta else int | float), None
+            base: Any = int
+        elif kind == "string":
+            for word, key in (("minLength", "min_length"), ("maxLength", "max_length"), ("pattern", "pattern")):
+                if word in node:
+                    meta[key] = node[word]
+            base = str
+        elif kind == "array":
+            for word, key in (("minItems", "min_length"), ("maxItems", "max_length")):
+                if word in node:
+                    meta[key] = node[word]
+            item = self.annotation(node["items"], None, f"{name}_item")[0] if "items" in node else Any
+            base = list[item]  # type: ignore[valid-type]
+        elif kind == "boolean":
+            base = bool
+        else:
+            raise _Inexpressible(f"{name}: type {kind}")
+        return (typing.Annotated[base, msgspec.Meta(**meta)] if meta else base), None
+
+
+class _Matched:
+    """A pattern check that remembers the short strings it passed: msgspec's own pattern check
+    runs the regex on every message (1.4 us of a pose's 2.8 us), and a field with a pattern
+    holds a name (a robot, a tag) from a small set."""
+
+    MEMO_SIZE, MEMO_LENGTH = 1024, 64
+
+    def __init__(self, pattern: str) -> None:
+        self.rx, self.seen = re.compile(pattern), {None}  # None: a nullable field's null
+
+    def __call__(self, value: str) -> None:
+        if not self.rx.search(value):
+            raise msgspec.ValidationError(f"{value[:40]!r} does not match {self.rx.pattern}")
+        if len(value) <= self.MEMO_LENGTH and len(self.seen) < self.MEMO_SIZE:
+            self.seen.add(value)
+
+
+def _nested_class(hint: Any) -> type | None:
+    """The dataclass a field holds (``ClusterPose | None``), if any; a list of them is not one."""
+    for a in (hint, *typing.get_args(hint)):
+        if isinstance(a, type) and dataclasses.is_dataclass(a):
+            return a
+        if typing.get_origin(a) in (list, dict) and any(_nested_class(x) for x in typing.get_args(a)):
+            raise _Inexpressible(f"{hint}: messages inside a container")
+    return None
+
+
+def _fast_decoder(cls: type, schema: dict) -> Callable[[Any], Any] | None:
+    """``payload -> message`` in one pass, or None where the schema uses what msgspec would
+    check differently (`decode` then takes the reference path only)."""
+    gen = _FastGen(schema)
+    try:
+        if schema.get("type") != "object":
+            raise _Inexpressible("not an object")
+        struct, fn = gen.struct(schema, cls, cls.__name__, top=True)
+    except _Inexpressible:
+        return None
+    exec(compile("\n".join(gen.lines), f"<fast build {cls.__name__}>", "exec"), gen.namespace)
+    gen.namespace["parse"] = msgspec.json.Decoder(struct).decode
+    return gen.namespace[fn]
+
+
 def message(schema_name: str) -> Callable[[type[T]], type[T]]:
     """Class decorator: register a dataclass as the code mirror of ``schema_name``."""
 
@@ -267,7 +463,7 @@ def message(schema_name: str) -> Callable[[type[T]], type[T]]:
         fields = _fields_of(cls, schema)
         cls.__message_type__ = MessageType(  # type: ignore[attr-defined]
             schema_name, cls, fields, compile_schema(schema), "seq" in schema["properties"],
-            _compile_build(cls, fields, frozenset(schema.get("required", ()))),
+            _compile_build(cls, fields, frozenset(schema.get("required", ()))), _fast_decoder(cls, schema),
         )
         _REGISTRY[schema_name] = cls
         return cls
@@ -354,6 +550,16 @@ def decode(msg_cls: type[T], payload: bytes | bytearray | memoryview | str) -> T
     """Parse and check one payload; raises MessageError with the reason."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    fast = type_of(msg_cls).fast
+    if fast is not None:
+        try:
+            return fast(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError):  # the reference path says why
+            pass
+    return _decode_reference(msg_cls, payload)
+
+
+def _decode_reference(msg_cls: type[T], payload: bytes | bytearray | memoryview | str) -> T:
     try:
         d = orjson.loads(payload)
     except orjson.JSONDecodeError:  # not ours to explain: the reference parser says what is wrong
@@ -405,6 +611,18 @@ def decoder(msg_cls: type[T]) -> Callable[[bytes], T]:
     every sample): a payload it accepts takes the short path; anything else goes to `decode`
     itself, which gives the same verdict and says why."""
     mt = type_of(msg_cls)
+    if mt.fast is not None:
+        fast = mt.fast
+
+        def decode_fast(payload: bytes) -> T:
+            if len(payload) > MAX_PAYLOAD_BYTES:
+                return decode(msg_cls, payload)
+            try:
+                return fast(payload)
+            except Exception:
+                pass
+            return _decode_reference(msg_cls, payload)
+        return decode_fast
     loads, check, build = orjson.loads, mt.check, mt.build
 
     def decode_one(payload: bytes) -> T:

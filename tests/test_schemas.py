@@ -9,6 +9,7 @@ import json
 import random
 
 import jsonschema
+import msgspec
 import pytest
 
 import schemas
@@ -197,3 +198,51 @@ def test_encode_of_a_null_or_the_word_null_goes_the_reference_way():
     assert codec.decode(TagFix, codec.encode(fix)) == fix
     with pytest.raises(codec.MessageError):
         codec.encode(dataclasses.replace(fix, hub_time_s=float("nan")))
+
+
+def test_every_stream_type_decodes_in_one_pass():
+    """The bus layer's hot path: a type it cannot mirror exactly takes the reference path,
+    correct but about three times slower per message; no streamed type may fall back."""
+    streamed = [cls for cls in TYPES.values() if codec.type_of(cls).has_seq]
+    assert streamed
+    assert [cls.__name__ for cls in streamed if codec.type_of(cls).fast is None] == []
+
+
+@pytest.mark.parametrize("example", EXAMPLES, ids=lambda e: f"{type(e).__name__}")
+def test_one_pass_decoder_agrees_with_the_reference(example):
+    """What a subscriber's decoder accepts, the compiled check accepts, with the same values;
+    what it rejects, it rejects with the reference's reason. Twice over, so that the second round
+    meets the patterns' memory of the strings the first one passed."""
+    cls = type(example)
+    decode = codec.decoder(cls)
+    base = json.loads(codec.encode(example, 7))
+    payloads = [json.dumps(_mutations(base, random.Random(f"one pass {cls.SCHEMA} {i}"))).encode() for i in range(300)]
+    for payload in payloads + payloads:
+        try:
+            reference = codec.from_dict(cls, codec._loads(payload.decode()))
+        except codec.MessageError as exc:
+            reference = str(exc)
+        try:
+            ours = decode(payload)
+        except codec.MessageError as exc:
+            ours = str(exc)
+        assert ours == reference, payload
+        if not isinstance(ours, str):  # the same types too: an integer stays one, as it came
+            assert codec.encode(ours) == codec.encode(reference), payload
+
+
+def test_a_pattern_remembers_only_short_strings_it_passed_and_only_so_many():
+    decode = codec.decoder(Pose2D)
+    good = codec.encode(EXAMPLES[2], 1)
+    body = f'"body":"{EXAMPLES[2].body}"'.encode()
+    assert decode(good).body == decode(good).body == EXAMPLES[2].body
+    with pytest.raises(codec.MessageError, match=r"\$.body: 'robot 1' does not match"):
+        decode(good.replace(body, b'"body":"robot 1"'))
+    matched = codec._Matched("^r[r0-9]*$")
+    with pytest.raises(msgspec.ValidationError):
+        matched("x")
+    matched("r" * (codec._Matched.MEMO_LENGTH + 1))
+    for i in range(codec._Matched.MEMO_SIZE + 10):
+        matched(f"r{i}")
+    assert "x" not in matched.seen and "r" * (codec._Matched.MEMO_LENGTH + 1) not in matched.seen
+    assert "r0" in matched.seen and len(matched.seen) == codec._Matched.MEMO_SIZE

@@ -413,12 +413,16 @@ class Node:
         prefix_len = len(self.settings.prefix) + 1
         decode = codec.decoder(msg_cls)
 
+        def reject(key: str, payload: bytes, exc: codec.MessageError) -> None:
+            self.count("rejected")
+            if payload:  # an empty one (a DELETE) is counted, not worth a word
+                self.throttled.warning(f"reject:{key}", f"rejected a message on {key}: {exc}")
+
         def check(key: str, payload: bytes) -> M | None:
             try:
                 return decode(payload)
             except codec.MessageError as exc:
-                self.count("rejected")
-                self.throttled.warning(f"reject:{key}", f"rejected a message on {key}: {exc}")
+                reject(key, payload, exc)
                 return None
 
         def call(msg: M, key: str, stamp: str | None) -> None:  # under the lock; `guarded` inline, as it runs per message
@@ -442,29 +446,47 @@ class Node:
         self._receipts.append(received)
         lock, stop_event, deferred_work = self.lock, self.stop_event, self._deferred
 
-        def on_sample(sample: zenoh.Sample) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:  # `check` and `call` inline: this runs per message
             received[0] += 1
             key = fixed_key or str(sample.key_expr)
-            if sample.kind != put_kind:
-                self.count("rejected")
-                return
+            # A DELETE carries no payload, which no schema accepts: the check rejects it
+            # without asking zenoh for the sample's kind on every message.
             payload = sample.payload.to_bytes()
+            try:
+                msg = decode(payload)  # before taking the lock: garbage never waits for it
+            except codec.MessageError as exc:
+                reject(key, payload, exc)
+                return
             stamp = str(sample.timestamp) if stamped and sample.timestamp is not None else None
-            if not deferred:
-                msg = check(key, payload)  # before taking the lock: garbage never waits for it
-                if msg is None:
-                    return
             with lock:
                 if stop_event.is_set():
                     self.count("dropped")
-                elif deferred:
-                    self.defer(lambda: handle_deferred(key, payload, stamp))
-                else:
-                    if deferred_work:
-                        self.run_deferred()
-                    call(msg, key, stamp)
+                    return
+                if deferred_work:
+                    self.run_deferred()
+                try:
+                    if stamped:
+                        handler(msg, key[prefix_len:], stamp)
+                    else:
+                        handler(msg, key[prefix_len:])
+                except Exception as exc:
+                    self._failed(f"handler for {key}", exc)
 
-        self._declared.append(self._session().declare_subscriber(full_key, on_sample))
+        def on_sample_deferred(sample: zenoh.Sample) -> None:
+            received[0] += 1
+            if sample.kind != put_kind:
+                self.count("rejected")
+                return
+            key = fixed_key or str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            stamp = str(sample.timestamp) if stamped and sample.timestamp is not None else None
+            with lock:
+                if stop_event.is_set():
+                    self.count("dropped")
+                else:
+                    self.defer(lambda: handle_deferred(key, payload, stamp))
+
+        self._declared.append(self._session().declare_subscriber(full_key, on_sample_deferred if deferred else on_sample))
 
     def queryable(
         self,
