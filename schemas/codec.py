@@ -590,20 +590,19 @@ def encoder(msg_cls: type) -> Callable[[Any, int | None], bytes]:
     if not mt.has_seq or any(f.nested is not None for f in mt.fields):
         return encode
     items = ", ".join(f"{f.name!r}: {'seq' if f.name == 'seq' else 'msg.' + f.name}" for f in mt.fields)
-    namespace: dict[str, Any] = {}
-    exec(compile(f"def as_dict(msg, seq):\n    return {{{items}}}", f"<as_dict {msg_cls.__name__}>", "exec"), namespace)
-    as_dict, dumps = namespace["as_dict"], orjson.dumps
-
-    def encode_one(msg: Any, seq: int | None) -> bytes:
-        if seq is not None:
-            try:
-                fast = dumps(as_dict(msg, seq))
-                if b"null" not in fast:
-                    return fast
-            except (orjson.JSONEncodeError, TypeError):
-                pass
-        return encode(msg, seq)
-    return encode_one
+    # one generated function, no call inside it but orjson's: the publisher's cost per message
+    # decides whether zenoh gets to batch a flood at all
+    namespace: dict[str, Any] = {"dumps": orjson.dumps, "encode": encode, "JSONEncodeError": orjson.JSONEncodeError}
+    exec(compile(f"""def encode_one(msg, seq):
+    if seq is not None:
+        try:
+            fast = dumps({{{items}}})
+        except (JSONEncodeError, TypeError):
+            return encode(msg, seq)
+        if b"null" not in fast:
+            return fast
+    return encode(msg, seq)""", f"<encode {msg_cls.__name__}>", "exec"), namespace)
+    return namespace["encode_one"]
 
 
 def decoder(msg_cls: type[T]) -> Callable[[bytes], T]:

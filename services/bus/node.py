@@ -15,6 +15,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import gc
+import itertools
 import logging
 import math
 import os
@@ -95,23 +96,23 @@ class Publisher(Generic[M]):
         self._numbered = codec.type_of(msg_cls).has_seq
         self._encode = codec.encoder(msg_cls)
         self._id = zpub.id  # a getter into zenoh on every call: read once
-        self._seq = 0
+        self._next_seq = itertools.count().__next__  # atomic under the GIL, and no lock to take per message
+        self._seq = 0  # the next seq, as far as `Node.counters` needs it (a racing put may lag it by one)
         self._failed = 0  # puts that raised: `Node.counters` counts _seq - _failed as published
-        self._seq_lock = threading.Lock()
+        self._failed_lock = threading.Lock()
 
     def put(self, msg: M) -> int:
         """Send ``msg``; returns the sequence number it went out with (the message's own
         ``seq`` is replaced, so gaps seen by a subscriber always mean loss)."""
-        with self._seq_lock:
-            seq = self._seq
-            self._seq += 1
+        seq = self._next_seq()
+        self._seq = seq + 1
         # The source info names this publisher (session and entity), so a subscriber tells two
         # publishers of one key apart and counts each one's sequence on its own.
         try:
             self._zpub.put(self._encode(msg, seq if self._numbered else None),
                            source_info=zenoh.SourceInfo(self._id, seq))
         except BaseException:
-            with self._seq_lock:
+            with self._failed_lock:
                 self._failed += 1
             raise
         return seq
