@@ -162,6 +162,7 @@ class Controller:
         self._fenced: str | None = None  # why the geofence stopped the cluster, until a new path
         self._task = task.TaskMachine()
         self._waypoints: list[tuple[float, float] | None] = [None, None]  # approach: each robot's next waypoint
+        self._contacts: tuple[float, float] | None = None  # moving contact points: each slot's lever while pushing
         self.mode = "idle"
         self.reason = "no path"
         if path is not None:
@@ -204,6 +205,7 @@ class Controller:
         self._crosstrack_i.reset()
         self._fenced = None
         self._task.reset()
+        self._contacts = None
 
     # --- the tick ---------------------------------------------------------------------------------
 
@@ -364,25 +366,43 @@ class Controller:
         turn the selected requests into rate-limited commands."""
         p = self._params
         bx, by, bth = box.x_m, box.y_m, box.theta_rad
-        desired = laws.formation_from_box(bx, by, bth, p.formation_r_m, p.formation_d_m)
-        slots = inverse_position(desired)
-        errors, head_errors = _slot_errors(slots, bth, r1, r2)
+        lever1 = laws.lever_arm(r1.x_m, r1.y_m, bx, by, bth)
+        lever2 = laws.lever_arm(r2.x_m, r2.y_m, bx, by, bth)
+        moving = self._moving_contacts()
+        if moving:
+            band = self._contact_band()
+            if self._formed:  # in formation while on the contact line, within the band, square enough
+                errors, head_errors = _contact_errors(box, r1, r2, (lever1, lever2), band, p.formation_r_m,
+                                                      p.formation_exit_m)
+            else:  # into formation only at the slots being approached (hysteresis)
+                targets = self._contacts if self._contacts is not None and self._task.state != "approach" else \
+                    (-p.formation_d_m, p.formation_d_m)
+                errors, head_errors = _slot_errors(
+                    inverse_position(laws.formation_from_contacts(bx, by, bth, p.formation_r_m, *targets)), bth, r1, r2)
+        else:
+            desired = laws.formation_from_box(bx, by, bth, p.formation_r_m, p.formation_d_m)
+            slots = inverse_position(desired)
+            errors, head_errors = _slot_errors(slots, bth, r1, r2)
         formed = self._choose_mode(errors, head_errors)
         state = self._task.step(now_s, task.TaskView(formed, (f_meas[0], f_meas[1]), False), self._task_limits())
         if state == "aborted":
             return self._halt(now_s, "stopped", self._task.reason, measured, measured_rates, f_meas, point)
         pushing = formed and state in ("engage", "transport")  # engaging drives the push law into the box
-        lever1 = laws.lever_arm(r1.x_m, r1.y_m, bx, by, bth)
-        lever2 = laws.lever_arm(r2.x_m, r2.y_m, bx, by, bth)
+        if moving:
+            contacts = self._contact_slots(pushing, state, (lever1, lever2), band, point.curvature_1_m, dt)
+            desired = laws.formation_from_contacts(bx, by, bth, p.formation_r_m, *contacts)
+            slots = inverse_position(desired)
         v_ref = max(0.0, 0.5 * (self._v_prev[0] + self._v_prev[1]))  # what the box is being pushed at
         theta_d, psi, omega_cmd, torque = self._line_control(point, dt, pushing, bth, box_omega, v_ref, lever1, lever2)
         f_des = laws.allocate_forces(torque, p.force_nominal_n, lever1, lever2, p.force_min_n, p.force_max_n, p.lever_min_m)
 
         if pushing and p.law == "hybrid":
-            loops, requests, selection = self._hybrid_push(desired, measured, bth, omega_cmd, f_des, f_meas, dt, r1, r2)
+            loops, requests, selection = self._hybrid_push(desired, measured, bth, omega_cmd, f_des, f_meas, dt, r1, r2,
+                                                           box_omega)
         else:
             if pushing:
-                motions = self._push_motions(desired, measured, bth, omega_cmd if p.law == "best" else box_omega, v_ref, r1, r2)
+                motions = self._push_motions(desired, measured, bth, omega_cmd if p.law == "best" else box_omega, v_ref, r1, r2,
+                                             box_omega)
                 v_force = self._force_loop(f_des, f_meas, omega_cmd, lever1, lever2, dt)
                 selection = laws.PUSHING
             else:
@@ -414,6 +434,60 @@ class Controller:
             lever_m=(lever1, lever2), force_desired_n=f_des, force_measured_n=(f_meas[0], f_meas[1]),
             integrators=self._integrators(), task_state=state,
         )
+
+    def _moving_contacts(self) -> bool:
+        """Whether the slots move (laws.py's contact points that move): not for the thesis law."""
+        return self._params.contact_points == "moving" and self._params.law != "thesis"
+
+    def _contact_band(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        p = self._params
+        return laws.contact_band(p.box_length_m / 2.0, p.contact_margin_m, p.contact_separation_m)
+
+    def _contact_slots(self, pushing: bool, state: str, levers: tuple[float, float],
+                       band: tuple[tuple[float, float], tuple[float, float]], curvature_1_m: float,
+                       dt: float) -> tuple[float, float]:
+        """The slots' levers this tick. The task's approach: at ±d. Pushing: they start where the
+        robots touch and slide toward the levers the turn prefers, never more than
+        contact_lead_m from the robots; re-forming (a robot left its band): at the preferred levers."""
+        p = self._params
+        if not pushing:
+            if state == "approach" or self._contacts is None:
+                self._contacts = None
+                return -p.formation_d_m, p.formation_d_m
+            self._contacts = self._preferred_contacts(band, curvature_1_m)  # re-forming: where the turn wants them
+            return self._contacts
+        if self._contacts is None:
+            self._contacts = (laws.clamp(levers[0], *band[0]), laws.clamp(levers[1], *band[1]))
+        preferred = self._preferred_contacts(band, curvature_1_m)
+        self._contacts = tuple(
+            laws.slide_contact(self._contacts[k], levers[k], preferred[k], band[k], p.contact_slide_m_s, p.contact_lead_m, dt)
+            for k in (0, 1))
+        return self._contacts
+
+    def _preferred_contacts(self, band: tuple[tuple[float, float], tuple[float, float]],
+                            curvature_1_m: float) -> tuple[float, float]:
+        p = self._params
+        shift = laws.turn_shift(curvature_1_m, p.formation_r_m, p.formation_d_m, p.crab_max_rad, p.contact_shift_max_m)
+        return laws.preferred_contacts(p.formation_d_m, shift, band)
+
+    def _slots_centre_lever(self) -> float:
+        """The slots' centre along the box (0 for fixed slots at ±d)."""
+        if not self._moving_contacts() or self._contacts is None:
+            return 0.0
+        return 0.5 * (self._contacts[0] + self._contacts[1])
+
+    def _steering_windows(self, desired: ClusterVars, omega: float,
+                          v_push: float) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Each pusher's steering window off the box normal, (centre, half-width): around the
+        crab angle that keeps its slot while the box turns at ω; ±push_heading_max_rad around
+        the normal with fixed contact points."""
+        p = self._params
+        if not self._moving_contacts():
+            return (0.0, p.push_heading_max_rad), (0.0, p.push_heading_max_rad)
+        lc = self._slots_centre_lever()
+        return tuple(laws.steering_window(laws.crab_angle(p.formation_r_m, omega, v_push - lever * omega, p.crab_max_rad),
+                                          p.push_heading_max_rad, p.crab_max_rad)
+                     for lever in (lc - desired.d, lc + desired.d))
 
     def _task_limits(self) -> task.TaskLimits:
         p = self._params
@@ -473,9 +547,13 @@ class Controller:
             theta_d, psi = laws.best_line_heading(point.bearing_rad, point.crosstrack_m + contribution, p.lookahead_m, p.psi_max_rad)
             omega_ref = point.curvature_1_m * v_ref if p.curvature_ff else 0.0
             torque = laws.best_torque(theta_d, bth, omega_ref, box_omega, p.k_h, p.k_omega)
-            lever = max(abs(lever1), abs(lever2), p.lever_min_m)
-            turn_max = min(p.yaw_rate_max_rad_s, (p.v_fwd_m_s - p.push_v_min_m_s) / lever)
-            omega_cmd = laws.turn_rate_command(theta_d, bth, omega_ref, p.k_yaw, turn_max)
+            slack = p.v_fwd_m_s - p.push_v_min_m_s
+            if self._moving_contacts():  # each way, the robot that slows is the one on the turn's inside
+                right = min(p.yaw_rate_max_rad_s, slack / max(-lever1, p.lever_min_m))
+                left = min(p.yaw_rate_max_rad_s, slack / max(lever2, p.lever_min_m))
+            else:
+                right = left = min(p.yaw_rate_max_rad_s, slack / max(abs(lever1), abs(lever2), p.lever_min_m))
+            omega_cmd = laws.clamp(laws.turn_rate_command(theta_d, bth, omega_ref, p.k_yaw, p.yaw_rate_max_rad_s), -right, left)
         else:
             theta_d, psi = laws.thesis_line_heading(point.bearing_rad, point.crosstrack_m, p.k_ct, p.psi_max_rad)
             omega_cmd = 0.0
@@ -484,41 +562,50 @@ class Controller:
 
     def _push_motions(
         self, desired: ClusterVars, measured: ClusterVars, bth: float, w_ff: float, v_ref: float,
-        r1: PoseInput, r2: PoseInput,
+        r1: PoseInput, r2: PoseInput, box_omega: float,
     ) -> list[laws.RobotMotion]:
         """The position loop while pushing: cluster errors → cluster velocities → J⁻¹ → each
         robot's heading and ω, the formation moving with the box."""
-        cmd = self._push_cluster_rates(desired, measured, bth, w_ff, v_ref)
+        cmd = self._push_cluster_rates(desired, measured, bth, w_ff, v_ref, box_omega)
         self._closing = [True, True]  # if the formation breaks, start from lined-up
-        return self._drive_pushers(measured, cmd, bth, w_ff, r1, r2)
+        windows = self._steering_windows(desired, box_omega, max(v_ref, self._params.v_fwd_m_s))
+        return self._drive_pushers(measured, cmd, bth, w_ff, r1, r2, windows)
 
-    def _push_cluster_rates(self, desired: ClusterVars, measured: ClusterVars, bth: float, w_ff: float, v_ref: float) -> ClusterVars:
+    def _push_cluster_rates(self, desired: ClusterVars, measured: ClusterVars, bth: float, w_ff: float, v_ref: float,
+                            box_omega: float) -> ClusterVars:
         """The cluster position loop's rates while pushing (global frame): the formation moving
         with the box, and only the errors along the box fed back."""
         p = self._params
         c, s = math.cos(bth), math.sin(bth)
         # the formation moves with the box: centre velocity V·n̂ + ω × (c − b) = V·n̂ − r·ω·â
         v_push = max(v_ref, p.v_fwd_m_s)
-        ff = ClusterVars(v_push * c + p.formation_r_m * w_ff * s, v_push * s - p.formation_r_m * w_ff * c, w_ff, 0.0, 0.0, 0.0)
+        # with moving contacts, V·n̂ − l_c·ω·n̂ − r·ω_O·â: the slots' centre l_c along the box, and the
+        # box's own turn ω_O carrying them sideways (the command's ω is the turn asked for, noisier)
+        w_side = box_omega if self._moving_contacts() else w_ff
+        v_c = v_push - self._slots_centre_lever() * w_ff
+        ff = ClusterVars(v_c * c + p.formation_r_m * w_side * s, v_c * s - p.formation_r_m * w_side * c, w_ff, 0.0, 0.0, 0.0)
         return laws.cluster_velocity_command(desired, measured, ff, p.k_cluster_xy, p.k_cluster_theta, p.k_cluster_d, (-s, c),
                                              p.slot_deadband_m)
 
     def _drive_pushers(self, measured: ClusterVars, cmd: ClusterVars, bth: float, omega_ff: float,
-                       r1: PoseInput, r2: PoseInput) -> list[laws.RobotMotion]:
-        """Cluster rates → J⁻¹ → each pusher's (v, ω), steering within its cone around the box normal."""
+                       r1: PoseInput, r2: PoseInput,
+                       windows: tuple[tuple[float, float], tuple[float, float]]) -> list[laws.RobotMotion]:
+        """Cluster rates → J⁻¹ → each pusher's (v, ω), steering within its cone around the box
+        normal turned by its crab angle."""
         p = self._params
         vx1, vy1, vx2, vy2 = laws.robot_velocities(measured, cmd)
         return [
             laws.drive_velocity(
                 vx, vy, pose.theta_rad, bth, p.k_heading, p.omega_max_rad_s, p.speed_threshold_m_s, p.v_max_m_s,
-                reverse=False, clamp_center_rad=bth, clamp_rad=p.push_heading_max_rad, omega_ff=omega_ff,
+                reverse=False, clamp_center_rad=bth + window[0], clamp_rad=window[1], omega_ff=omega_ff,
             )
-            for (vx, vy), pose in (((vx1, vy1), r1), ((vx2, vy2), r2))
+            for (vx, vy), pose, window in (((vx1, vy1), r1, windows[0]), ((vx2, vy2), r2, windows[1]))
         ]
 
     def _hybrid_push(
         self, desired: ClusterVars, measured: ClusterVars, bth: float, omega_cmd: float,
         f_des: tuple[float, float], f_meas: tuple[float, ...], dt: float, r1: PoseInput, r2: PoseInput,
+        box_omega: float,
     ) -> tuple[tuple[laws.LoopOutputs, laws.LoopOutputs], list[tuple[float, float]], laws.Selection]:
         """The hybrid law while pushing: both loops' cluster rates in the box frame, blended by
         the selection S, then J⁻¹ → every robot's v and ω from both. Each loop alone (S = 0, and
@@ -526,7 +613,8 @@ class Controller:
         p = self._params
         # the push reference is V_fwd, not the last command: fed back through the push axis, that
         # would hold any speed the robots reached
-        position = laws.rates_in_box_frame(self._push_cluster_rates(desired, measured, bth, omega_cmd, p.v_fwd_m_s), bth)
+        position = laws.rates_in_box_frame(self._push_cluster_rates(desired, measured, bth, omega_cmd, p.v_fwd_m_s, box_omega),
+                                           bth)
         c, s = math.cos(bth), math.sin(bth)
         # the push axis's own position error (the cluster r behind the box centre: in contact), and
         # the box's turn about its centre seen at the cluster's, l_c along the box from it
@@ -534,7 +622,9 @@ class Controller:
         centre_lever = -(measured.x - desired.x) * s + (measured.y - desired.y) * c
         position = position._replace(x=position.x + p.k_cluster_xy * e_push - centre_lever * omega_cmd)
         trims = self._force_trims(f_des, f_meas, dt)
-        v_f, w_f = laws.force_cluster_rates(p.v_fwd_m_s, omega_cmd, trims[0], trims[1], measured.d, centre_lever)
+        v_f, w_f = laws.force_cluster_rates(p.v_fwd_m_s, omega_cmd, trims[0], trims[1], measured.d,
+                                            centre_lever + self._slots_centre_lever())
+        windows = self._steering_windows(desired, box_omega, p.v_fwd_m_s)
         selection = laws.HybridSelection(p.hybrid_s_push, p.hybrid_s_turn)
         motions = {}
         for name, choice in (("hybrid", selection), ("position", laws.HybridSelection(0.0, 0.0)),
@@ -543,8 +633,8 @@ class Controller:
             vx1, vy1, vx2, vy2 = laws.robot_velocities(measured, rates)
             motions[name] = [
                 laws.pusher_motion(vx, vy, pose.theta_rad, bth, rates.theta, p.k_heading, p.omega_max_rad_s,
-                                   p.speed_threshold_m_s, p.v_max_m_s, p.push_heading_max_rad)
-                for (vx, vy), pose in (((vx1, vy1), r1), ((vx2, vy2), r2))
+                                   p.speed_threshold_m_s, p.v_max_m_s, window[1], window[0])
+                for (vx, vy), pose, window in (((vx1, vy1), r1, windows[0]), ((vx2, vy2), r2, windows[1]))
             ]
         self._closing = [True, True]  # if the formation breaks, start from lined-up
         loops = tuple(laws.LoopOutputs(pm.v_m_s, pm.omega_rad_s, fm.v_m_s, fm.omega_rad_s)
@@ -655,6 +745,19 @@ class Controller:
         phase = "closing in" if self._closing[worst] else "lining up"
         return (f"approaching: robot{worst + 1} {phase}, {errors[worst]:.2f} m from its slot, "
                 f"{math.degrees(head_errors[worst]):.0f}° off the box heading")
+
+
+def _contact_errors(
+    box: PoseInput, r1: PoseInput, r2: PoseInput, levers: tuple[float, float],
+    band: tuple[tuple[float, float], tuple[float, float]], r_m: float, exit_m: float,
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """With moving contact points: each robot's distance from the box's contact line combined
+    with how far it lies outside its band (m), and its heading's from the box's (rad, ≥ 0)."""
+    c, s = math.cos(box.theta_rad), math.sin(box.theta_rad)
+    errors = tuple(laws.contact_error((pose.x_m - box.x_m) * c + (pose.y_m - box.y_m) * s, levers[k], r_m, band[k], exit_m)
+                   for k, pose in enumerate((r1, r2)))
+    head_errors = (abs(wrap_angle(box.theta_rad - r1.theta_rad)), abs(wrap_angle(box.theta_rad - r2.theta_rad)))
+    return errors, head_errors
 
 
 def _slot_errors(

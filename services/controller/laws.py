@@ -45,6 +45,91 @@ def lever_arm(x: float, y: float, box_x: float, box_y: float, box_theta: float) 
     return -(x - box_x) * math.sin(box_theta) + (y - box_y) * math.cos(box_theta)
 
 
+# --- contact points that move (thesis §5.1: "altering the robots' contact positions") ------------
+#
+# Beyond the thesis's fixed slots at ±d, each robot's contact point is a lever l_i along the
+# box's back face that the controller chooses (`ControllerParams.contact_points = "moving"`):
+#
+# * a safe band: |l_i| ≤ L/2 − margin (the plate stays on the face), robot 1 right of robot 2
+#   with l2 − l1 ≥ s_min (the separation guard's distance and a margin);
+# * the slot follows where the robot touches: never more than a lead from the robot's own lever,
+#   and within that it slides toward the preferred lever at a slow rate, so that a shift along
+#   the face is a planned slide while pushing; only the distance from the face, the heading and
+#   leaving the band count as formation errors (a robot out of its band re-forms, at the
+#   preferred levers);
+# * the preferred levers come from the turn: a box turning at ω about a point 1/|κ| to its side
+#   carries a robot r behind its face sideways at r·|ω|, so the robot keeps its contact only by
+#   heading off the box normal by its crab angle α_i = atan(r/(1/|κ| + λ_i)), λ_i its lever toward
+#   the turn's outside: the inner robot needs the most. Within ±α_max that needs
+#   λ_in ≥ r/tan α_max − 1/|κ|, so the pair shifts outward by max(0, r/tan α_max − 1/|κ| + d)
+#   (at most a limit), which also gives the inner robot more speed: v_i = V − l_i·ω.
+
+
+def formation_from_contacts(box_x: float, box_y: float, box_theta: float, r_m: float, lever1_m: float,
+                            lever2_m: float) -> ClusterVars:
+    """Desired cluster for contact levers l1 < l2 (`formation_from_box` is l1 = −d, l2 = +d): the
+    centre r_m behind the box centre along its normal and (l1 + l2)/2 along its face, d =
+    (l2 − l1)/2, θc = the box heading, φ1 = φ2 = 0."""
+    lc = 0.5 * (lever1_m + lever2_m)
+    c, s = math.cos(box_theta), math.sin(box_theta)
+    return ClusterVars(box_x - r_m * c - lc * s, box_y - r_m * s + lc * c, box_theta, 0.5 * (lever2_m - lever1_m), 0.0, 0.0)
+
+
+def contact_band(half_length_m: float, margin_m: float, separation_m: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Each robot's band of levers, ((lo1, hi1), (lo2, hi2)): on the face within ``margin_m`` of
+    its ends, and room for the other robot ``separation_m`` away on its own side."""
+    edge = half_length_m - margin_m
+    return (-edge, edge - separation_m), (-edge + separation_m, edge)
+
+
+def turn_shift(curvature_1_m: float, r_m: float, d_m: float, crab_max_rad: float, shift_max_m: float) -> float:
+    """How far the pair's contacts shift along the face toward the turn's outside (signed lever,
+    + toward the box's left end) so that the inner robot's crab angle atan(r/(1/|κ| + λ_in))
+    stays within ``crab_max_rad``: max(0, r/tan α_max − 1/|κ| + d), at most ``shift_max_m``. A
+    left turn (κ > 0) has its outside on the right (−), a right turn on the left (+)."""
+    if curvature_1_m == 0.0 or crab_max_rad <= 0.0:
+        return 0.0
+    need = r_m / math.tan(crab_max_rad) - 1.0 / abs(curvature_1_m) + d_m
+    return -math.copysign(clamp(need, 0.0, shift_max_m), curvature_1_m)
+
+
+def preferred_contacts(d_m: float, shift_m: float, band: tuple[tuple[float, float], tuple[float, float]]) -> tuple[float, float]:
+    """The levers the slots slide toward: ∓d plus the turn's shift, each within its band."""
+    return clamp(-d_m + shift_m, *band[0]), clamp(d_m + shift_m, *band[1])
+
+
+def slide_contact(slot_m: float, lever_m: float, preferred_m: float, band: tuple[float, float], slide_m_s: float,
+                 lead_m: float, dt_s: float) -> float:
+    """One robot's slot lever after ``dt_s``: toward ``preferred_m`` at ``slide_m_s``, then kept
+    within ``lead_m`` of where the robot touches (``lever_m``: the slot follows it) and within
+    its band."""
+    slot = rate_limit(slot_m, preferred_m, slide_m_s * dt_s)
+    return clamp(clamp(slot, lever_m - lead_m, lever_m + lead_m), *band)
+
+
+def crab_angle(r_m: float, omega_rad_s: float, v_forward_m_s: float, crab_max_rad: float) -> float:
+    """The heading off the box normal that keeps a robot r_m behind the box face on its contact
+    while the box turns at ω: its contact point moves at (v, −r·ω) in (normal, face) axes, so
+    α = atan2(−r·ω, v), limited to ±crab_max_rad (v at least 1 cm/s)."""
+    return clamp(math.atan2(-r_m * omega_rad_s, max(v_forward_m_s, 0.01)), -crab_max_rad, crab_max_rad)
+
+
+def steering_window(crab_rad: float, cone_rad: float, limit_rad: float) -> tuple[float, float]:
+    """The headings (off the box normal) a pusher may steer within, as (centre, half-width): the
+    cone ±cone_rad around its crab angle, cut to ±limit_rad (the plate's turn)."""
+    limit = max(limit_rad, cone_rad)
+    lo, hi = max(crab_rad - cone_rad, -limit), min(crab_rad + cone_rad, limit)
+    return 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+
+def contact_error(normal_m: float, lever_m: float, r_m: float, band: tuple[float, float], exit_m: float) -> float:
+    """What counts as out of formation for a moving contact, m: the distance from the contact
+    line r_m behind the box centre (``normal_m`` the robot's coordinate along the box normal
+    from the box centre); a lever outside its band counts as ``exit_m`` plus how far outside."""
+    outside = max(band[0] - lever_m, 0.0, lever_m - band[1])
+    return exit_m + outside if outside > 0.0 else abs(normal_m + r_m)
+
+
 # --- cluster position loop (Fig. 2.3, A.3 heading blocks) --------------------------------------
 
 
@@ -451,13 +536,14 @@ def hybrid_cluster_rates(position_box: ClusterVars, force_push_m_s: float, force
 
 
 def pusher_motion(vx: float, vy: float, theta: float, box_theta: float, omega_ff: float, k_heading: float, omega_max: float,
-                  threshold_m_s: float, v_max: float, cone_rad: float) -> RobotMotion:
+                  threshold_m_s: float, v_max: float, cone_rad: float, cone_centre_rad: float = 0.0) -> RobotMotion:
     """A pusher's (v, ω) for a desired velocity (vx, vy): v = its component along the box normal,
     v = vx·cos θ_B + vy·sin θ_B, which is what pushes; the part along the box only steers it,
     ω = ω_ff + k·(target − θ) toward the velocity's direction, kept within ±cone_rad of the
     normal (driven at full speed, that part would also push, and a slow inner robot steering to
-    keep its slot would turn the box)."""
+    keep its slot would turn the box); with moving contact points the cone is centred
+    ``cone_centre_rad`` off the normal (`steering_window`)."""
     motion = drive_velocity(vx, vy, theta, box_theta, k_heading, omega_max, threshold_m_s, v_max, reverse=False,
-                            clamp_center_rad=box_theta, clamp_rad=cone_rad, omega_ff=omega_ff)
+                            clamp_center_rad=box_theta + cone_centre_rad, clamp_rad=cone_rad, omega_ff=omega_ff)
     v = clamp(vx * math.cos(box_theta) + vy * math.sin(box_theta), -v_max, v_max)
     return RobotMotion(v, motion.omega_rad_s, motion.heading_target_rad)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 LAWS = ("thesis", "best", "hybrid")
+CONTACT_POINTS = ("fixed", "moving")
 P3AT_V_MAX_M_S = 0.7  # Pioneer 3-AT manual
 P3AT_OMEGA_MAX_RAD_S = math.radians(140.0)
 
@@ -52,6 +53,19 @@ class ControllerParams:
     formation_tol_m: float = 0.25  # approaching → pushing when every robot is this close to its slot
     formation_heading_tol_rad: float = 0.35  # ... and this well aligned with the box
     formation_exit_m: float = 0.7  # pushing → approaching when a robot strays this far (hysteresis)
+
+    # contact points along the box face (laws.py, "contact points that move"; the best and hybrid
+    # laws — the thesis law keeps its fixed slots): fixed at ±formation_d_m, or moving — each slot
+    # follows where its robot touches within a safe band and slides toward levers chosen from the
+    # turn, and only the distance from the face, the band and the heading count as formation errors
+    contact_points: str = "moving"
+    contact_margin_m: float = 0.25  # a slot's centre stays this far from the box's ends (plate 0.28 wide)
+    contact_separation_m: float = 1.2  # slots at least this far apart along the face (min_separation_m + margin)
+    contact_slide_m_s: float = 0.03  # a slot slides toward its preferred lever at most this fast
+    contact_lead_m: float = 0.2  # ... and stays within this of its robot's own lever
+    crab_max_rad: float = 0.12  # a pusher heads at most this far off the box normal to keep its contact
+    # while the box turns (the plate mount turns ±15°); its steering cone is centred there
+    contact_shift_max_m: float = 0.3  # the turn shifts the pair's slots toward its outside at most this far
 
     # the task (services.controller.task): the approach round the box, engage, disengage
     box_length_m: float = 4.0  # the box the approach goes round (sim.physics geometry)
@@ -153,6 +167,13 @@ class ControllerParams:
                 problems.append(f"formation_tol_m {self.formation_tol_m:g} must be below formation_exit_m {self.formation_exit_m:g}")
             if self.contact_lost_n >= self.contact_n:
                 problems.append(f"contact_lost_n {self.contact_lost_n:g} N must be below contact_n {self.contact_n:g} N")
+            if self.contact_separation_m < self.min_separation_m:
+                problems.append(f"contact_separation_m {self.contact_separation_m:g} must be at least "
+                                f"min_separation_m {self.min_separation_m:g}")
+            if self.box_length_m / 2.0 - self.contact_margin_m < self.contact_separation_m / 2.0:
+                problems.append(f"no room on the face: box_length_m/2 − contact_margin_m = "
+                                f"{self.box_length_m / 2.0 - self.contact_margin_m:g} m must be at least "
+                                f"contact_separation_m/2 = {self.contact_separation_m / 2.0:g} m")
             if self.push_v_min_m_s > self.v_fwd_m_s:
                 problems.append(f"push_v_min_m_s {self.push_v_min_m_s:g} exceeds v_fwd_m_s {self.v_fwd_m_s:g}")
             if self.v_fwd_m_s > self.v_max_m_s:
@@ -189,6 +210,12 @@ _NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
     "formation_tol_m": (0.0, 2.0, True),
     "formation_heading_tol_rad": (0.0, math.pi, True),
     "formation_exit_m": (0.0, 5.0, True),
+    "contact_margin_m": (0.0, 2.0, False),
+    "contact_separation_m": (0.3, 4.0, False),
+    "contact_slide_m_s": (0.0, 0.5, False),
+    "contact_lead_m": (0.0, 2.0, False),
+    "crab_max_rad": (0.0, math.radians(15.0), False),
+    "contact_shift_max_m": (0.0, 2.0, False),
     "box_length_m": (0.2, 10.0, False),
     "box_depth_m": (0.01, 2.0, False),
     "approach_clearance_m": (0.3, 3.0, False),
@@ -235,6 +262,10 @@ def _coerce(name: str, value: Any) -> Any:
         if value not in LAWS:
             raise ParamError(f"law must be one of {', '.join(LAWS)}, got {value!r}")
         return value
+    if name == "contact_points":
+        if value not in CONTACT_POINTS:
+            raise ParamError(f"contact_points must be one of {', '.join(CONTACT_POINTS)}, got {value!r}")
+        return value
     if name == "curvature_ff":
         if not isinstance(value, bool):
             raise ParamError(f"curvature_ff must be true or false, got {value!r}")
@@ -250,4 +281,4 @@ def _coerce(name: str, value: Any) -> Any:
     return value
 
 
-assert set(_NUMBER_RANGES) | {"law", "curvature_ff"} == set(_SPECS), "every parameter needs a range"
+assert set(_NUMBER_RANGES) | {"law", "contact_points", "curvature_ff"} == set(_SPECS), "every parameter needs a range"

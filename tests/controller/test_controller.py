@@ -9,6 +9,7 @@ import math
 import pytest
 
 from schemas.messages import Path
+from services.controller import laws
 from services.controller.controller import Controller, ControllerInputs, ForceInput, PoseInput
 from services.controller.kinematics import inverse_position
 from services.controller.laws import formation_from_box
@@ -67,7 +68,10 @@ def test_experiment_one_pushing_turns_the_box_toward_the_line(law):
 
 
 def test_hybrid_law_takes_both_robots_v_and_omega_from_both_loops():
-    ctl = Controller(ControllerParams(law="hybrid"), LINE)
+    # fixed slots: the box here stands still while the law turns it, and moving contacts feed the
+    # formation sideways with the box's own turn, which sends robot 2's loops' headings to opposite
+    # edges of its steering cone, where no blend lies between them
+    ctl = Controller(ControllerParams(law="hybrid", contact_points="fixed"), LINE)
     out = run(ctl, 0.0, 3.0, box=(-5.0, -7.5, 0.2))[-1]  # right of the line and turned a little left
     p = ctl.params
     assert out.mode == "pushing" and out.law == "hybrid"
@@ -108,7 +112,7 @@ def test_rate_limit_bounds_every_change_of_v(law):
 
 
 def test_approaching_until_the_robots_are_in_their_slots():
-    ctl = Controller(ControllerParams(), LINE)
+    ctl = Controller(ControllerParams(contact_points="fixed"), LINE)
     out = run(ctl, 0.0, 1.0, offset=(-1.0, 0.0))[-1]  # both 1 m behind their slots
     assert out.mode == "approaching" and "from its slot" in out.reason
     assert out.selection.v == 0.0
@@ -120,6 +124,50 @@ def test_approaching_until_the_robots_are_in_their_slots():
     assert out.mode == "pushing"
     out = run(ctl, 1.7, 0.2, offset=(0.0, 0.8))[-1]  # 0.8 m off: re-form
     assert out.mode == "approaching"
+
+
+@pytest.mark.parametrize("law", ["best", "hybrid"])
+def test_moving_contacts_keep_pushing_while_the_robots_slide_along_the_face_within_its_band(law):
+    ctl = Controller(ControllerParams(law=law), LINE)
+    out = run(ctl, 0.0, 1.0, offset=(-1.0, 0.0))[-1]  # the task's approach: to the slots at ±d
+    assert out.mode == "approaching"
+    assert out.desired.d == pytest.approx(ctl.params.formation_d_m)
+    assert run(ctl, 1.0, 0.5)[-1].mode == "pushing"
+    # 0.72 m toward robot 1's end: past formation_exit_m from a fixed slot, inside the band
+    out = run(ctl, 1.5, 0.5, offset=(0.0, -0.72))[-1]
+    assert out.mode == "pushing"
+    assert out.lever_m == pytest.approx((-1.72, 0.28))
+    slots = inverse_position(out.desired)  # the slots follow the robots, within contact_lead_m
+    assert abs(slots.y1 - (-8.5 - 0.72)) <= ctl.params.contact_lead_m + 1e-9
+    # robot 1's plate past the band (within 0.25 m of the box's end): the formation breaks
+    out = run(ctl, 2.0, 0.2, offset=(0.0, -0.8))[-1]
+    assert out.mode == "approaching"
+    assert out.desired.d == pytest.approx(ctl.params.formation_d_m)  # re-forming at the preferred levers (±d on a line)
+
+
+@pytest.mark.parametrize("contact_points", ["fixed", "moving"])
+def test_the_thesis_law_keeps_its_fixed_slots(contact_points):
+    ctl = Controller(ControllerParams(law="thesis", contact_points=contact_points), LINE)
+    assert run(ctl, 0.0, 0.5)[-1].mode == "pushing"
+    out = run(ctl, 0.5, 0.2, offset=(0.0, -0.72))[-1]
+    assert out.mode == "approaching"
+    assert out.desired == pytest.approx(formation_from_box(-5.0, -7.5, 0.0, ctl.params.formation_r_m, ctl.params.formation_d_m))
+
+
+def test_moving_contacts_slide_toward_the_turns_preferred_levers_on_a_circle():
+    # clockwise circle of radius 2.5 m about the origin, the box at its top heading +x
+    circle = Path(t=0.0, kind="circle", center=[0.0, 0.0], radius_m=2.5, clockwise=True)
+    ctl = Controller(ControllerParams(), circle)
+    outs = run(ctl, 0.0, 5.0, box=(0.0, 2.5, 0.0))
+    p = ctl.params
+    assert all(o.mode == "pushing" for o in outs)
+    slots = inverse_position(outs[-1].desired)
+    levers = (laws.lever_arm(slots.x1, slots.y1, 0.0, 2.5, 0.0), laws.lever_arm(slots.x2, slots.y2, 0.0, 2.5, 0.0))
+    # toward the turn's outside (left, +) at contact_slide_m_s, never more than contact_lead_m ahead of the robots
+    assert levers[0] > -p.formation_d_m and levers[1] > p.formation_d_m
+    assert levers[0] + p.formation_d_m <= min(p.contact_lead_m, p.contact_slide_m_s * 5.0) + 1e-9
+    # the turn's right-hand limit comes from robot 1, the inner robot: (V_fwd − v_min)/|l1|
+    assert outs[-1].lever_m[0] == pytest.approx(-p.formation_d_m)
 
 
 @pytest.mark.parametrize("law", LAWS)  # every law goes through the same limits and stops

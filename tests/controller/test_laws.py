@@ -231,3 +231,69 @@ def test_a_pusher_pushes_at_its_velocitys_component_along_the_box_normal_and_ste
     # a request along the box alone does not push: it turns the robot (within the cone)
     m = laws.pusher_motion(0.0, 0.3, 0.0, 0.0, 0.0, 2.0, 1.2, 0.02, 0.6, 0.12)
     assert m.v_m_s == pytest.approx(0.0) and m.omega_rad_s == pytest.approx(2.0 * 0.12)
+
+
+# --- contact points that move ------------------------------------------------------------------
+
+
+def test_formation_from_contacts_is_formation_from_box_at_minus_and_plus_d_and_shifts_along_the_face():
+    assert laws.formation_from_contacts(-5.0, -7.5, 0.3, R, -D, D) == pytest.approx(laws.formation_from_box(-5.0, -7.5, 0.3, R, D))
+    c = laws.formation_from_contacts(0.0, 0.0, math.pi / 2, R, -0.2, 1.4)  # pushing +y: + levers lie toward −x
+    assert (c.x, c.y, c.d) == pytest.approx((-0.6, -R, 0.8))
+    slots = inverse_position(c)
+    assert laws.lever_arm(slots.x1, slots.y1, 0.0, 0.0, math.pi / 2) == pytest.approx(-0.2)
+    assert laws.lever_arm(slots.x2, slots.y2, 0.0, 0.0, math.pi / 2) == pytest.approx(1.4)
+
+
+def test_contact_band_keeps_the_plates_on_the_face_and_the_robots_apart():
+    (lo1, hi1), (lo2, hi2) = laws.contact_band(2.0, 0.25, 1.2)
+    assert (lo1, hi1, lo2, hi2) == pytest.approx((-1.75, 0.55, -0.55, 1.75))
+
+
+def test_turn_shift_puts_the_inner_robot_where_its_crab_angle_is_the_limit():
+    alpha = 0.12
+    radius = 2.5 / 0.8  # a turn loose enough that the shift is not clamped
+    shift = laws.turn_shift(-1.0 / radius, R, D, alpha, 5.0)  # turning right: outside on the left (+)
+    inner = -D + shift  # robot 1's lever, toward the turn's outside
+    assert shift > 0 and math.atan(R / (radius + inner)) == pytest.approx(alpha)
+    assert laws.turn_shift(1.0 / radius, R, D, alpha, 5.0) == pytest.approx(-shift)  # left turn: mirrored
+    assert laws.turn_shift(-0.4, R, D, alpha, 0.3) == pytest.approx(0.3)  # clamped
+    assert laws.turn_shift(0.0, R, D, alpha, 0.3) == 0.0  # straight: none
+    assert laws.turn_shift(-0.01, R, D, alpha, 0.3) == 0.0  # a wide turn needs none (crab within the limit)
+
+
+def test_preferred_contacts_shift_both_and_stay_in_their_bands():
+    band = laws.contact_band(2.0, 0.25, 1.2)
+    assert laws.preferred_contacts(D, 0.3, band) == pytest.approx((-0.7, 1.3))
+    assert laws.preferred_contacts(D, 1.0, band) == pytest.approx((0.0, 1.75))  # robot 2 held at the box's end
+
+
+def test_slide_contact_moves_at_the_slide_rate_follows_the_robot_and_keeps_to_its_band():
+    band = (-1.75, 0.55)
+    assert laws.slide_contact(-1.0, -1.0, -0.7, band, 0.03, 0.2, 1.0) == pytest.approx(-0.97)  # slides 3 cm/s
+    assert laws.slide_contact(-1.0, -1.0, -1.0, band, 0.03, 0.2, 1.0) == pytest.approx(-1.0)
+    assert laws.slide_contact(-1.0, -1.5, -0.7, band, 0.03, 0.2, 1.0) == pytest.approx(-1.3)  # within 0.2 m of the robot
+    assert laws.slide_contact(-1.7, -2.1, -0.7, band, 0.03, 0.2, 1.0) == pytest.approx(-1.75)  # never off the band
+
+
+def test_crab_angle_keeps_pace_with_the_face_moving_sideways():
+    # a box turning right (ω < 0) carries a robot r behind it to the left at r·|ω|
+    assert laws.crab_angle(R, -0.08, 0.12, 1.0) == pytest.approx(math.atan2(R * 0.08, 0.12))
+    assert laws.crab_angle(R, 0.08, 0.12, 1.0) == pytest.approx(-math.atan2(R * 0.08, 0.12))
+    assert laws.crab_angle(R, -0.08, 0.12, 0.12) == pytest.approx(0.12)  # limited
+    assert laws.crab_angle(R, 0.0, 0.2, 0.12) == 0.0
+
+
+def test_steering_window_is_the_cone_round_the_crab_angle_cut_to_the_limit():
+    assert laws.steering_window(0.0, 0.12, 0.12) == pytest.approx((0.0, 0.12))  # fixed contacts' cone
+    centre, half = laws.steering_window(0.1, 0.12, 0.12)
+    assert (centre - half, centre + half) == pytest.approx((-0.02, 0.12))
+    centre, half = laws.steering_window(-0.05, 0.12, 0.3)
+    assert (centre - half, centre + half) == pytest.approx((-0.17, 0.07))
+
+
+def test_contact_error_counts_the_distance_from_the_face_and_leaving_the_band():
+    band = (-1.75, 0.55)
+    assert laws.contact_error(-R - 0.05, -1.2, R, band, 0.7) == pytest.approx(0.05)  # anywhere in the band
+    assert laws.contact_error(-R, -1.2, R, band, 0.7) == 0.0
+    assert laws.contact_error(-R, -1.8, R, band, 0.7) == pytest.approx(0.75)  # out of it: past the exit

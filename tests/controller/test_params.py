@@ -33,6 +33,10 @@ def test_defaults_are_valid_and_within_the_pioneer_limits():
     ({"formation_tol_m": 1.0}, "formation_exit_m"),
     ({"v_fwd_m_s": 0.65, "v_max_m_s": 0.6}, "exceeds v_max_m_s"),
     ({"pose_stale_s": 0.0}, "pose_stale_s"),
+    ({"contact_points": "sliding"}, "contact_points must be one of fixed, moving"),
+    ({"contact_separation_m": 0.8}, "must be at least min_separation_m"),
+    ({"contact_margin_m": 1.5}, "no room on the face"),
+    ({"crab_max_rad": 0.5}, "crab_max_rad = 0.5 is outside"),  # the plate mount turns ±15°
 ])
 def test_bad_values_are_rejected_with_the_reason(values, reason):
     p = ControllerParams()
