@@ -20,9 +20,9 @@ truth. No per-seed tuning: every run uses the same parameters (the controller's 
 `--set` overrides for all of them; a scenario file's own task settings, fetch's back-off, stay).
 
 Default: one seed of the line with every law, the circle with the best law and the line's
-sensing variants (under 30 s on 2 cores); `--long` 20 seeds of every scenario, the thesis's
-experiments with every law and the others with `--beyond-laws` (default the best law), and
-prints its wall time. The runs go to parallel processes, one per core, each single-threaded, so
+sensing variants (7 runs); `--long` 20 seeds of every scenario, the thesis's experiments with
+every law and the others with `--beyond-laws` (default the best law): 260 runs; it prints its
+wall time. The runs go to parallel processes, one per core, each single-threaded, so
 each run's CPU-time real-time factor is one core's. `--noise-free` runs the same with exact UWB
 fixes (no noise, outliers, bias or dropouts; the 12 Hz rate and the hub's latency stay): what a
 law could do with perfect tags, to tell control from sensing; no targets then. Each finished run
@@ -312,14 +312,17 @@ LAW_TARGETS = (
     ("fetch_approach_s", "fetch", "approach_s", "worst", 30.0),
     ("fetch_collisions", "fetch", "collisions", "sum", 0.0),
 )
-# issue 21's, for the line with everything fused, and with odometry (BasicX reported beside it)
+# issue 21's: the line's with odometry (the better of the two variants that have it; BasicX's
+# reported beside them), the poses' with everything fused
+ODOMETRY = ("uwb_odometry", "uwb_contact_odometry")
+FUSED = ("uwb_contact_odometry",)
 SENSING_TARGETS = (
-    ("line_rms_settled_m_mean_odometry", "uwb_contact_odometry", "rms_settled_m_mean", 0.05),
-    ("line_rms_settled_m_worst_odometry", "uwb_contact_odometry", "rms_settled_m_worst", 0.06),
-    ("robot_pos_rms_m", "uwb_contact_odometry", "robot_pos_rms_m", 0.02),
-    ("robot_heading_rms_deg", "uwb_contact_odometry", "robot_heading_rms_deg", 1.5),
-    ("box_pos_rms_m", "uwb_contact_odometry", "box_pos_rms_m", 0.035),
-    ("box_heading_rms_deg", "uwb_contact_odometry", "box_heading_rms_deg", 0.8),
+    ("line_rms_settled_m_mean_odometry", ODOMETRY, "rms_settled_m_mean", 0.05),
+    ("line_rms_settled_m_worst_odometry", ODOMETRY, "rms_settled_m_worst", 0.06),
+    ("robot_pos_rms_m", FUSED, "robot_pos_rms_m", 0.02),
+    ("robot_heading_rms_deg", FUSED, "robot_heading_rms_deg", 1.5),
+    ("box_pos_rms_m", FUSED, "box_pos_rms_m", 0.035),
+    ("box_heading_rms_deg", FUSED, "box_heading_rms_deg", 0.8),
 )
 REALTIME_TARGETS = {"realtime_factor": 50.0, "realtime_factor_to_world": 0.5}  # issue 17
 
@@ -348,10 +351,11 @@ def targets(groups: dict[tuple[str, str], list[dict]], sensing: list[dict], out:
     if heavy:
         share, law, value = max(heavy)
         rows.append({"target": "heavy_completed", "goal": "all", "by": law, "value": value, "met": share == 1.0})
-    by_variant = {row["sensing"]: row for row in sensing}
-    for target, variant, figure, goal in SENSING_TARGETS:
-        if variant in by_variant:
-            value = by_variant[variant][figure]
+    for target, variants, figure, goal in SENSING_TARGETS:
+        candidates = [(math.inf if row[figure] is None else row[figure], row["sensing"], row[figure])
+                      for row in sensing if row["sensing"] in variants]
+        if candidates:
+            _key, variant, value = min(candidates)
             rows.append({"target": target, "goal": f"≤ {goal:g}", "by": variant, "value": value,
                          "met": _at_most(goal)(value)})
     rtf_min, to_world = out["realtime_factor_cpu_min"], out["realtime_factor_to_world_mean"]

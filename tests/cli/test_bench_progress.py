@@ -87,7 +87,19 @@ def test_a_target_is_met_by_the_best_of_the_laws_and_says_no_when_none_meets_it(
         ("heavy", "best"): _runs("heavy", "best", 19) + _runs("heavy", "best", 1, completed=False),
     }
     out = experiments._flat(groups) | {"realtime_factor_cpu_min": 60.0, "realtime_factor_to_world_mean": 0.45}
-    rows = {row["target"]: row for row in experiments.targets(groups, [], out)}
+    def variant(name, rms_worst, box_pos):
+        return {"sensing": name, "rms_settled_m_mean": 0.04, "rms_settled_m_worst": rms_worst, "robot_pos_rms_m": 0.03,
+                "robot_heading_rms_deg": 1.0, "box_pos_rms_m": box_pos, "box_heading_rms_deg": 0.5}
+
+    sensing = [variant("uwb", 0.01, 0.01), variant("uwb_odometry", 0.055, 0.06),
+               variant("uwb_contact_odometry", 0.07, 0.03)]
+    rows = {row["target"]: row for row in experiments.targets(groups, sensing, out)}
+    # the line's with odometry: the better variant that has it (BasicX's better figure is not it)
+    assert rows["line_rms_settled_m_worst_odometry"] == {
+        "target": "line_rms_settled_m_worst_odometry", "goal": "≤ 0.06", "by": "uwb_odometry", "value": 0.055,
+        "met": True}
+    assert rows["box_pos_rms_m"]["by"] == "uwb_contact_odometry" and rows["box_pos_rms_m"]["met"]
+    assert not rows["robot_pos_rms_m"]["met"]  # 0.03 > 0.02
     assert rows["circle_reforming_s"] == {"target": "circle_reforming_s", "goal": "≤ 2", "by": "hybrid",
                                           "value": 1.5, "met": True}
     assert rows["circle_formation_breaks_per_20_runs"]["value"] == 0 and rows["circle_formation_breaks_per_20_runs"]["met"]
