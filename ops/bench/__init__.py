@@ -13,7 +13,7 @@ import time
 
 BENCHMARKS = {
     "bus": ("ops.bench.bus", "typed JSON bus layer vs bare zenoh: latency at 100 Hz, flat-out rate"),
-    "experiments": ("ops.bench.experiments", "experiments 1 and 2 headless over seeds, thesis vs best law, real-time factor"),
+    "experiments": ("ops.bench.experiments", "the scenarios headless over seeds for every law, sensing variants, real-time factor"),
     "sim_live": ("ops.bench.sim_live", "an experiment live through the bus vs headless in-process"),
     "pipeline": ("ops.bench.pipeline", "hub line -> uwb -> controller -> radio -> frame, end to end, vs bare zenoh over 3 hops"),
     "tracker": ("ops.bench.tracker", "uwb filters vs raw tag midpoints on simulated runs: pose/heading RMS, update cost"),
