@@ -7,8 +7,8 @@ dropped) and hands each, under the node lock, to `UwbCore`; what comes back is p
 few milliseconds later, or before the next input, with the tag's own filter update —
 `uwb/tag/<tag>/raw` and `uwb/tag/<tag>/est`, at the fix rate. Commands on
 `cmd/<robot>` feed the robots' motion models, and their odometry on `odom/<robot>` (ARIA
-links only) moves them between fixes; the plates' `force/<robot>` tie the box to the robots
-while both push (unless `UWB_CONTACT=off`). A 10 Hz tick publishes coasting estimates and
+links only) moves them between fixes; with `UWB_CONTACT=on` the plates' `force/<robot>` tie
+the box to the robots while both push. A 10 Hz tick publishes coasting estimates and
 poses for tags and bodies without fresh fixes; the status (link connected or not, line counts
 by rejection reason, bodies, reference-tag errors) is gathered when asked for. This file holds no
 parsing or filtering logic and never lets a bad line or message stop the service.
@@ -91,8 +91,8 @@ class UwbConfig:
             bounds=bounds,
             bodies=bodies,
             tracker=tracker,
-            contact=env_choice(env, "UWB_CONTACT", ("off", "on"), "on",
-                doc="while both plates feel force, tie the box's pose and motion to the robots' (`force/<robot>`); `off`: UWB alone")
+            contact=env_choice(env, "UWB_CONTACT", ("off", "on"), "off",
+                doc="`on`: while both plates feel force, tie the box's pose and motion to the robots' (`force/<robot>`)")
             == "on",
         )
 

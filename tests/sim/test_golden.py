@@ -3,7 +3,8 @@ faster (issue 17: the tag filter on floats, the loop's own costs): a change mean
 things up must not move a single figure. Recorded on 2026-12-17 from commit b1f9336; a change
 that means to alter the run records them anew, saying why in its commit. The travel, work,
 contact and collision figures were added on 2026-12-17 from the same runs (reading them moved
-none of the others)."""
+none of the others). The best law's line was recorded anew on 2026-12-17 after its contact
+points began to move along the box (services/controller, `contact_points`)."""
 
 from __future__ import annotations
 
@@ -14,16 +15,16 @@ from sim.scenario import builtin
 
 GOLDEN = {
     ("line", "best", 1): {
-        "completed": True, "controller": "best", "done_at_s": 55.817, "duration_s": 56.825, "final_mode": "done",
-        "final_reason": "the box passed the end of the path", "force_tracking_rms_n": 11.0681, "formation_breaks": 0,
-        "geofence_stop_s": None, "laps": None, "left_workspace": False, "max_force_n": 33.34,
-        "max_force_true_n": 35.4, "outside_workspace_max_m": 0.0, "pushing_from_s": 0.0, "radio_rejected": 0,
-        "reforming_s": 0.0, "rms_crosstrack_m": 0.9193, "rms_crosstrack_measured_m": 0.9099,
-        "rms_crosstrack_settled_m": 0.0674, "scenario": "line", "seed": 1, "settle_time_s": 16.7,
-        "stopped_after_push_s": 0.0, "tracker_gated": 83,
-        "collisions_robot_box": 0, "collisions_robot_robot": 0, "robot1_travel_m": 11.561, "robot2_travel_m": 11.817,
-        "box_travel_m": 11.715, "plate_work_j": 595.1, "chassis_work_j": 54.4, "max_crosstrack_captured_m": 0.2948,
-        "force_tracking_rms_pushing_n": 10.813, "contact_lost": 2,
+        "completed": True, "controller": "best", "done_at_s": 54.517, "duration_s": 55.525, "final_mode": "done",
+        "final_reason": "the box passed the end of the path", "force_tracking_rms_n": 10.9357, "formation_breaks": 0,
+        "geofence_stop_s": None, "laps": None, "left_workspace": False, "max_force_n": 34.78,
+        "max_force_true_n": 52.4, "outside_workspace_max_m": 0.0, "pushing_from_s": 0.0, "radio_rejected": 0,
+        "reforming_s": 0.0, "rms_crosstrack_m": 0.9225, "rms_crosstrack_measured_m": 0.9131,
+        "rms_crosstrack_settled_m": 0.0612, "scenario": "line", "seed": 1, "settle_time_s": 16.5,
+        "stopped_after_push_s": 0.0, "tracker_gated": 81,
+        "collisions_robot_box": 0, "collisions_robot_robot": 0, "robot1_travel_m": 11.702, "robot2_travel_m": 11.59,
+        "box_travel_m": 11.626, "plate_work_j": 593.1, "chassis_work_j": 47.4, "max_crosstrack_captured_m": 0.295,
+        "force_tracking_rms_pushing_n": 10.616, "contact_lost": 2,
     },
     ("circle", "thesis", 1): {
         "completed": True, "controller": "thesis", "done_at_s": None, "duration_s": 150.0, "final_mode": "pushing",

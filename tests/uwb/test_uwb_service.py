@@ -341,7 +341,7 @@ def test_good_settings_are_read():
     assert cfg.frame.apply(10.0, 0.0)[:2] == pytest.approx((-6.5, -9.5 + 3.048))
     assert cfg.tracker.robot_tau_s == 0.4 and cfg.tracker.gate_sigma == 5.0
     assert cfg.bodies.robots == ("robot1",) and cfg.serial_url == "socket://127.0.0.1:5117"
-    assert cfg.contact and not UwbConfig.from_env({"UWB_CONTACT": "off"}).contact  # contact by default
+    assert not cfg.contact and UwbConfig.from_env({"UWB_CONTACT": "on"}).contact  # opt-in: see docs/services/uwb.md
 
 
 @pytest.mark.parametrize("env,variable", [BAD_SETTINGS[1], BAD_SETTINGS[7]])
