@@ -323,8 +323,11 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
         times["heal_to_router3_ok_s"] = time.monotonic() - t_heal
 
         # 2. the controller dies: the radio's TTL stops the robots; started again, it resumes.
+        # It dies while its commands reach the robots: just after a heal the routers re-link
+        # one by one, and once the radio went 4.8 s without a command meanwhile (CI, loaded).
         controller = projects[2].container("controller")
         time.sleep(2.0)
+        radio.first_after(time.monotonic(), moving=True, timeout_s=30)
         t_kill = time.monotonic()
         docker.run(["docker", "kill", controller], timeout=60)
         times["controller_kill_to_stop_s"] = radio.first_after(t_kill, moving=False, timeout_s=10)
