@@ -30,7 +30,7 @@ SCENE_SCHEMA = Path(__file__).parent / "data" / "foxglove.SceneUpdate.json"
 POSE_IN_FRAME_SCHEMA = Path(__file__).parents[1] / "data" / "foxglove" / "foxglove.PoseInFrame.json"
 RCVBUF = 4096
 CROWD = 20
-CROWD_ATTEMPTS = 3
+CROWD_ATTEMPTS = 10  # 0.5 s apart: Foxglove itself reconnects until it gets through
 POSE_HZ = 12.0
 STALL_S = 10.0  # the stalled client reads nothing this long, then reads on while the run goes on
 
@@ -158,7 +158,7 @@ class Clients:
     def _crowd_connect(self):
         """Connects as Foxglove does: a connection the bridge refused or dropped is tried again
         (twenty at once on a 2-core machine lose one at times: the server closes before its HTTP
-        reply, and once in CI one was refused)."""
+        reply; in CI one was refused, and once three times in a row)."""
         for attempt in range(CROWD_ATTEMPTS):
             try:
                 return open_client(self.url, self.ca, open_timeout=30.0)
