@@ -2,8 +2,9 @@
 another process while the control path runs, through a real router and the real recorder.
 
 The control path is a bus-layer publisher on `cmd/robot1` (the controller's identity) at 50 Hz
-and a bus-layer subscriber (the radio's), both in this process; a command's latency is its
-receipt against its `t`. The flood process (the uwb identity, which may write the key) first
+and a bus-layer subscriber (the radio's), both in this process, which runs at the CPU priority
+those two services run at (services/bus/priority.py), as does the router; a command's latency
+is its receipt against its `t`. The flood process (the uwb identity, which may write the key) first
 measures the bus layer's capacity — one bus-layer publisher flat out, BLOCK, into a bus-layer
 subscriber through the router — then floods `uwb/tag/FLOOD/raw` with valid TagFix payloads at
 each multiple of it, with the key's own QoS (drop, data_low), for a few seconds. Figures: the
@@ -11,7 +12,7 @@ command latency p99 of the quiet run measured first (the baseline) and under eac
 (target ≤ 2×), the recovery time after each flood (until every command of the next second is
 back within 2× the quiet p99; target ≤ 1 s), the longest command gap, the rate each flood
 reached, and the recorder's counted loss: on the flooded key (shed by design) and on the lab's
-own keys (target 0).
+own keys (target 0), per key.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from ops.launcher import Stack, free_port
 from schemas import codec
 from schemas.messages import ServiceStatus, TagFix, VelocityCommand
 from services.bus import BusSettings, Node
+from services.bus.priority import use_realtime_priority
 from services.bus.qos import Qos, key_qos
 
 LEVELS = (2, 5, 10)
@@ -94,6 +96,7 @@ class ControlPath:
     """Commands at CMD_HZ from a controller-identity Node to a radio-identity Node."""
 
     def __init__(self, stack: Stack) -> None:
+        self.cpu = use_realtime_priority()  # as the controller and the radio run
         self.sender = Node("bench-controller", stack.client_settings("controller"), announce=False, handle_signals=False,
                            connect_timeout_s=5).__enter__()
         self.receiver = Node("bench-radio", stack.client_settings("radio"), announce=False, handle_signals=False,
@@ -160,7 +163,8 @@ def run(args: argparse.Namespace) -> dict:
             stack.wait_alive(["recorder"], timeout_s=20)
             env = {**stack.child_env({"LAB_IDENTITY": "uwb"}), "PYTHONUNBUFFERED": "1"}
             flood = subprocess.Popen([sys.executable, "-m", "ops.bench.overload", "flood"], env=env, text=True,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     start_new_session=True)  # a process of its own, as the lab's are
             assert flood.stdout is not None and flood.stdin is not None
             if flood.stdout.readline().strip() != "ready":
                 raise RuntimeError("the flood process did not start")
@@ -197,6 +201,7 @@ def run(args: argparse.Namespace) -> dict:
             path.stop.set()
             time.sleep(0.3)
             lost = _recorder_gaps(path.receiver)
+            cpu = path.cpu
         finally:
             if path is not None:
                 path.close()
@@ -220,6 +225,8 @@ def run(args: argparse.Namespace) -> dict:
         "worst_recovery_s": max((lv["recovery_s"] if lv["recovery_s"] is not None else float("inf")) for lv in levels),
         "recorder_lost_flood": flood_lost,
         "recorder_lost_lab_keys": own_lost,
+        "recorder_lost_by_key": {k: n for k, n in sorted(lost.items()) if n},
+        "control_path_cpu": cpu,
     }
     result["targets_met"] = {
         "p99_within_2x": bool(result["worst_p99_to_quiet"] <= P99_TARGET),

@@ -35,6 +35,7 @@ import services
 from schemas import codec
 from schemas.messages import ServiceStatus
 from services.bus.alarm import Alarm
+from services.bus.priority import use_realtime_priority, wants_realtime
 from services.bus.qos import Qos, key_qos
 from services.bus.ratekeeper import Ratekeeper
 from services.bus.settings import BusSettings, env_log_level, exit_on_bad_settings
@@ -656,7 +657,11 @@ def run_service(
                     "anyone who reaches the router can drive the robots")
     if liveness.health_file is not None:  # a restarted service is not healthy until it answers again
         HealthFile(liveness.health_file).write(False, f"{name}: starting")
+    cpu = use_realtime_priority() if wants_realtime(name) else "default"
     with Node(name, bus, config=config, liveness=liveness) as node:
+        node.detail["cpu"] = cpu
+        if cpu.startswith("default ("):
+            node.log.warning("CPU priority: %s; a busy computer can delay its commands", cpu)
         serve(node, config)  # type: ignore[arg-type]
     return 0
 

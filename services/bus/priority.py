@@ -1,0 +1,42 @@
+"""CPU priority: the processes a command, a pose or an e-stop passes through run at a real-time
+priority, so that whatever else wants the CPU (a flood, a recording, a plot) cannot hold a
+command in a run queue.
+
+On two cores a telemetry flood, the router forwarding it and the recorder taking it want three;
+at the default priority the command path then waits its turn for up to ~100 ms, with
+real-time round robin under 1 ms (docs/benchmarks.md#overload). Round robin at a low real-time
+priority, so kernel interrupt threads (priority 50) still come first and the kernel's real-time
+throttling (5 % of each core left to the rest) bounds what a runaway loop could take.
+
+Needs CAP_SYS_NICE (root, or compose's ``cap_add: [SYS_NICE]``); without it the service runs
+at the default priority and says so in its status.
+"""
+
+from __future__ import annotations
+
+import os
+
+# The motion path: every hop of a command (controller -> router -> radio), of the poses and
+# forces it is computed from, and of an e-stop.
+REALTIME_SERVICES = frozenset({"router", "uwb", "force", "controller", "radio"})
+REALTIME_PRIORITY = 10
+
+
+def wants_realtime(service: str) -> bool:
+    return service in REALTIME_SERVICES
+
+
+def use_realtime_priority() -> str:
+    """Real-time round robin for every thread of this process (those started later inherit it).
+    Returns what the process runs at, for its status."""
+    if not hasattr(os, "sched_setscheduler") or not os.path.isdir("/proc/self/task"):
+        return "default (no real-time scheduling on this system)"
+    param = os.sched_param(REALTIME_PRIORITY)
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_RR, param)
+        except ProcessLookupError:
+            continue  # a thread that ended meanwhile
+        except PermissionError:
+            return "default (real-time priority needs CAP_SYS_NICE)"
+    return f"real-time (round robin, priority {REALTIME_PRIORITY})"
