@@ -240,7 +240,8 @@ class Controller:
             return self._halt(now_s, "stopped", reason, measured, measured_rates, f_meas)
         if self._tracker is None:
             return self._halt(now_s, "idle", "no path", measured, measured_rates, f_meas)
-        point = self._tracker.update(box.x_m, box.y_m, p.lookahead_m) if box_ok and not self._tracker.done else None
+        turn_in = p.turn_in_radius_m if p.law != "thesis" else 0.0
+        point = self._tracker.update(box.x_m, box.y_m, p.lookahead_m, turn_in) if box_ok and not self._tracker.done else None
         if self._tracker.done:
             self._task.finish_path(self._task_limits())
         if self._task.state in ("done", "aborted"):

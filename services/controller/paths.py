@@ -11,7 +11,10 @@ Polylines: segment i runs from point i to point i+1; crosstrack and bearing are 
 infinite line through the current segment (the thesis's line controller). The tracker advances
 to the next segment when the box passes the end of the current one (its projection goes beyond
 the segment's end point) and reports `done` when it passes the end of the last one; done is
-latched. Circles (centre, radius, direction) are closed: the closest point on the circle gives
+latched. With a turn-in radius R it advances at each corner R·sin(|Δφ|/2) early (Δφ the corner's
+turn): a box that cannot turn on the spot starts its turn there and, turning at radius R,
+crosses the corner's bisector halfway round, as far inside the corner as it then runs past the
+next segment's line, R·(1 − cos(Δφ/2)) each way, instead of overshooting by R. Circles (centre, radius, direction) are closed: the closest point on the circle gives
 the tangent bearing in the direction of travel, and they are never done.
 
 Pure geometry: no I/O, no clock. Validation raises `PathError` with the reason, never returns a
@@ -163,20 +166,22 @@ class PathTracker:
         self.done = False
         self._radial = (1.0, 0.0)  # last radial direction, for a box exactly at a circle's centre
 
-    def update(self, x: float, y: float, lookahead_m: float) -> PathPoint:
-        """The path at box centre (x, y); may advance the segment or latch done."""
+    def update(self, x: float, y: float, lookahead_m: float, turn_in_radius_m: float = 0.0) -> PathPoint:
+        """The path at box centre (x, y); may advance the segment (at a corner R·sin(|Δφ|/2)
+        early for a turn-in radius R) or latch done."""
         if isinstance(self.path, Circle):
             return self._circle(x, y, lookahead_m)
-        return self._polyline(x, y, lookahead_m)
+        return self._polyline(x, y, lookahead_m, turn_in_radius_m)
 
-    def _polyline(self, x: float, y: float, lookahead_m: float) -> PathPoint:
+    def _polyline(self, x: float, y: float, lookahead_m: float, turn_in_radius_m: float) -> PathPoint:
         p = self.path
         last = len(p.lengths) - 1
         while not self.done:
             i = self.segment
             ex, ey = p.points[i + 1]
             tx, ty = p.tangents[i]
-            if (x - ex) * tx + (y - ey) * ty <= 0.0:  # not yet past the end of segment i
+            early = turn_in_radius_m * abs(math.sin(0.5 * wrap_angle(p.bearings[i + 1] - p.bearings[i]))) if i < last else 0.0
+            if (x - ex) * tx + (y - ey) * ty <= -early:  # not yet past the end of segment i (less the turn-in)
                 break
             if i == last:
                 self.done = True

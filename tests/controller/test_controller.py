@@ -288,6 +288,19 @@ def test_polyline_segments_advance_in_the_outputs():
     assert out.segment == 1 and out.bearing_rad == pytest.approx(math.pi / 2)
 
 
+@pytest.mark.parametrize("law", LAWS)
+def test_the_box_turns_in_before_a_corner_with_every_law_but_the_thesiss(law):
+    p = ControllerParams(law=law)
+    early = p.turn_in_radius_m * math.sin(math.pi / 4)  # a 90° left corner at x = 4
+    ctl = Controller(p, polyline([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]]))
+    outs = run(ctl, 0.0, 2.0, box=(4.0 - early + 0.1, 0.0, 0.0))
+    if law == "thesis":
+        assert outs[-1].segment == 0 and outs[-1].theta_d_rad == pytest.approx(0.0, abs=1e-9)
+    else:  # steering for the next segment already, the right-hand robot (1) faster: turning left
+        assert outs[-1].segment == 1 and outs[-1].theta_d_rad > 0.3
+        assert outs[-1].robot1.v_m_s > outs[-1].robot2.v_m_s
+
+
 def test_bad_path_and_bad_params_are_rejected_and_the_old_ones_kept():
     ctl = Controller(ControllerParams(), LINE)
     old_path = ctl.path

@@ -53,6 +53,21 @@ def test_tracker_skips_segments_the_box_is_already_past():
     assert tracker.update(2.5, 0.3, 1.0).segment == 2
 
 
+def test_a_turn_in_radius_advances_at_a_corner_r_sin_half_its_turn_early():
+    tracker = PathTracker(polyline([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]]))
+    early = 2.0 * math.sin(math.pi / 4)  # R = 2 m, a 90° corner: 1.414 m before it
+    assert tracker.update(4.0 - early - 0.05, 0.0, 1.0, turn_in_radius_m=2.0).segment == 0
+    pt = tracker.update(4.0 - early + 0.05, 0.0, 1.0, turn_in_radius_m=2.0)
+    assert pt.segment == 1 and pt.bearing_rad == pytest.approx(math.pi / 2)
+    assert pt.crosstrack_m == pytest.approx(early - 0.05)  # left of segment 1 (going +y), by as much
+    assert not tracker.update(4.0, 3.9, 1.0, turn_in_radius_m=2.0).done  # the path's end is not a corner
+    assert tracker.update(4.0, 4.1, 1.0, turn_in_radius_m=2.0).done
+    straight = PathTracker(polyline([[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]))  # no turn: no turn-in
+    assert straight.update(1.99, 0.0, 1.0, turn_in_radius_m=2.0).segment == 0
+    right = PathTracker(polyline([[0.0, 0.0], [4.0, 0.0], [4.0 + math.sqrt(3.0), -1.0]]))  # 30° right
+    assert right.update(4.0 - 2.0 * math.sin(math.pi / 12) + 0.01, 0.0, 1.0, turn_in_radius_m=2.0).segment == 1
+
+
 @pytest.mark.parametrize("clockwise", [True, False])
 def test_circle_bearing_crosstrack_curvature(clockwise):
     tracker = PathTracker(circle([0.0, 0.0], 2.5, clockwise))
