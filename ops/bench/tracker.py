@@ -30,7 +30,7 @@ commands and the SIPs. Each run goes through three trackers on the same inputs: 
 alone (`contact_alone_*`, the baseline), with the plates' contact (`contact_basicx_*`: no
 odometry, as the thesis's boards) and with contact and odometry (`contact_*`);
 `contact_update_ratio` is the last one's `on_fix` p50 over the first's, and `contact_counts`
-its velocity ties (tied, sliding, lost) and position ties (applied, gated). `fused_targets_met`
+its velocity ties (tied, lost) and position ties (applied, gated). `fused_targets_met`
 holds issue #21's targets: the robots' from the odometry runs, the box's from the pushing runs.
 """
 

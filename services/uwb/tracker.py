@@ -16,8 +16,9 @@ Per body, an EKF whose measurements are the tag fixes themselves, h = p + R(θ)�
 - a rigid body (`RigidFilter`, the box): constant velocity on (x, y, θ, vx, vy, ω); its 4 m
   baseline alone gives the heading to about 3° per pair of fixes. While both plates push, the
   robots tie it (`contact.py`): each plate reading says where its plate is on the box's back
-  face, and every `contact_period_s` each plate's velocity is the box's there (gated: a plate
-  leaving the face or the box sliding past the plates ties nothing along it).
+  face, and every `contact_period_s` each plate's velocity across the face is the box's there
+  (gated: a plate leaving the face ties nothing). Nothing along the face: the plates slide
+  along it (the controller moves its contact points).
 A body is seeded from its tags' estimates once every tag of it has a live track, gates fixes
 on its own innovation too, and is stale after `coast_s` without an accepted fix. It is
 re-seeded from the tags' tracks once `reinit_after` fixes of any one of its tags gated in a
@@ -95,8 +96,8 @@ class TrackerConfig:
     odom_heading_q_rad2_s: float = 2e-5  # heading, per second
     # While both plates feel force, each plate's face on the box's back face ties the box to
     # the robot (`contact.py`): where the plate is (a scalar across the box, at each force
-    # reading, 2 Hz), and how it moves (the plate's velocity is the box's there, at most every
-    # contact_period_s; a plate that slides along the face keeps only the velocity across it).
+    # reading, 2 Hz), and how it moves across the face (the plate's velocity there is the
+    # box's, at most every contact_period_s). Along the face the plates slide: nothing tied.
     contact_sigma_m: float = 0.02  # the plate on the box, and the fixes' bias the robots' σ lacks
     contact_min_force_n: float = 5.0  # a plate feels the box from this force on
     contact_stale_s: float = 1.0  # a force reading older than this says nothing
@@ -105,11 +106,8 @@ class TrackerConfig:
     # than a fix interval (0.1 s and 0.2 s gave the box 0.040 and 0.035 m in the pushing runs)
     contact_period_s: float = 0.3
     contact_normal_sigma_m_s: float = 0.02  # across the face: the mount's compression changing
-    contact_tangent_sigma_m_s: float = 0.015  # along it: a sticking plate's creep
     contact_rate_sigma_m_s: float = 0.005  # the odometry's forward speed (scale, slip, the mm of a SIP)
     contact_turn_sigma_rad_s: float = 0.01  # and its turn rate
-    contact_slide_tau_s: float = 1.0  # the box's fixes along its face, averaged over this ...
-    contact_slide_m: float = 0.06  # ... beyond this (3σ of that mean): the box slides past the plates
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
@@ -711,44 +709,24 @@ class RigidFilter(BodyFilter):
         return self.x[3], self.x[4], self.x[5]
 
     def update_contact_velocity(self, point: tuple[float, float], u: tuple[float, float],
-                                cov_u: tuple[float, float, float], cfg: TrackerConfig, along: bool = True) -> str:
-        """The box's velocity at ``point`` is ``u`` (covariance ``cov_u``: xx, xy, yy): h = (vx − ω·r_y,
-        vy + ω·r_x), r = point − p, taken across the back face (n = (cos θ, sin θ)) and along it
-        (t = (−sin θ, cos θ)) with `contact_normal_sigma_m_s` and `contact_tangent_sigma_m_s`
-        added. "tied" if both passed the gate, "sliding" if only the one across did (or
-        ``along`` is False: the box is known to slide), "lost" if neither."""
+                                cov_u: tuple[float, float, float], cfg: TrackerConfig) -> str:
+        """The box's velocity at ``point`` across its back face (n = (cos θ, sin θ)) is that of
+        ``u`` (covariance ``cov_u``: xx, xy, yy): h = n·(vx − ω·r_y, vy + ω·r_x), r = point − p,
+        with `contact_normal_sigma_m_s`² added. Only across: along the face a plate slides.
+        "tied" if it passed the gate, else "lost" (the plate leaves the face) and nothing is
+        taken."""
         x0, x1, th, vx, vy, w = self.x
         rx, ry = point[0] - x0, point[1] - x1
         c, s = math.cos(th), math.sin(th)
-        ex, ey = u[0] - (vx - w * ry), u[1] - (vy + w * rx)
-        e_n, e_t = c * ex + s * ey, -s * ex + c * ey  # across the face, along it
-        # ∂h/∂(x, y, θ, vx, vy, ω) of h_x = vx − ω·r_y and h_y = vy + ω·r_x, turned the same way
-        h_n = [-s * w, c * w, 0.0, c, s, -c * ry + s * rx]
-        h_t = [-c * w, -s * w, 0.0, -s, c, s * ry + c * rx]
+        e_n = c * (u[0] - (vx - w * ry)) + s * (u[1] - (vy + w * rx))
+        h_n = [-s * w, c * w, 0.0, c, s, -c * ry + s * rx]  # ∂h/∂(x, y, θ, vx, vy, ω), θ through r only
         u00, u01, u11 = cov_u
-        r_nn = c * c * u00 + 2 * c * s * u01 + s * s * u11 + cfg.contact_normal_sigma_m_s**2
-        r_nt = (c * c - s * s) * u01 + c * s * (u11 - u00)
-        r_tt = s * s * u00 - 2 * c * s * u01 + c * c * u11 + cfg.contact_tangent_sigma_m_s**2
-        ph_n, s_nn = self._project(h_n)
-        ph_t, s_tt = self._project(h_t)
-        s_nn, s_tt = s_nn + r_nn, s_tt + r_tt
-        s_nt = sum(a * b for a, b in zip(h_n, ph_t)) + r_nt
-        det = s_nn * s_tt - s_nt * s_nt
-        if along and det > 0.0 and (s_tt * e_n * e_n - 2 * s_nt * e_n * e_t + s_nn * e_t * e_t) / det <= cfg.gate_d2:
-            verdict = "tied"
-        elif e_n * e_n / s_nn <= cfg.gate_d2:
-            verdict = "sliding"
-        else:
+        ph, hph = self._project(h_n)
+        s_nn = hph + c * c * u00 + 2 * c * s * u01 + s * s * u11 + cfg.contact_normal_sigma_m_s**2
+        if e_n * e_n / s_nn > cfg.gate_d2:
             return "lost"
-        before = self.x
-        self._apply(ph_n, s_nn, e_n)
-        if verdict == "tied":  # then the along-face part, decorrelated from the across-face one by R's
-            a = r_nt / r_nn
-            h = [t - a * n for t, n in zip(h_t, h_n)]
-            moved = sum(hk * (x1 - x0) for hk, x1, x0 in zip(h, self.x, before))  # its prediction, updated
-            ph, hph = self._project(h)
-            self._apply(ph, hph + r_tt - a * r_nt, e_t - a * e_n - moved)
-        return verdict
+        self._apply(ph, s_nn, e_n)
+        return "tied"
 
 
 def _upper_of_diagonal(d: list[float]) -> tuple[float, ...]:
@@ -796,8 +774,6 @@ class Tracker:
         self.forces: dict[str, tuple[float, float]] = {}  # robot -> (plate force N, when)
         self.holding: dict[str, bool] = {}  # robot -> its plate's velocity agreed across the face when last tied
         self._tied_at = -math.inf  # the last velocity tie
-        self.sliding = False  # the box slides past the plates: no velocity tie along its face
-        self._slide_mean, self._slide_at = 0.0, None  # the box fixes' running mean along the face, when
         self.counts: Counter[str] = Counter()
 
     def _predict(self, bf: BodyFilter, now: float) -> None:
@@ -875,10 +851,8 @@ class Tracker:
 
     def _tie_velocities(self, box: "BodyFilter", now: float) -> None:
         """While both plates push, at most every `contact_period_s`: each plate's velocity (its
-        robot's pose and rates: the odometry's while usable) is the box's at the plate's centre,
-        a 2-D measurement of the box's rates, in the box's frame across and along the face. A
-        plate whose velocity along the face disagrees slides: only the one across is kept
-        (``contact_sliding``); one that disagrees across too has left the face
+        robot's pose and rates: the odometry's while usable) across the back face is the box's
+        at the plate's centre (``contact_tied``). One that disagrees has left the face
         (``contact_lost``), and its position tie waits for an agreement again."""
         cfg = self.cfg
         if now - self._tied_at < cfg.contact_period_s or not self._in_contact(now) or not box.live(now):
@@ -890,29 +864,9 @@ class Tracker:
             if not bf.live(now):
                 continue
             self._predict(bf, now)
-            verdict = box.update_contact_velocity(*self._plate_motion(robot, bf, now), cfg, along=not self.sliding)
+            verdict = box.update_contact_velocity(*self._plate_motion(robot, bf, now), cfg)
             self.holding[robot] = verdict != "lost"
             self.counts[f"contact_{verdict}"] += 1
-
-
-    def _watch_slide(self, box: "BodyFilter", mount: Mount, zx: float, zy: float, now: float) -> None:
-        """The box's fixes along its face, against the prediction: their running mean (over
-        `contact_slide_tau_s`) strays once the box slides past the plates, which the velocity
-        ties along the face, held by the ties themselves, cannot see; beyond `contact_slide_m`
-        the box slides (``sliding``) until the mean is back within half of that."""
-        cfg = self.cfg
-        x0, x1, th = box.x[0], box.x[1], box.x[2]
-        c, s = math.cos(th), math.sin(th)
-        hx, hy = x0 + c * mount.x_m - s * mount.y_m, x1 + s * mount.x_m + c * mount.y_m
-        along = max(-3 * cfg.sigma_m, min(3 * cfg.sigma_m, -s * (zx - hx) + c * (zy - hy)))
-        dt = now - self._slide_at if self._slide_at is not None else 0.0
-        self._slide_at = now
-        k = 1.0 - math.exp(-max(dt, 0.0) / cfg.contact_slide_tau_s)
-        self._slide_mean += k * (along - self._slide_mean)
-        if abs(self._slide_mean) > cfg.contact_slide_m:
-            self.sliding = True
-        elif abs(self._slide_mean) < 0.5 * cfg.contact_slide_m:
-            self.sliding = False
 
     def _plate_motion(self, robot: str, bf: "BodyFilter", now: float):
         """The plate's centre, its velocity and that velocity's covariance (2x2, from the robot's
@@ -975,8 +929,6 @@ class Tracker:
         else:
             if isinstance(bf, RigidFilter) and self.forces:
                 self._tie_velocities(bf, now)
-                self._predict(bf, now)
-                self._watch_slide(bf, owner[1], x_m, y_m, now)
             self._predict(bf, now)
             body_verdict = bf.update(owner[1], x_m, y_m, now)
             if body_verdict == REINIT:

@@ -130,23 +130,21 @@ def _kalman(x, P, H, R, e):
     return x + K @ e, (np.eye(6) - K @ H) @ P
 
 
-def test_the_velocity_tie_is_the_kalman_update_of_the_plate_velocity_in_the_box_frame():
+def test_the_velocity_tie_is_the_kalman_update_of_the_plate_velocity_across_the_face():
     cfg = TrackerConfig()
     for theta in (0.0, 0.7, -2.5):
         f, P = _box_filter(theta)
         x0 = np.array(f.x)
         point, u = (0.6, -4.2), (0.13, -0.02)
-        cov_u = (4e-4, 1e-4, 2e-4)  # correlated in the world frame: decorrelated across/along
+        cov_u = (4e-4, 1e-4, 2e-4)  # correlated in the world frame: projected onto the face's normal
         assert f.update_contact_velocity(point, u, cov_u, cfg) == "tied"
         _, _, th, vx, vy, w = x0
         rx, ry = point[0] - x0[0], point[1] - x0[1]
-        c, s = math.cos(th), math.sin(th)
-        rot = np.array([[c, s], [-s, c]])
-        H = rot @ np.array([[0, w, 0, 1, 0, -ry], [-w, 0, 0, 0, 1, rx]])
-        R = rot @ np.array([[cov_u[0], cov_u[1]], [cov_u[1], cov_u[2]]]) @ rot.T + np.diag(
-            [cfg.contact_normal_sigma_m_s**2, cfg.contact_tangent_sigma_m_s**2])
-        e = rot @ np.array([u[0] - (vx - w * ry), u[1] - (vy + w * rx)])
-        x1, P1 = _kalman(x0, P, H, R, e)
+        n = np.array([math.cos(th), math.sin(th)])
+        H = n @ np.array([[0, w, 0, 1, 0, -ry], [-w, 0, 0, 0, 1, rx]])
+        R = n @ np.array([[cov_u[0], cov_u[1]], [cov_u[1], cov_u[2]]]) @ n + cfg.contact_normal_sigma_m_s**2
+        e = n @ np.array([u[0] - (vx - w * ry), u[1] - (vy + w * rx)])
+        x1, P1 = _kalman(x0, P, H[None, :], np.array([[R]]), np.array([e]))
         assert f.x == pytest.approx(list(x1), abs=1e-12)
         assert f.P == pytest.approx(P1, abs=1e-12)
 
@@ -162,12 +160,14 @@ def test_the_position_tie_is_the_kalman_update_of_the_scalar():
     assert f.x == pytest.approx(list(x1), abs=1e-12)
 
 
-def test_a_sliding_plate_keeps_only_the_velocity_across_and_one_leaving_keeps_none():
+def test_a_sliding_plate_ties_only_across_and_one_leaving_ties_nothing():
     cfg = TrackerConfig()
     f, _ = _box_filter(0.0, P_diag=(0.01, 0.01, 0.001, 1e-4, 1e-4, 1e-4), rates=(0.1, 0.0, 0.0))
     before = list(f.x)
-    # the box pushed along +x at 0.1 m/s; this plate also slides along the face (+y) at 0.1 m/s
-    assert f.update_contact_velocity((0.6, -4.0), (0.1, 0.1), (1e-6, 0.0, 1e-6), cfg) == "sliding"
+    # the box pushed along +x at 0.1 m/s, slower than the plate pushes it (0.12 m/s across); the
+    # plate also slides along the face (+y) at 0.1 m/s, as the controller's contact points do
+    assert f.update_contact_velocity((0.6, -4.0), (0.12, 0.1), (1e-6, 0.0, 1e-6), cfg) == "tied"
+    assert f.x[3] > before[3] + 0.002  # across the face: toward the plate's speed
     assert f.x[4] == pytest.approx(before[4], abs=1e-9)  # along the face: nothing taken
     # a plate backing off the face at 0.1 m/s says nothing about the box
     f, _ = _box_filter(0.0, P_diag=(0.01, 0.01, 0.001, 1e-4, 1e-4, 1e-4), rates=(0.1, 0.0, 0.0))
@@ -215,11 +215,12 @@ def test_the_velocity_tie_follows_the_pushing_robots_and_stale_contact_falls_bac
     assert tracker.counts["contact_tied"] > quiet
 
 
-def _slide_lags(cfg: TrackerConfig) -> tuple[list[float], Tracker]:
+def _slide_lags(forces: bool) -> tuple[list[float], Tracker]:
     """The box estimate's lag along its face while the box slides past the plates at 0.1 m/s
-    for 6 s, after 5 s of pushing, at each fix of one box tag."""
-    tracker = Tracker(BODIES, cfg)
-    _pushed(tracker, 5.0)
+    for 6 s, after 5 s of pushing, at each fix of one box tag; ``forces``: the plates' readings
+    (contact) or none (UWB alone)."""
+    tracker = Tracker(BODIES)
+    _pushed(tracker, 5.0, forces=forces)
     lags = []
     on_fix = tracker.on_fix
 
@@ -230,14 +231,15 @@ def _slide_lags(cfg: TrackerConfig) -> tuple[list[float], Tracker]:
         return out
 
     tracker.on_fix = watched
-    _pushed(tracker, 6.0, t0=5.0, slide=0.1)
+    _pushed(tracker, 6.0, t0=5.0, forces=forces, slide=0.1)
     return lags, tracker
 
 
-def test_a_box_sliding_past_the_plates_is_caught_and_its_fixes_still_move_it():
-    lags, tracker = _slide_lags(TrackerConfig())
-    assert tracker.counts["contact_sliding"] >= 5 and tracker.counts["body_reinit"] == 0
-    assert max(lags) < 0.13 and lags[-1] < 0.05  # caught within ~1.5 s, and caught up
-    # without the watch on the fixes along the face, the ties hold the box back for good
-    unwatched, _ = _slide_lags(TrackerConfig(contact_slide_m=100.0))
-    assert unwatched[-1] > 0.15
+def test_a_box_sliding_past_the_plates_is_followed_as_closely_as_without_contact():
+    """The plates slide along the face (the controller moves its contact points at up to
+    0.03 m/s): the contact must not hold the box back along it, where only its fixes know."""
+    lags, tracker = _slide_lags(forces=True)
+    alone, _ = _slide_lags(forces=False)
+    assert tracker.counts["contact_tied"] >= 30 and tracker.counts["body_reinit"] == 0
+    assert max(lags) <= max(alone) + 0.005 and lags[-1] <= alone[-1] + 0.005
+    assert lags[-1] < 0.05  # and caught up
