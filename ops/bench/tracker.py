@@ -8,7 +8,10 @@ piecewise-constant commands at 0.1–0.3 m/s with turns, following them imperfec
 order lag, per-segment speed and turn-rate scale errors and a turn-rate bias — see the
 constants below — so the filter's motion model is not the truth's); a box gliding at 0.1–0.3
 m/s along a gently turning course (the same model, turns 0.3x); every tag fixed at 12 Hz
-with σ = 0.15 m Gaussian noise per axis and 2 % outliers displaced 1–5 m. Errors are
+with σ = 0.15 m Gaussian noise per axis, 2 % outliers displaced 1–5 m, and the simulator's
+wandering bias on top (`sim.uwb_model.UwbParams`: Gauss–Markov, σ 0.03 m and 5 s, each tag and
+axis on its own; issue #21's specified UWB has it, and no filter can average it away); with
+``--no-bias`` the fixes are the same but for the bias. Errors are
 taken at every fix after a 5 s warm-up: position error is the distance of the body's estimated
 centre from the true one; heading errors are wrapped. The update cost is the wall time of one
 `Tracker.on_fix` call (tag filter + body filter), p50 over every fix; its baseline is the same
@@ -51,6 +54,7 @@ from services.uwb.bodies import DEFAULT_BODY_MAP, BodyMap
 from services.uwb.contact import CONTACT_OFFSET_M
 from services.uwb.tracker import TagState, TagTrack, Tracker, TrackerConfig
 from sim.odometry import OdometryParams, SkidSteerOdometry
+from sim.uwb_model import UwbParams
 
 FIX_HZ = 12.0  # per tag, as the thesis's hub
 CMD_HZ = 10.0
@@ -69,6 +73,7 @@ OMEGA_WOBBLE_RAD_S = 0.015  # fast random turn-rate wobble: heading random walk 
 PUSH_FORCE_N = 50.0  # the plate load the odometry's wheel slip sees (the robots push all the time)
 SIP_LATENCY_S = 0.07  # a SIP's 30 ms radio latency and its ~40 ms on a 9600-baud wire
 ODOMETRY = OdometryParams()
+UWB = UwbParams()  # the wandering bias's σ and time constant, the simulator's
 
 
 @dataclass
@@ -83,7 +88,7 @@ class Run:
     forces: list[tuple[float, str, float]] = field(default_factory=list)  # (t, robot, N) plate readings as received
 
 
-def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP) -> Run:
+def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP, uwb_bias: bool = True) -> Run:
     rng = np.random.default_rng(seed)
     n = int(duration_s * SIM_HZ) + 1
     t = np.arange(n) / SIM_HZ
@@ -133,7 +138,7 @@ def simulate(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP)
             y += v * math.sin(th) * dt
             th = wrap_angle(th + w * dt)
         truth[body.name] = pose
-    fixes = _fixes(t, truth, body_map, rng)
+    fixes = _fixes(t, truth, body_map, rng, np.random.default_rng([seed, 24]) if uwb_bias else None)
     commands.sort(key=lambda c: c[0])
     odometry.sort(key=lambda o: o[0])
     return Run(t, truth, commands, fixes, odometry)
@@ -154,7 +159,7 @@ PLATE_PERIOD_S, PLATE_NOISE_N, PLATE_LATENCY_S = 0.5, 0.5, 0.04  # the firmware'
 PUSH_SECONDS, PUSH_SECONDS_LONG = 60.0, 300.0  # each pushing run (three trackers each: the bench's 30 s)
 
 
-def simulate_pushing(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP) -> Run:
+def simulate_pushing(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_BODY_MAP, uwb_bias: bool = True) -> Run:
     """A pushing run: fixes, commands and SIPs as `simulate` makes them, of a box pushed by the
     two robots, and the plates' readings (``forces``). While a plate touches the box the truth
     keeps `services.uwb.contact`'s geometry (the plate's centre half a plate behind the back
@@ -221,7 +226,8 @@ def simulate_pushing(seed: int, duration_s: float, body_map: BodyMap = DEFAULT_B
         truth[name], forces_true[name] = pose, f_true
     commands, odometry, forces = _pushing_inputs(t, truth, forces_true, rng, seed)
     order = ("robot1", "robot2", "box")
-    return Run(t, {b: truth[b] for b in order}, commands, _fixes(t, truth, body_map, rng), odometry, forces)
+    fixes = _fixes(t, truth, body_map, rng, np.random.default_rng([seed, 25]) if uwb_bias else None)
+    return Run(t, {b: truth[b] for b in order}, commands, fixes, odometry, forces)
 
 
 def _pushing_inputs(t, truth, forces_true, rng, seed):
@@ -255,14 +261,25 @@ def _pushing_inputs(t, truth, forces_true, rng, seed):
     return sorted(commands), sorted(odometry), sorted(forces)
 
 
-def _fixes(t, truth, body_map, rng) -> list[tuple[float, str, float, float, bool]]:
-    """Every tag fixed at FIX_HZ, σ SIGMA_M per axis, OUTLIER_RATE outliers 1–5 m off."""
+def _fixes(t, truth, body_map, rng, bias_rng=None) -> list[tuple[float, str, float, float, bool]]:
+    """Every tag fixed at FIX_HZ, σ SIGMA_M per axis, OUTLIER_RATE outliers 1–5 m off; with
+    ``bias_rng`` each tag's wandering bias added (its own stream: the fixes are otherwise the
+    same)."""
     n, duration_s = len(t), t[-1]
     fixes: list[tuple[float, str, float, float, bool]] = []
+    decay = math.exp(-1.0 / (FIX_HZ * UWB.bias_tau_s))
+    kick = UWB.bias_sigma_m * math.sqrt(1.0 - decay * decay)
     for body in body_map.bodies:
         for mount in body.mounts:
             phase = rng.uniform(0.0, 1.0 / FIX_HZ)
-            for tf in np.arange(phase, duration_s, 1.0 / FIX_HZ):
+            times = np.arange(phase, duration_s, 1.0 / FIX_HZ)
+            biases = np.zeros((len(times), 2))
+            if bias_rng is not None and len(times):
+                steps = bias_rng.normal(0.0, 1.0, (len(times), 2))
+                biases[0] = UWB.bias_sigma_m * steps[0]  # from the stationary spread
+                for k in range(1, len(times)):
+                    biases[k] = decay * biases[k - 1] + kick * steps[k]
+            for tf, (bx, by) in zip(times, biases):
                 i = min(int(round(tf * SIM_HZ)), n - 1)
                 px, py, pth = truth[body.name][i]
                 gx, gy = body.tag_positions(px, py, pth)[mount.tag]
@@ -272,7 +289,7 @@ def _fixes(t, truth, body_map, rng) -> list[tuple[float, str, float, float, bool
                     gx, gy = gx + r * math.cos(a), gy + r * math.sin(a)
                 else:
                     gx, gy = gx + rng.normal(0.0, SIGMA_M), gy + rng.normal(0.0, SIGMA_M)
-                fixes.append((float(tf), mount.tag, float(gx), float(gy), outlier))
+                fixes.append((float(tf), mount.tag, float(gx + bx), float(gy + by), outlier))  # an outlier's too
     fixes.sort(key=lambda f: f[0])
     return fixes
 
@@ -432,6 +449,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=None, help="runs (default 4, --long 20)")
     p.add_argument("--seconds", type=float, default=None, help="length of each run (default 90, --long 300)")
     p.add_argument("--seed", type=int, default=1, help="first seed (default 1)")
+    p.add_argument("--no-bias", action="store_true",
+                   help="the fixes without the UWB's wandering bias (white noise and outliers only)")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -449,7 +468,7 @@ def run(args: argparse.Namespace) -> dict:
     counts: dict[str, int] = {}
     fixes = outliers = 0
     for seed in range(args.seed, args.seed + seeds):
-        sim = simulate(seed, seconds)
+        sim = simulate(seed, seconds, uwb_bias=not args.no_bias)
         fixes += len(sim.fixes)
         outliers += sum(1 for f in sim.fixes if f[4])
         reference = evaluate(sim, track_cls=FilterpyTagTrack)
@@ -479,6 +498,7 @@ def run(args: argparse.Namespace) -> dict:
     us = np.asarray(costs) / 1e3
     out = {
         "runs": seeds,
+        "uwb_bias_sigma_m": 0.0 if args.no_bias else UWB.bias_sigma_m,
         "seconds_each": seconds,
         "fixes": fixes,
         "outliers_injected": outliers,
@@ -511,7 +531,7 @@ def run(args: argparse.Namespace) -> dict:
         and out["reference_max_pos_diff_m"] <= 1e-9
     )
     out.update(_fused_figures(fused_pooled, fused_costs, odometry_costs, out["update_p50_us"]))
-    out.update(_contact_figures(args.seed, seeds, PUSH_SECONDS_LONG if args.long else PUSH_SECONDS))
+    out.update(_contact_figures(args.seed, seeds, PUSH_SECONDS_LONG if args.long else PUSH_SECONDS, not args.no_bias))
     out["fused_targets_met"] = bool(
         out["fused_robot_pos_rms_m"] <= 0.02
         and out["fused_robot_heading_rms_deg"] <= 1.5
@@ -531,7 +551,7 @@ CONTACT_VARIANTS = {  # name: evaluate()'s switches
 }
 
 
-def _contact_figures(first_seed: int, seeds: int, seconds: float) -> dict:
+def _contact_figures(first_seed: int, seeds: int, seconds: float, uwb_bias: bool = True) -> dict:
     """The pushing runs (`simulate_pushing`), each through the UWB-alone tracker, the tracker
     with the plates' contact and no odometry, and with both: the box's and the robots' RMS
     errors, and the contact tracker's `on_fix` p50 over the UWB-alone one's."""
@@ -539,7 +559,7 @@ def _contact_figures(first_seed: int, seeds: int, seconds: float) -> dict:
     costs: dict[str, list[int]] = {v: [] for v in CONTACT_VARIANTS}
     counts: dict[str, int] = {}
     for seed in range(first_seed, first_seed + seeds):
-        sim = simulate_pushing(seed, seconds)
+        sim = simulate_pushing(seed, seconds, uwb_bias=uwb_bias)
         for variant, switches in CONTACT_VARIANTS.items():
             result = evaluate(sim, TrackerConfig(sigma_m=SIGMA_M, odom_latency_s=SIP_LATENCY_S), **switches)
             costs[variant] += result["costs_ns"]

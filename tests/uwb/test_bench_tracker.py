@@ -1,7 +1,8 @@
 """The tracker bench's pushing runs keep the contact geometry the tracker ties by: while a plate
 feels force its centre sits on the box's back face (`contact.py`'s residual is zero), the
 readings are the firmware's 500 ms averages, a robot that backs off reads nothing while the
-gap is open, and the robots move the way a skid-steer robot can (forward, little sideways)."""
+gap is open, and the robots move the way a skid-steer robot can (forward, little sideways).
+Every run's fixes carry the UWB's wandering bias, the simulator's, and without it are the same."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import math
 
 import numpy as np
 
-from ops.bench.tracker import PLATE_PERIOD_S, SIM_HZ, simulate_pushing
+from ops.bench.tracker import FIX_HZ, PLATE_PERIOD_S, SIM_HZ, UWB, simulate, simulate_pushing
 from services.uwb.contact import contact_residual
 from services.uwb.tracker import TrackerConfig
 
@@ -39,3 +40,21 @@ def test_the_pushing_runs_keep_the_plates_on_the_back_face_and_read_nothing_off_
         # m/s: the skid of a robot on a turning box (0.08 rad/s at 0.4 m: 0.03), no crabbing
         assert float(np.sqrt(np.mean(np.square(sideways * SIM_HZ)))) < 0.04
         assert math.isfinite(float(pose.sum()))
+
+
+def test_the_fixes_carry_the_wandering_bias_and_are_the_same_without_it():
+    for make in (simulate, simulate_pushing):
+        biased, plain = make(3, 60.0), make(3, 60.0, uwb_bias=False)
+        assert [f[:2] + f[4:] for f in biased.fixes] == [f[:2] + f[4:] for f in plain.fixes]  # times, tags, outliers
+        by_tag: dict[str, list] = {}
+        for a, b in zip(biased.fixes, plain.fixes):
+            by_tag.setdefault(a[1], []).append((a[2] - b[2], a[3] - b[3]))
+        spreads, steps = [], []
+        for d in by_tag.values():
+            d = np.asarray(d)
+            spreads.append(float(np.std(d)))
+            steps.append(float(np.std(np.diff(d, axis=0))))
+        # σ 0.03 m each tag and axis, and slow: a fix moves it by σ·√(2/(rate·τ)) ≈ 5 mm
+        assert 0.015 < np.sqrt(np.mean(np.square(spreads))) < 0.045
+        step = UWB.bias_sigma_m * math.sqrt(2.0 / (FIX_HZ * UWB.bias_tau_s))
+        assert 0.8 * step < np.mean(steps) < 1.2 * step
