@@ -107,6 +107,13 @@ def test_bench_bus_runs_and_loses_nothing():
     assert result["bus_rate_hz"] > 0 and result["bus_p99_ms"] > 0
 
 
+def test_burst_rates_are_split_where_nothing_came_for_the_gap():
+    from ops.bench.bus import burst_rates
+
+    times = [0.0, 0.1, 0.2, 1.0, 1.5, 2.0, 2.5, 9.0]  # 3 at 10/s, 4 at 2/s, then one alone
+    assert burst_rates(times, gap_s=0.6) == pytest.approx([10.0, 2.0])
+
+
 def test_children_of_a_killed_launcher_stop_too():
     port = free_port()
     up = subprocess.Popen(_lab("up", "--port", str(port)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -5,7 +5,9 @@ callback) and the bus layer (a typed Pose2D of about 200 bytes of JSON: encode, 
 decode, serialized handler). The latency phase interleaves them at 100 Hz each, the bus message
 half a period after the bare one, so both see the same machine; latency is the sender's clock
 against the receiver's (one host). The flat-out phase sends each variant as fast as one Python
-thread can and measures the receive rate and loss. Both over plain TCP; then the bus layer
+thread can, in ROUNDS bursts taking turns (bare, bus, bare, ...), and measures the receive
+rate of each burst and the loss; the rate ratio is the median of the rounds' ratios, so that a
+moment the machine is busy weighs on one round, not on the figure. Both over plain TCP; then the bus layer
 again over mutual TLS with the lab's access control (as the lab runs), against the plain run.
 """
 
@@ -34,6 +36,8 @@ from services.bus.qos import Qos
 
 PAYLOAD_BYTES = 200
 VARIANTS = ("bare", "bus")
+ROUNDS = 5
+BURST_GAP_S = 0.3  # between bursts; the subscriber tells them apart by it
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -99,25 +103,21 @@ class Endpoints:
 def peer_sub(count_lat: int, count_flood: int) -> dict:
     ends = Endpoints()
     latency = {v: [] for v in VARIANTS}
-    flood = {v: {"n": 0, "first": 0.0, "last": 0.0} for v in VARIANTS}
+    arrivals: dict[str, list[float]] = {v: [] for v in VARIANTS}
     done = threading.Event()
 
     for v in VARIANTS:
         ends.subscribe(v, "latency", lambda t, _s, v=v: latency[v].append(time.time() - t))
 
-        def on_flood(_t, _seq, f=flood[v]):
-            now = time.time()
-            if f["n"] == 0:
-                f["first"] = now
-            f["n"] += 1
-            f["last"] = now
-            if all(x["n"] >= count_flood for x in flood.values()):
+        def on_flood(_t, _seq, got=arrivals[v]):
+            got.append(time.perf_counter())
+            if all(len(x) >= count_flood for x in arrivals.values()):
                 done.set()
         ends.subscribe(v, "flood", on_flood)
     print("ready", flush=True)
     seen = -1
     while not done.wait(2.0):  # two quiet seconds once the flood started: the rest is lost
-        total = sum(f["n"] for f in flood.values())
+        total = sum(len(x) for x in arrivals.values())
         if total == seen and total > 0:
             break
         seen = total
@@ -125,14 +125,27 @@ def peer_sub(count_lat: int, count_flood: int) -> dict:
     out = {}
     for v in VARIANTS:
         lat_ms = np.array(latency[v]) * 1e3
-        f = flood[v]
+        bursts = burst_rates(arrivals[v], BURST_GAP_S / 2)
         out[v] = {
             "p50_ms": float(np.percentile(lat_ms, 50)) if len(lat_ms) else float("nan"),
             "p99_ms": float(np.percentile(lat_ms, 99)) if len(lat_ms) else float("nan"),
-            "lost": (count_lat - len(lat_ms)) + (count_flood - f["n"]),
-            "rate_hz": (f["n"] - 1) / (f["last"] - f["first"]) if f["n"] > 1 else 0.0,
+            "lost": (count_lat - len(lat_ms)) + (count_flood - len(arrivals[v])),
+            "burst_rates_hz": bursts,
+            "rate_hz": float(np.median(bursts)) if bursts else 0.0,
         }
     return out
+
+
+def burst_rates(times: list[float], gap_s: float) -> list[float]:
+    """Receive rate of each burst in ``times`` (sorted), bursts split where nothing came for
+    ``gap_s``."""
+    rates, start = [], 0
+    for i in range(1, len(times) + 1):
+        if i == len(times) or times[i] - times[i - 1] > gap_s:
+            if i - start > 1:
+                rates.append((i - start - 1) / (times[i - 1] - times[start]))
+            start = i
+    return rates
 
 
 def peer_pub(rate: float, count_lat: int, count_flood: int) -> dict:
@@ -149,13 +162,15 @@ def peer_pub(rate: float, count_lat: int, count_flood: int) -> dict:
             if delay > 0:
                 time.sleep(delay)
             lat_put[v](time.time())
-    out = {}
-    for v in VARIANTS:
-        time.sleep(0.3)
-        t0 = time.perf_counter()
-        for _ in range(count_flood):
-            flood_put[v](0.0)
-        out[v] = {"send_rate_hz": count_flood / (time.perf_counter() - t0)}
+    sending = {v: 0.0 for v in VARIANTS}
+    for _ in range(ROUNDS):
+        for v in VARIANTS:
+            time.sleep(BURST_GAP_S)
+            t0 = time.perf_counter()
+            for _ in range(count_flood // ROUNDS):
+                flood_put[v](0.0)
+            sending[v] += time.perf_counter() - t0
+    out = {v: {"send_rate_hz": count_flood // ROUNDS * ROUNDS / sending[v]} for v in VARIANTS}
     time.sleep(0.5)
     ends.close()
     return out
@@ -165,6 +180,7 @@ def run(args: argparse.Namespace) -> dict:
     seconds = args.seconds or (60.0 if args.long else 8.0)
     count_lat = int(seconds * args.rate)
     count_flood = args.flood or (300_000 if args.long else 60_000)
+    count_flood -= count_flood % ROUNDS
     received, sent = _measure(args.rate, count_lat, count_flood, {"LAB_TRANSPORT": "tcp"})  # the layer against bare zenoh
     bare, bus = received["bare"], received["bus"]
     result = {
@@ -177,7 +193,9 @@ def run(args: argparse.Namespace) -> dict:
         "p99_ratio": round(bus["p99_ms"] / bare["p99_ms"], 2),
         "bare_rate_hz": round(bare["rate_hz"]),
         "bus_rate_hz": round(bus["rate_hz"]),
-        "rate_ratio": round(bus["rate_hz"] / bare["rate_hz"], 3),
+        "rate_ratio": round(rate_ratio(bare["burst_rates_hz"], bus["burst_rates_hz"]), 3),
+        "bare_burst_rates_hz": [round(r) for r in bare["burst_rates_hz"]],
+        "bus_burst_rates_hz": [round(r) for r in bus["burst_rates_hz"]],
         "bare_send_rate_hz": round(sent["bare"]["send_rate_hz"]),
         "bus_send_rate_hz": round(sent["bus"]["send_rate_hz"]),
         "bare_lost": bare["lost"],
@@ -189,6 +207,13 @@ def run(args: argparse.Namespace) -> dict:
     result["targets_met"] = bool(result["p99_ratio"] <= 1.3 and result["rate_ratio"] >= 0.5 and result["bus_lost"] == 0)
     result.update(_secure(args.rate, count_lat, count_flood, bus))
     return result
+
+
+def rate_ratio(bare: list[float], bus: list[float]) -> float:
+    """The median of the rounds' bus/bare ratios; of the medians if a burst went missing or split."""
+    if len(bare) == len(bus) == ROUNDS:
+        return float(np.median(np.array(bus) / np.array(bare)))
+    return float(np.median(bus) / np.median(bare)) if bare and bus else float("nan")
 
 
 def _measure(rate: float, count_lat: int, count_flood: int, extra_env: dict, identity: str | None = None) -> tuple[dict, dict]:
