@@ -4,6 +4,7 @@ what a service's status says is what the kernel runs each of its threads at."""
 from __future__ import annotations
 
 import os
+import resource
 
 import pytest
 
@@ -37,11 +38,11 @@ def test_the_router_runs_at_what_its_status_says_and_the_recorder_at_the_default
     lab.start("recorder", env={"RECORDINGS_DIR": str(tmp_path)})
     client = lab.client()
     cpu, pid = cpu_of(client, "router")
-    if os.geteuid() == 0:  # root may; CAP_SYS_NICE alone is not told apart here
+    if os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 10:
         assert cpu == "real-time (round robin, priority 10)"
     if cpu.startswith("real-time"):
         assert policies(pid) == {os.SCHED_RR}  # every thread, those zenoh started before too
     else:
-        assert cpu == "default (real-time priority needs CAP_SYS_NICE)" and policies(pid) == {os.SCHED_OTHER}
+        assert cpu.startswith("default (real-time priority needs") and policies(pid) == {os.SCHED_OTHER}
     cpu, pid = cpu_of(client, "recorder")
     assert cpu == "default" and policies(pid) == {os.SCHED_OTHER}

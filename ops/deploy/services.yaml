@@ -41,13 +41,14 @@ x-client: &client
   volumes:
     - certs:/certs:ro
 # The motion path (every hop of a command, a pose or an e-stop) runs at a real-time CPU
-# priority, which needs this capability (services/bus/priority.py); the others do without.
-x-realtime: &realtime [SYS_NICE]
+# priority (services/bus/priority.py), which this limit lets the image's user take (a
+# capability would not reach a process that is not root); the others do without.
+x-realtime: &realtime {rtprio: 10}
 
 services:
   router:
     <<: *client
-    cap_add: *realtime
+    ulimits: *realtime
     environment:
       LAB_SERVICE: router
       ZENOH_LISTEN: tcp/0.0.0.0:7447
@@ -63,7 +64,7 @@ services:
   # the router's certificate names).
   uwb:
     <<: *client
-    cap_add: *realtime
+    ulimits: *realtime
     environment:
       LAB_SERVICE: uwb
       ZENOH_CONNECT: tcp/router:7447
@@ -74,7 +75,7 @@ services:
 
   force:
     <<: *client
-    cap_add: *realtime
+    ulimits: *realtime
     environment:
       LAB_SERVICE: force
       ZENOH_CONNECT: tcp/router:7447
@@ -89,7 +90,7 @@ services:
 
   radio:
     <<: *client
-    cap_add: *realtime
+    ulimits: *realtime
     environment:
       LAB_SERVICE: radio
       ZENOH_CONNECT: tcp/router:7447
@@ -104,7 +105,7 @@ services:
 
   controller:
     <<: *client
-    cap_add: *realtime
+    ulimits: *realtime
     environment:
       LAB_SERVICE: controller
       ZENOH_CONNECT: tcp/router:7447

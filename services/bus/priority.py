@@ -8,8 +8,9 @@ real-time round robin under 1 ms (docs/benchmarks.md#overload). Round robin at a
 priority, so kernel interrupt threads (priority 50) still come first and the kernel's real-time
 throttling (5 % of each core left to the rest) bounds what a runaway loop could take.
 
-Needs CAP_SYS_NICE (root, or compose's ``cap_add: [SYS_NICE]``); without it the service runs
-at the default priority and says so in its status.
+Needs an rtprio limit of at least REALTIME_PRIORITY (compose's ``ulimits: {rtprio: 10}``; a
+user's in /etc/security/limits.d) or CAP_SYS_NICE (root); without either the service runs at
+the default priority and says so in its status.
 """
 
 from __future__ import annotations
@@ -38,5 +39,5 @@ def use_realtime_priority() -> str:
         except ProcessLookupError:
             continue  # a thread that ended meanwhile
         except PermissionError:
-            return "default (real-time priority needs CAP_SYS_NICE)"
+            return f"default (real-time priority needs an rtprio limit of {REALTIME_PRIORITY} or CAP_SYS_NICE)"
     return f"real-time (round robin, priority {REALTIME_PRIORITY})"
