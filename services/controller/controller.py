@@ -66,6 +66,7 @@ APPROACH_GAP_M = 0.05  # the task's approach ends with the plates this short of 
 ENGAGE_SQUARE_RAD = 0.1  # engaging: creep onto the box only this square to it (6°)
 DISENGAGE_TOL_M = 0.02  # backed off: within this of the stand-off
 DISENGAGE_V_MIN_M_S = 0.05  # backing off never slower than this, so it arrives
+CORNER_MIN_RAD = 0.35  # a polyline's turn ahead smaller than this (20°) moves no contact points
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,6 +164,9 @@ class Controller:
         self._task = task.TaskMachine()
         self._waypoints: list[tuple[float, float] | None] = [None, None]  # approach: each robot's next waypoint
         self._contacts: tuple[float, float] | None = None  # moving contact points: each slot's lever while pushing
+        self._v_fwd = self._params.v_fwd_m_s  # this tick's push speed (laws.capture_speed)
+        self._cornering = False  # a polyline's corner ahead or being turned (_contact_curvature) ...
+        self._corner_sign = 0.0  # ... and its way, + left
         self.mode = "idle"
         self.reason = "no path"
         if path is not None:
@@ -206,6 +210,7 @@ class Controller:
         self._fenced = None
         self._task.reset()
         self._contacts = None
+        self._corner_sign = 0.0
 
     # --- the tick ---------------------------------------------------------------------------------
 
@@ -370,6 +375,7 @@ class Controller:
         lever1 = laws.lever_arm(r1.x_m, r1.y_m, bx, by, bth)
         lever2 = laws.lever_arm(r2.x_m, r2.y_m, bx, by, bth)
         moving = self._moving_contacts()
+        self._cornering = False
         if moving:
             band = self._contact_band()
             if self._formed:  # in formation while on the contact line, within the band, square enough
@@ -390,10 +396,12 @@ class Controller:
             return self._halt(now_s, "stopped", self._task.reason, measured, measured_rates, f_meas, point)
         pushing = formed and state in ("engage", "transport")  # engaging drives the push law into the box
         if moving:
-            contacts = self._contact_slots(pushing, state, (lever1, lever2), band, point.curvature_1_m, dt)
+            contacts = self._contact_slots(pushing, state, (lever1, lever2), band, self._contact_curvature(point, box), dt)
             desired = laws.formation_from_contacts(bx, by, bth, p.formation_r_m, *contacts)
             slots = inverse_position(desired)
         v_ref = max(0.0, 0.5 * (self._v_prev[0] + self._v_prev[1]))  # what the box is being pushed at
+        self._v_fwd = p.v_fwd_m_s if p.law == "thesis" else \
+            laws.capture_speed(point.crosstrack_m, p.v_fwd_m_s, p.v_capture_m_s, p.capture_band_m)
         theta_d, psi, omega_cmd, torque = self._line_control(point, dt, pushing, bth, box_omega, v_ref, lever1, lever2)
         f_des = laws.allocate_forces(torque, p.force_nominal_n, lever1, lever2, p.force_min_n, p.force_max_n, p.lever_min_m)
 
@@ -464,6 +472,23 @@ class Controller:
             laws.slide_contact(self._contacts[k], levers[k], preferred[k], band[k], p.contact_slide_m_s, p.contact_lead_m, dt)
             for k in (0, 1))
         return self._contacts
+
+    def _contact_curvature(self, point: PathPoint, box: PoseInput) -> float:
+        """The turn the contacts prepare for: a circle's curvature; on a polyline, from when a
+        corner of more than CORNER_MIN_RAD comes within corner_ahead_m until the box heads within
+        that of the path ahead, a turn of radius turn_in_radius_m its way."""
+        p = self._params
+        if point.curvature_1_m != 0.0 or p.corner_ahead_m <= 0.0 or p.turn_in_radius_m <= 0.0:
+            return point.curvature_1_m
+        assert self._tracker is not None
+        ahead = self._tracker.bearing_ahead(box.x_m, box.y_m, p.corner_ahead_m)
+        turn = wrap_angle(ahead - point.bearing_rad)
+        if abs(turn) > CORNER_MIN_RAD:
+            self._corner_sign = math.copysign(1.0, turn)
+        elif abs(wrap_angle(ahead - box.theta_rad)) < CORNER_MIN_RAD:
+            self._corner_sign = 0.0
+        self._cornering = self._corner_sign != 0.0
+        return self._corner_sign / p.turn_in_radius_m
 
     def _preferred_contacts(self, band: tuple[tuple[float, float], tuple[float, float]],
                             curvature_1_m: float) -> tuple[float, float]:
@@ -548,7 +573,7 @@ class Controller:
             theta_d, psi = laws.best_line_heading(point.bearing_rad, point.crosstrack_m + contribution, p.lookahead_m, p.psi_max_rad)
             omega_ref = point.curvature_1_m * v_ref if p.curvature_ff else 0.0
             torque = laws.best_torque(theta_d, bth, omega_ref, box_omega, p.k_h, p.k_omega)
-            slack = p.v_fwd_m_s - p.push_v_min_m_s
+            slack = self._v_fwd - p.push_v_min_m_s
             if self._moving_contacts():  # each way, the robot that slows is the one on the turn's inside
                 right = min(p.yaw_rate_max_rad_s, slack / max(-lever1, p.lever_min_m))
                 left = min(p.yaw_rate_max_rad_s, slack / max(lever2, p.lever_min_m))
@@ -569,7 +594,7 @@ class Controller:
         robot's heading and ω, the formation moving with the box."""
         cmd = self._push_cluster_rates(desired, measured, bth, w_ff, v_ref, box_omega)
         self._closing = [True, True]  # if the formation breaks, start from lined-up
-        windows = self._steering_windows(desired, box_omega, max(v_ref, self._params.v_fwd_m_s))
+        windows = self._steering_windows(desired, box_omega, max(v_ref, self._v_fwd))
         return self._drive_pushers(measured, cmd, bth, w_ff, r1, r2, windows)
 
     def _push_cluster_rates(self, desired: ClusterVars, measured: ClusterVars, bth: float, w_ff: float, v_ref: float,
@@ -579,14 +604,16 @@ class Controller:
         p = self._params
         c, s = math.cos(bth), math.sin(bth)
         # the formation moves with the box: centre velocity V·n̂ + ω × (c − b) = V·n̂ − r·ω·â
-        v_push = max(v_ref, p.v_fwd_m_s)
+        v_push = max(v_ref, self._v_fwd)
         # with moving contacts, V·n̂ − l_c·ω·n̂ − r·ω_O·â: the slots' centre l_c along the box, and the
         # box's own turn ω_O carrying them sideways (the command's ω is the turn asked for, noisier)
         w_side = box_omega if self._moving_contacts() else w_ff
         v_c = v_push - self._slots_centre_lever() * w_ff
         ff = ClusterVars(v_c * c + p.formation_r_m * w_side * s, v_c * s - p.formation_r_m * w_side * c, w_ff, 0.0, 0.0, 0.0)
+        # before and round a corner the slots slide to where the turn wants them: no deadband to hold them
+        deadband = 0.0 if self._cornering else p.slot_deadband_m
         return laws.cluster_velocity_command(desired, measured, ff, p.k_cluster_xy, p.k_cluster_theta, p.k_cluster_d, (-s, c),
-                                             p.slot_deadband_m)
+                                             deadband)
 
     def _drive_pushers(self, measured: ClusterVars, cmd: ClusterVars, bth: float, omega_ff: float,
                        r1: PoseInput, r2: PoseInput,
@@ -614,7 +641,7 @@ class Controller:
         p = self._params
         # the push reference is V_fwd, not the last command: fed back through the push axis, that
         # would hold any speed the robots reached
-        position = laws.rates_in_box_frame(self._push_cluster_rates(desired, measured, bth, omega_cmd, p.v_fwd_m_s, box_omega),
+        position = laws.rates_in_box_frame(self._push_cluster_rates(desired, measured, bth, omega_cmd, self._v_fwd, box_omega),
                                            bth)
         c, s = math.cos(bth), math.sin(bth)
         # the push axis's own position error (the cluster r behind the box centre: in contact), and
@@ -623,9 +650,9 @@ class Controller:
         centre_lever = -(measured.x - desired.x) * s + (measured.y - desired.y) * c
         position = position._replace(x=position.x + p.k_cluster_xy * e_push - centre_lever * omega_cmd)
         trims = self._force_trims(f_des, f_meas, dt)
-        v_f, w_f = laws.force_cluster_rates(p.v_fwd_m_s, omega_cmd, trims[0], trims[1], measured.d,
+        v_f, w_f = laws.force_cluster_rates(self._v_fwd, omega_cmd, trims[0], trims[1], measured.d,
                                             centre_lever + self._slots_centre_lever())
-        windows = self._steering_windows(desired, box_omega, p.v_fwd_m_s)
+        windows = self._steering_windows(desired, box_omega, self._v_fwd)
         selection = laws.HybridSelection(p.hybrid_s_push, p.hybrid_s_turn)
         motions = {}
         for name, choice in (("hybrid", selection), ("position", laws.HybridSelection(0.0, 0.0)),
@@ -676,7 +703,7 @@ class Controller:
         p = self._params
         offsets = laws.turn_speed_offsets(omega_cmd, lever1, lever2) if p.law == "best" else (0.0, 0.0)
         trims = self._force_trims(f_des, f_meas, dt)
-        return [p.v_fwd_m_s + offsets[k] + trims[k] for k in (0, 1)]
+        return [self._v_fwd + offsets[k] + trims[k] for k in (0, 1)]
 
     def _force_trims(self, f_des: tuple[float, float], f_meas: tuple[float, ...], dt: float) -> list[float]:
         """Each robot's plate-force PI trim, m/s; beyond the thesis law the integrators take

@@ -350,6 +350,16 @@ def best_line_heading(bearing_rad: float, crosstrack_eff_m: float, lookahead_m: 
     return wrap_angle(bearing_rad - psi), psi
 
 
+def capture_speed(crosstrack_m: float, v_fwd_m_s: float, v_capture_m_s: float, band_m: float) -> float:
+    """The best law's push speed: V_fwd within ``band_m`` of the path, rising linearly to
+    V_capture at twice that. Far from the path a faster push closes it sooner (at V·sin ψ) and
+    turns tighter: the inner robot may not slow below push_v_min, so the turn rate is at most
+    (V − v_min)/lever and the radius V·lever/(V − v_min) shrinks as V grows."""
+    if v_capture_m_s <= v_fwd_m_s or band_m <= 0.0:
+        return v_fwd_m_s
+    return v_fwd_m_s + (v_capture_m_s - v_fwd_m_s) * clamp(abs(crosstrack_m) / band_m - 1.0, 0.0, 1.0)
+
+
 def best_torque(theta_d_rad: float, theta_o_rad: float, omega_ref_rad_s: float, omega_o_rad_s: float, k_h: float, k_omega: float) -> float:
     """T_O = k_H·(θ_D − θ_O) + k_ω·(ω_ref − ω_O): eq. 2.31 plus yaw-rate damping around the
     path's own turn rate ω_ref = κ·V (zero on a line), N·m."""

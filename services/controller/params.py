@@ -66,6 +66,8 @@ class ControllerParams:
     crab_max_rad: float = 0.12  # a pusher heads at most this far off the box normal to keep its contact
     # while the box turns (the plate mount turns ±15°); its steering cone is centred there
     contact_shift_max_m: float = 0.3  # the turn shifts the pair's slots toward its outside at most this far
+    corner_ahead_m: float = 5.0  # polylines: a corner this far ahead shifts the slots as a turn of radius
+    # turn_in_radius_m would (0: only circles shift them)
 
     # the task (services.controller.task): the approach round the box, engage, disengage
     box_length_m: float = 4.0  # the box the approach goes round (sim.physics geometry)
@@ -114,6 +116,8 @@ class ControllerParams:
 
     # force loop: per-robot PI (F_des − F_meas) → forward velocity, added to V_fwd,cmd
     v_fwd_m_s: float = 0.2  # V_fwd,cmd: the pushing speed the force loop trims
+    v_capture_m_s: float = 0.3  # best and hybrid laws: the push speed far from the path, from
+    capture_band_m: float = 0.8  # twice this crosstrack down to v_fwd_m_s within this (laws.capture_speed)
     force_kp: float = 0.008  # (m/s)/N
     force_ki: float = 0.0008  # (m/s)/(N·s)
     force_pi_v_max_m_s: float = 0.15  # anti-windup: the PI's contribution stays within ±this
@@ -180,6 +184,8 @@ class ControllerParams:
                 problems.append(f"push_v_min_m_s {self.push_v_min_m_s:g} exceeds v_fwd_m_s {self.v_fwd_m_s:g}")
             if self.v_fwd_m_s > self.v_max_m_s:
                 problems.append(f"v_fwd_m_s {self.v_fwd_m_s:g} exceeds v_max_m_s {self.v_max_m_s:g}")
+            if self.v_capture_m_s > self.v_max_m_s:
+                problems.append(f"v_capture_m_s {self.v_capture_m_s:g} exceeds v_max_m_s {self.v_max_m_s:g}")
         if problems:
             raise ParamError("; ".join(problems))
 
@@ -218,6 +224,7 @@ _NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
     "contact_lead_m": (0.0, 2.0, False),
     "crab_max_rad": (0.0, math.radians(15.0), False),
     "contact_shift_max_m": (0.0, 2.0, False),
+    "corner_ahead_m": (0.0, 20.0, False),
     "box_length_m": (0.2, 10.0, False),
     "box_depth_m": (0.01, 2.0, False),
     "approach_clearance_m": (0.3, 3.0, False),
@@ -246,6 +253,8 @@ _NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
     "force_max_n": (0.0, 500.0, True),
     "lever_min_m": (0.01, 2.0, False),
     "v_fwd_m_s": (0.0, P3AT_V_MAX_M_S, False),
+    "v_capture_m_s": (0.0, P3AT_V_MAX_M_S, False),
+    "capture_band_m": (0.0, 10.0, False),
     "force_kp": (0.0, 0.1, False),
     "force_ki": (0.0, 0.1, False),
     "force_pi_v_max_m_s": (0.0, P3AT_V_MAX_M_S, False),

@@ -193,16 +193,32 @@ class PathTracker:
         along = (x - ax) * tx + (y - ay) * ty
         crosstrack = -(x - ax) * ty + (y - ay) * tx  # onto the left normal (−ty, tx)
         closest = (ax + along * tx, ay + along * ty)
-        # walk the lookahead along the path from the closest point, clamped at the path's end
-        j, s, remaining = i, along, lookahead_m
-        while remaining > p.lengths[j] - s and j < last:
-            remaining -= p.lengths[j] - s
-            j, s = j + 1, 0.0
-        s = min(s + remaining, p.lengths[j]) if j == last else s + remaining
+        j, s = self._walk(i, along, lookahead_m)
         jx, jy = p.points[j]
         jtx, jty = p.tangents[j]
         look = (jx + s * jtx, jy + s * jty)
         return PathPoint(p.bearings[i], crosstrack, 0.0, closest, look, p.bearings[j], 0.0, i, self.done)
+
+    def _walk(self, i: int, along: float, distance_m: float) -> tuple[int, float]:
+        """From ``along`` on segment i, ``distance_m`` further along the path, clamped at its end:
+        (segment, along it)."""
+        p = self.path
+        last = len(p.lengths) - 1
+        j, s, remaining = i, along, distance_m
+        while remaining > p.lengths[j] - s and j < last:
+            remaining -= p.lengths[j] - s
+            j, s = j + 1, 0.0
+        return j, min(s + remaining, p.lengths[j]) if j == last else s + remaining
+
+    def bearing_ahead(self, x: float, y: float, distance_m: float) -> float:
+        """The path's bearing ``distance_m`` along it from the box centre's closest point on the
+        active segment (a circle's tangent there); advances nothing."""
+        if isinstance(self.path, Circle):
+            return self._circle(x, y, distance_m).lookahead_bearing_rad
+        p = self.path
+        ax, ay = p.points[self.segment]
+        tx, ty = p.tangents[self.segment]
+        return p.bearings[self._walk(self.segment, (x - ax) * tx + (y - ay) * ty, distance_m)[0]]
 
     def _circle(self, x: float, y: float, lookahead_m: float) -> PathPoint:
         c = self.path

@@ -61,7 +61,7 @@ def test_experiment_one_pushing_turns_the_box_toward_the_line(law):
     assert out.force_desired_n[0] > out.force_desired_n[1]  # robot 1, on the far side, pushes harder
     assert out.robot1.v_m_s > out.robot2.v_m_s >= 0  # ... by driving faster than robot 2 (never backing off)
     assert out.selection.v == 1.0 and out.selection.omega == 0.0  # v from force, ω from position
-    assert out.robot1.v_m_s == out.loops[0].v_force_m_s
+    assert out.robot1.v_m_s == min(out.loops[0].v_force_m_s, ctl.params.v_max_m_s)  # 2.5 m off: pushed fast
     assert out.robot1.omega_rad_s == out.loops[0].omega_position_rad_s
     assert out.desired.x == pytest.approx(-5.0 - ctl.params.formation_r_m)
     assert out.measured.d == pytest.approx(1.0)
@@ -168,6 +168,19 @@ def test_moving_contacts_slide_toward_the_turns_preferred_levers_on_a_circle():
     assert levers[0] + p.formation_d_m <= min(p.contact_lead_m, p.contact_slide_m_s * 5.0) + 1e-9
     # the turn's right-hand limit comes from robot 1, the inner robot: (V_fwd − v_min)/|l1|
     assert outs[-1].lever_m[0] == pytest.approx(-p.formation_d_m)
+
+
+@pytest.mark.parametrize("corner_ahead_m, sign", [(3.0, -1.0), (1.0, 0.0)])
+def test_a_corner_ahead_slides_the_contacts_toward_its_outside(corner_ahead_m, sign):
+    # a 90° left corner 2.5 m ahead of the box: within corner_ahead_m its outside (right, −) is
+    # where the contacts slide to, as on a circle of radius turn_in_radius_m
+    p = ControllerParams(corner_ahead_m=corner_ahead_m)
+    ctl = Controller(p, polyline([[-6.0, -7.5], [-2.5, -7.5], [-2.5, 0.0]]))
+    outs = run(ctl, 0.0, 5.0, box=(-5.0, -7.5, 0.0))
+    assert all(o.mode == "pushing" and o.segment == 0 for o in outs)
+    slots = inverse_position(outs[-1].desired)
+    centre = 0.5 * (laws.lever_arm(slots.x1, slots.y1, -5.0, -7.5, 0.0) + laws.lever_arm(slots.x2, slots.y2, -5.0, -7.5, 0.0))
+    assert centre == pytest.approx(sign * min(p.contact_lead_m, p.contact_slide_m_s * 5.0), abs=0.01)
 
 
 @pytest.mark.parametrize("law", LAWS)  # every law goes through the same limits and stops

@@ -123,6 +123,14 @@ def test_turn_rate_and_speed_offsets_turn_the_box_with_its_pushers():
     assert (dv1, dv2) == pytest.approx((-0.08, 0.08))
 
 
+def test_capture_speed_pushes_faster_only_far_from_the_path():
+    assert laws.capture_speed(0.3, 0.2, 0.3, 0.5) == 0.2  # within the band: V_fwd
+    assert laws.capture_speed(-0.75, 0.2, 0.3, 0.5) == pytest.approx(0.25)  # halfway up the ramp, either side
+    assert laws.capture_speed(2.5, 0.2, 0.3, 0.5) == pytest.approx(0.3)  # past twice the band: V_capture
+    assert laws.capture_speed(2.5, 0.2, 0.15, 0.5) == 0.2  # never slower than V_fwd
+    assert laws.capture_speed(2.5, 0.2, 0.3, 0.0) == 0.2  # no band: off
+
+
 def test_best_torque_adds_yaw_damping():
     assert laws.best_torque(0.1, 0.0, 0.0, 0.0, 40.0, 60.0) == pytest.approx(4.0)
     assert laws.best_torque(0.0, 0.0, -0.08, -0.08, 40.0, 60.0) == pytest.approx(0.0)  # turning as asked

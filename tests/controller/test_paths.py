@@ -68,6 +68,16 @@ def test_a_turn_in_radius_advances_at_a_corner_r_sin_half_its_turn_early():
     assert right.update(4.0 - 2.0 * math.sin(math.pi / 12) + 0.01, 0.0, 1.0, turn_in_radius_m=2.0).segment == 1
 
 
+def test_bearing_ahead_runs_round_corners_and_advances_nothing():
+    tracker = PathTracker(polyline([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]]))
+    assert tracker.bearing_ahead(2.0, 0.3, 1.5) == pytest.approx(0.0)
+    assert tracker.bearing_ahead(2.0, 0.3, 2.5) == pytest.approx(math.pi / 2)
+    assert tracker.bearing_ahead(2.0, 0.3, 50.0) == pytest.approx(math.pi / 2)  # clamped at the end
+    assert tracker.segment == 0
+    ccw = PathTracker(circle([0.0, 0.0], 2.5, False))
+    assert ccw.bearing_ahead(3.0, 0.0, 2.5 * math.pi / 2) == pytest.approx(math.pi)
+
+
 @pytest.mark.parametrize("clockwise", [True, False])
 def test_circle_bearing_crosstrack_curvature(clockwise):
     tracker = PathTracker(circle([0.0, 0.0], 2.5, clockwise))

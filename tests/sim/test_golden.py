@@ -4,7 +4,8 @@ things up must not move a single figure. Recorded on 2026-12-17 from commit b1f9
 that means to alter the run records them anew, saying why in its commit. The travel, work,
 contact and collision figures were added on 2026-12-17 from the same runs (reading them moved
 none of the others). The best law's line was recorded anew on 2026-12-17 after its contact
-points began to move along the box (services/controller, `contact_points`)."""
+points began to move along the box (services/controller, `contact_points`), and again after it
+began to push faster far from the path (`v_capture_m_s`)."""
 
 from __future__ import annotations
 
@@ -15,16 +16,16 @@ from sim.scenario import builtin
 
 GOLDEN = {
     ("line", "best", 1): {
-        "completed": True, "controller": "best", "done_at_s": 54.517, "duration_s": 55.525, "final_mode": "done",
-        "final_reason": "the box passed the end of the path", "force_tracking_rms_n": 10.9357, "formation_breaks": 0,
-        "geofence_stop_s": None, "laps": None, "left_workspace": False, "max_force_n": 34.78,
-        "max_force_true_n": 52.4, "outside_workspace_max_m": 0.0, "pushing_from_s": 0.0, "radio_rejected": 0,
-        "reforming_s": 0.0, "rms_crosstrack_m": 0.9225, "rms_crosstrack_measured_m": 0.9131,
-        "rms_crosstrack_settled_m": 0.0612, "scenario": "line", "seed": 1, "settle_time_s": 16.5,
-        "stopped_after_push_s": 0.0, "tracker_gated": 81,
-        "collisions_robot_box": 0, "collisions_robot_robot": 0, "robot1_travel_m": 11.702, "robot2_travel_m": 11.59,
-        "box_travel_m": 11.626, "plate_work_j": 593.1, "chassis_work_j": 47.4, "max_crosstrack_captured_m": 0.295,
-        "force_tracking_rms_pushing_n": 10.616, "contact_lost": 2,
+        "completed": True, "controller": "best", "done_at_s": 52.4, "duration_s": 53.408, "final_mode": "done",
+        "final_reason": "the box passed the end of the path", "force_tracking_rms_n": 10.9093, "formation_breaks": 0,
+        "geofence_stop_s": None, "laps": None, "left_workspace": False, "max_force_n": 35.51,
+        "max_force_true_n": 54.35, "outside_workspace_max_m": 0.0, "pushing_from_s": 0.0, "radio_rejected": 0,
+        "reforming_s": 0.0, "rms_crosstrack_m": 0.8436, "rms_crosstrack_measured_m": 0.8363,
+        "rms_crosstrack_settled_m": 0.0686, "scenario": "line", "seed": 1, "settle_time_s": 14.3,
+        "stopped_after_push_s": 0.0, "tracker_gated": 78,
+        "collisions_robot_box": 0, "collisions_robot_robot": 0, "robot1_travel_m": 11.521, "robot2_travel_m": 11.713,
+        "box_travel_m": 11.605, "plate_work_j": 601.9, "chassis_work_j": 35.4, "max_crosstrack_captured_m": 0.2927,
+        "force_tracking_rms_pushing_n": 10.345, "contact_lost": 2,
     },
     ("circle", "thesis", 1): {
         "completed": True, "controller": "thesis", "done_at_s": None, "duration_s": 150.0, "final_mode": "pushing",
