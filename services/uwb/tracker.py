@@ -94,6 +94,12 @@ class TrackerConfig:
     odom_heading_var_rad2_per_m: float = 2e-5  # heading, per metre driven (left/right mismatch)
     odom_pos_q_m2_s: float = 2e-5  # position, per second
     odom_heading_q_rad2_s: float = 2e-5  # heading, per second
+    # Each tag's fixes wander around the truth by a bias of their own, per axis (the UWB's
+    # specification: a first-order Gauss-Markov process, sim/uwb_model.py's UwbParams). While
+    # the odometry drives a robot, its increments over a few seconds are far better than the
+    # fixes, which makes each tag's bias observable: the robot's filter carries it as a state.
+    tag_bias_sigma_m: float = 0.03  # stationary 1σ, per axis
+    tag_bias_tau_s: float = 5.0  # correlation time
     # While both plates feel force, each plate's face on the box's back face ties the box to
     # the robot (`contact.py`): where the plate is (a scalar across the box, at each force
     # reading, 2 Hz), and how it moves across the face (the plate's velocity there is the
@@ -496,17 +502,37 @@ class RobotFilter(BodyFilter):
     turn-rate bias b (skid in turns, uneven wheels; `robot_bias_tau_s`). While the robot's
     odometry is usable, its increments drive (x, y, θ) instead (`_odometry_step`), and the
     sixth state is the odometry's turn-scale error k in b's place: b waits aside, k is kept
-    aside while the commands drive (a robot's track error stays with it)."""
+    aside while the commands drive (a robot's track error stays with it).
+
+    While the odometry drives, the state grows by each tag's bias (x, y; `bias`, in mount
+    order): a fix is h = p + R(θ)·offset + b_tag, and each b relaxes to zero as a first-order
+    Gauss-Markov process, b' = β·b, β = exp(−Δt/`tag_bias_tau_s`), with the stationary spread
+    `tag_bias_sigma_m`. The increments pin the pose from one second to the next, so what the
+    fixes of one tag keep saying against them is that tag's bias. On the commands alone the
+    pose wanders as fast as a bias does: there is none (the fixes are white, as before)."""
 
     def __init__(self, body: Body, cfg: TrackerConfig) -> None:
         super().__init__(body, cfg)
         self.odo_ref: tuple[int, OdomPose] | None = None  # (segment, odometry pose at t_state)
         self.aside = (0.0, cfg.odom_turn_scale_sigma**2)  # the sixth state not in use: k, or b
+        self.bias: list[float] | None = None  # (b_x, b_y) of each tag in mount order, while the odometry drives
+        self._pxb: list[float] = []  # covariance of (x, y, θ, k) with the biases, 4 × 4, row-major
+        self._pbb: list[float] = []  # the biases' covariance, 4 × 4, row-major
+        self._bias_at = {m.tag: 2 * i for i, m in enumerate(body.mounts)}  # a tag's b_x in `bias`
 
     def seed(self, points: dict[str, tuple[float, float]], var_m2: float, now: float) -> None:
         turn_scale = (self.x[5], self.P_upper[20]) if self.odo_ref is not None else self.aside
         super().seed(points, var_m2, now)
         self.odo_ref, self.aside = None, turn_scale  # seeded on the commands; k is the robot's still
+        self.bias = None
+
+    def _start_biases(self) -> None:
+        """The biases at zero, with their stationary spread, uncorrelated with the rest (a
+        robot of two tags: one with more goes without)."""
+        if len(self.body.mounts) == 2:
+            var = self.cfg.tag_bias_sigma_m**2
+            self.bias, self._pxb = [0.0] * 4, [0.0] * 16
+            self._pbb = [var if i % 5 == 0 else 0.0 for i in range(16)]
 
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         c = self.cfg
@@ -520,8 +546,9 @@ class RobotFilter(BodyFilter):
             return
         usable = odometry is not None and odometry.usable(now)
         if self.odo_ref is not None and (not usable or self.odo_ref[0] != odometry.segment):
-            self.odo_ref = None  # the increments end here: back to b
+            self.odo_ref = None  # the increments end here: back to b, and no biases
             self.aside = self._swap_sixth(self.aside)
+            self.bias = None
         if not usable:
             self._predict_on_commands(now, command)
             return
@@ -531,6 +558,8 @@ class RobotFilter(BodyFilter):
             self._predict_on_commands(t, command)
             self.aside = self._swap_sixth(self.aside)
         else:
+            if self.bias is None:  # the first increment: it leaves v and ω uncorrelated, as the biases need
+                self._start_biases()
             forward, left, turn = relative_pose(self.odo_ref[1], target)
             self._odometry_step(forward, left, turn, t - self.t_state, odometry.rates())
             self.t_state = t
@@ -661,6 +690,112 @@ class RobotFilter(BodyFilter):
             cfg.robot_omega_sigma_rad_s**2, 0.0,
             p55 + cfg.odom_turn_scale_q_per_s * dt,
         )
+        if self.bias is not None:
+            self._decay_biases(f02, f12, f25, dt)
+
+    def _decay_biases(self, f02: float, f12: float, f25: float, dt: float) -> None:
+        """The biases through one odometry step: b' = β·b; their covariance β²·P_bb plus
+        σ²(1 − β²) on the diagonal; their covariance with (x, y, θ, k) β·F·P_xb, F being
+        `_odometry_step`'s."""
+        beta = math.exp(-dt / self.cfg.tag_bias_tau_s)
+        r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15 = self._pxb
+        self._pxb = [beta * (r0 + f02 * r8), beta * (r1 + f02 * r9), beta * (r2 + f02 * r10), beta * (r3 + f02 * r11),
+                     beta * (r4 + f12 * r8), beta * (r5 + f12 * r9), beta * (r6 + f12 * r10), beta * (r7 + f12 * r11),
+                     beta * (r8 + f25 * r12), beta * (r9 + f25 * r13), beta * (r10 + f25 * r14), beta * (r11 + f25 * r15),
+                     beta * r12, beta * r13, beta * r14, beta * r15]
+        b2, q, d = beta * beta, self.cfg.tag_bias_sigma_m**2 * (1.0 - beta * beta), self._pbb
+        self._pbb = [b2 * d[0] + q, b2 * d[1], b2 * d[2], b2 * d[3],
+                     b2 * d[4], b2 * d[5] + q, b2 * d[6], b2 * d[7],
+                     b2 * d[8], b2 * d[9], b2 * d[10] + q, b2 * d[11],
+                     b2 * d[12], b2 * d[13], b2 * d[14], b2 * d[15] + q]
+        b = self.bias
+        self.bias = [beta * b[0], beta * b[1], beta * b[2], beta * b[3]]
+
+    def update(self, mount: Mount, zx: float, zy: float, now: float) -> str:
+        """`BodyFilter.update`, with the tag's bias in h while the odometry drives: the EKF on
+        (x, y, θ, k, b) (v and ω are the odometry's, uncorrelated with the rest, and stay),
+        written out as `BodyFilter.update` is, with this tag's bias first and the other's next."""
+        if self.bias is None:
+            return super().update(mount, zx, zy, now)
+        x0, x1, x2 = self.x[0], self.x[1], self.x[2]
+        c, s = math.cos(x2), math.sin(x2)
+        ox, oy = mount.x_m, mount.y_m
+        b = self.bias
+        a = self._bias_at[mount.tag]
+        o = 2 - a
+        dx = zx - (x0 + c * ox - s * oy) - b[a]
+        dy = zy - (x1 + s * ox + c * oy) - b[a + 1]
+        jx, jy = -s * ox - c * oy, c * ox - s * oy  # ∂h/∂θ; ∂h/∂(this tag's b) = I
+        P, r, d = self.P_upper, self._pxb, self._pbb
+        m_xx, m_xy, m_xt, m_xk, m_yy, m_yt, m_yk, m_tt, m_tk, m_kk = (P[0], P[1], P[2], P[5], P[6], P[7], P[10],
+                                                                      P[11], P[14], P[20])
+        m_xax, m_xay, m_xox, m_xoy = r[a], r[a + 1], r[o], r[o + 1]
+        m_yax, m_yay, m_yox, m_yoy = r[4 + a], r[5 + a], r[4 + o], r[5 + o]
+        m_tax, m_tay, m_tox, m_toy = r[8 + a], r[9 + a], r[8 + o], r[9 + o]
+        m_kax, m_kay, m_kox, m_koy = r[12 + a], r[13 + a], r[12 + o], r[13 + o]
+        m_axax, m_axay, m_axox, m_axoy = d[5 * a], d[5 * a + 1], d[4 * a + o], d[4 * a + o + 1]
+        m_ayay, m_ayox, m_ayoy = d[5 * a + 5], d[4 * a + 4 + o], d[4 * a + 5 + o]
+        m_oxox, m_oxoy, m_oyoy = d[5 * o], d[5 * o + 1], d[5 * o + 5]
+        # P Hᵀ, row i: (u_i, w_i), over (x, y, θ, k, this tag's bias, the other's)
+        u0, w0 = m_xx + jx * m_xt + m_xax, m_xy + jy * m_xt + m_xay
+        u1, w1 = m_xy + jx * m_yt + m_yax, m_yy + jy * m_yt + m_yay
+        u2, w2 = m_xt + jx * m_tt + m_tax, m_yt + jy * m_tt + m_tay
+        u3, w3 = m_xk + jx * m_tk + m_kax, m_yk + jy * m_tk + m_kay
+        u4, w4 = m_xax + jx * m_tax + m_axax, m_yax + jy * m_tax + m_axay
+        u5, w5 = m_xay + jx * m_tay + m_axay, m_yay + jy * m_tay + m_ayay
+        u6, w6 = m_xox + jx * m_tox + m_axox, m_yox + jy * m_tox + m_ayox
+        u7, w7 = m_xoy + jx * m_toy + m_axoy, m_yoy + jy * m_toy + m_ayoy
+        s00, s01, s11 = u0 + jx * u2 + u4 + self._fix_var, w0 + jx * w2 + w4, w1 + jy * w2 + w5 + self._fix_var
+        if _mahalanobis2(dx, dy, s00, s01, s11) > self.cfg.gate_d2:
+            run = self.gated_runs[mount.tag] = self.gated_runs[mount.tag] + 1
+            return REINIT if run >= self.cfg.reinit_after else GATED
+        det = s00 * s11 - s01 * s01
+        if not det > 0.0:  # as in BodyFilter.update
+            raise np.linalg.LinAlgError("innovation covariance is not positive definite")
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det  # S⁻¹
+        ka0, kb0 = u0 * i00 + w0 * i01, u0 * i01 + w0 * i11
+        ka1, kb1 = u1 * i00 + w1 * i01, u1 * i01 + w1 * i11
+        ka2, kb2 = u2 * i00 + w2 * i01, u2 * i01 + w2 * i11
+        ka3, kb3 = u3 * i00 + w3 * i01, u3 * i01 + w3 * i11
+        ka4, kb4 = u4 * i00 + w4 * i01, u4 * i01 + w4 * i11
+        ka5, kb5 = u5 * i00 + w5 * i01, u5 * i01 + w5 * i11
+        ka6, kb6 = u6 * i00 + w6 * i01, u6 * i01 + w6 * i11
+        ka7, kb7 = u7 * i00 + w7 * i01, u7 * i01 + w7 * i11
+        x = self.x
+        self.x = [x[0] + (ka0 * dx + kb0 * dy), x[1] + (ka1 * dx + kb1 * dy), wrap_angle(x[2] + (ka2 * dx + kb2 * dy)),
+                  x[3], x[4], x[5] + (ka3 * dx + kb3 * dy)]
+        own = [b[a] + (ka4 * dx + kb4 * dy), b[a + 1] + (ka5 * dx + kb5 * dy)]
+        other = [b[o] + (ka6 * dx + kb6 * dy), b[o + 1] + (ka7 * dx + kb7 * dy)]
+        # P − K (P Hᵀ)ᵀ, upper triangle
+        m_xx, m_xy, m_xt = m_xx - (ka0 * u0 + kb0 * w0), m_xy - (ka0 * u1 + kb0 * w1), m_xt - (ka0 * u2 + kb0 * w2)
+        m_xk, m_xax, m_xay = m_xk - (ka0 * u3 + kb0 * w3), m_xax - (ka0 * u4 + kb0 * w4), m_xay - (ka0 * u5 + kb0 * w5)
+        m_xox, m_xoy, m_yy = m_xox - (ka0 * u6 + kb0 * w6), m_xoy - (ka0 * u7 + kb0 * w7), m_yy - (ka1 * u1 + kb1 * w1)
+        m_yt, m_yk, m_yax = m_yt - (ka1 * u2 + kb1 * w2), m_yk - (ka1 * u3 + kb1 * w3), m_yax - (ka1 * u4 + kb1 * w4)
+        m_yay, m_yox, m_yoy = m_yay - (ka1 * u5 + kb1 * w5), m_yox - (ka1 * u6 + kb1 * w6), m_yoy - (ka1 * u7 + kb1 * w7)
+        m_tt, m_tk, m_tax = m_tt - (ka2 * u2 + kb2 * w2), m_tk - (ka2 * u3 + kb2 * w3), m_tax - (ka2 * u4 + kb2 * w4)
+        m_tay, m_tox, m_toy = m_tay - (ka2 * u5 + kb2 * w5), m_tox - (ka2 * u6 + kb2 * w6), m_toy - (ka2 * u7 + kb2 * w7)
+        m_kk, m_kax, m_kay = m_kk - (ka3 * u3 + kb3 * w3), m_kax - (ka3 * u4 + kb3 * w4), m_kay - (ka3 * u5 + kb3 * w5)
+        m_kox, m_koy, m_axax = m_kox - (ka3 * u6 + kb3 * w6), m_koy - (ka3 * u7 + kb3 * w7), m_axax - (ka4 * u4 + kb4 * w4)
+        m_axay, m_axox, m_axoy = m_axay - (ka4 * u5 + kb4 * w5), m_axox - (ka4 * u6 + kb4 * w6), m_axoy - (ka4 * u7 + kb4 * w7)
+        m_ayay, m_ayox, m_ayoy = m_ayay - (ka5 * u5 + kb5 * w5), m_ayox - (ka5 * u6 + kb5 * w6), m_ayoy - (ka5 * u7 + kb5 * w7)
+        m_oxox, m_oxoy, m_oyoy = m_oxox - (ka6 * u6 + kb6 * w6), m_oxoy - (ka6 * u7 + kb6 * w7), m_oyoy - (ka7 * u7 + kb7 * w7)
+        self.P_upper = (m_xx, m_xy, m_xt, P[3], P[4], m_xk, m_yy, m_yt, P[8], P[9], m_yk, m_tt, P[12], P[13], m_tk,
+                        P[15], P[16], P[17], P[18], P[19], m_kk)
+        if a == 0:
+            self.bias = own + other
+            self._pxb = [m_xax, m_xay, m_xox, m_xoy, m_yax, m_yay, m_yox, m_yoy,
+                         m_tax, m_tay, m_tox, m_toy, m_kax, m_kay, m_kox, m_koy]
+            self._pbb = [m_axax, m_axay, m_axox, m_axoy, m_axay, m_ayay, m_ayox, m_ayoy,
+                         m_axox, m_ayox, m_oxox, m_oxoy, m_axoy, m_ayoy, m_oxoy, m_oyoy]
+        else:
+            self.bias = other + own
+            self._pxb = [m_xox, m_xoy, m_xax, m_xay, m_yox, m_yoy, m_yax, m_yay,
+                         m_tox, m_toy, m_tax, m_tay, m_kox, m_koy, m_kax, m_kay]
+            self._pbb = [m_oxox, m_oxoy, m_axox, m_ayox, m_oxoy, m_oyoy, m_axoy, m_ayoy,
+                         m_axox, m_axoy, m_axax, m_axay, m_ayox, m_ayoy, m_axay, m_ayay]
+        self.t_fix = now
+        self.gated_runs[mount.tag] = 0
+        return ACCEPTED
 
     def velocity(self) -> tuple[float, float, float]:
         _, _, th, v, w, _ = self.x
