@@ -1,7 +1,8 @@
 """Each tag's bias as a state of its robot's filter while the odometry drives: the written-out
 update and decay are the numpy EKF's on (x, y, θ, v, ω, k, b), a constant offset on one tag of
 a robot standing still goes into that tag's bias and not into the pose, white fixes leave the
-biases near zero, and without odometry there are none."""
+biases near zero, without odometry there are none, and on biased fixes they sharpen the
+heading."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import pytest
 
 from services.uwb.bodies import DEFAULT_BODY_MAP as BODIES
 from services.uwb.tracker import ACCEPTED, RobotFilter, Tracker, TrackerConfig
+from tests.uwb.test_odometry import drive, errors
 
 ROBOT = BODIES.body("robot1")
 FIX_DT = 1 / 12  # per tag
@@ -192,3 +194,39 @@ def test_white_fixes_leave_the_biases_near_zero_and_bounded():
     assert 0.008 < np.sqrt(np.mean(seen**2)) < 0.016 and np.max(np.abs(seen)) < 5 * 0.0125
     pose = tracker.body_state("robot1", 120.0)
     assert math.hypot(pose.x_m - 1.0, pose.y_m + 2.0) < 0.05
+
+
+def _with_biases(events, seed: int, sigma_m: float = 0.03, tau_s: float = 5.0):
+    """The fixes of ``events`` plus each tag's own Gauss-Markov bias per axis, as the
+    specified UWB's (sim.uwb_model's process, drawn here from its own stream)."""
+    rng = np.random.default_rng(seed)
+    state: dict[str, list[float]] = {}
+    out = []
+    for t, kind, data in events:
+        if kind == "fix":
+            tag, x, y = data
+            b = state.setdefault(tag, [rng.normal(0, sigma_m), rng.normal(0, sigma_m), t])
+            decay = math.exp(-(t - b[2]) / tau_s)
+            kick = sigma_m * math.sqrt(1 - decay * decay)
+            b[:] = [decay * b[0] + kick * rng.normal(), decay * b[1] + kick * rng.normal(), t]
+            data = (tag, x + b[0], y + b[1])
+        out.append((t, kind, data))
+    return out
+
+
+def test_on_biased_fixes_the_bias_states_sharpen_the_heading():
+    """A robot driving curves for 90 s with good odometry (2 % long, 5 % track error), its
+    fixes carrying the specified bias: a filter with the biases' states holds its heading
+    better than one that takes the fixes for white (σ_b → 0), and its position a little."""
+    rms = {}
+    for name, cfg in (("biases", TrackerConfig()), ("white", TrackerConfig(tag_bias_sigma_m=1e-6))):
+        pos, head = [], []
+        for seed in (1, 2, 3):
+            events, truth = drive(seed=seed, seconds=90.0)
+            e = errors(_with_biases(events, seed + 100), truth, Tracker(BODIES, cfg), warmup_s=10.0)
+            pos += list(e[:, 0])
+            head += list(e[:, 1])
+        rms[name] = (float(np.sqrt(np.mean(np.square(pos)))), math.degrees(float(np.sqrt(np.mean(np.square(head))))))
+    # 1.51° against 1.71°, 0.032 m against 0.034 m (seeds 1-3)
+    assert rms["biases"][1] < 0.92 * rms["white"][1]
+    assert rms["biases"][0] < 0.97 * rms["white"][0]
