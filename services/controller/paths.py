@@ -14,8 +14,9 @@ the segment's end point) and reports `done` when it passes the end of the last o
 latched. With a turn-in radius R it advances at each corner R·sin(|Δφ|/2) early (Δφ the corner's
 turn): a box that cannot turn on the spot starts its turn there and, turning at radius R,
 crosses the corner's bisector halfway round, as far inside the corner as it then runs past the
-next segment's line, R·(1 − cos(Δφ/2)) each way, instead of overshooting by R. Circles (centre, radius, direction) are closed: the closest point on the circle gives
-the tangent bearing in the direction of travel, and they are never done.
+next segment's line, R·(1 − cos(Δφ/2)) each way, instead of overshooting by R. Circles (centre,
+radius, direction) are closed: the closest point on the circle gives the tangent bearing in the
+direction of travel, and they are never done.
 
 Pure geometry: no I/O, no clock. Validation raises `PathError` with the reason, never returns a
 path that could produce a NaN.
