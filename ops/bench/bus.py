@@ -32,6 +32,7 @@ from ops.launcher import Stack, free_port
 from schemas import codec
 from schemas.messages import Pose2D
 from services.bus import BusSettings, Node
+from services.bus.priority import use_realtime_priority
 from services.bus.qos import Qos
 
 PAYLOAD_BYTES = 200
@@ -101,6 +102,7 @@ class Endpoints:
 
 
 def peer_sub(count_lat: int, count_flood: int) -> dict:
+    use_realtime_priority()  # as the services a pose runs between (uwb -> controller), and the router
     ends = Endpoints()
     latency = {v: [] for v in VARIANTS}
     arrivals: dict[str, list[float]] = {v: [] for v in VARIANTS}
@@ -149,6 +151,7 @@ def burst_rates(times: list[float], gap_s: float) -> list[float]:
 
 
 def peer_pub(rate: float, count_lat: int, count_flood: int) -> dict:
+    use_realtime_priority()
     ends = Endpoints()
     lat_put = {v: ends.publisher(v, "latency") for v in VARIANTS}
     flood_put = {v: ends.publisher(v, "flood") for v in VARIANTS}
