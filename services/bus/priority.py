@@ -8,9 +8,9 @@ real-time round robin under 1 ms (docs/benchmarks.md#overload). Round robin at a
 priority, so kernel interrupt threads (priority 50) still come first and the kernel's real-time
 throttling (5 % of each core left to the rest) bounds what a runaway loop could take.
 
-Needs an rtprio limit of at least REALTIME_PRIORITY (compose's ``ulimits: {rtprio: 10}``; a
-user's in /etc/security/limits.d) or CAP_SYS_NICE (root); without either the service runs at
-the default priority and says so in its status.
+Needs an rtprio limit of at least REALTIME_PRIORITY (a user's in /etc/security/limits.d) or
+CAP_SYS_NICE (root); without either (in a container, docs/deploy.md) the service runs at the
+default priority and says so in its status.
 """
 
 from __future__ import annotations
