@@ -95,6 +95,19 @@ def lab_without_router(request):
     lab.log_path.unlink(missing_ok=True)
 
 
+@pytest.fixture(scope="session")
+def quiet(tmp_path_factory):
+    """One quiet live run (tests/load/live.py) for the whole session: the baseline every run
+    beside a bad client is held against (same seed, same start)."""
+    from tests.load.live import run_live
+
+    run = run_live(tmp_path_factory.mktemp("quiet"))
+    assert run.metrics.get("completed"), run.log[-3000:]
+    assert not run.stale_stops, run.stale_stops
+    assert run.recorder_lost == 0, run.recorder_gaps
+    return run
+
+
 def pytest_configure(config):
     """State files (plate tares, the radio's e-stop latch) of every service a test starts go to
     a directory of this run, never to the user's ~/.local/state."""

@@ -92,8 +92,9 @@ def live(tmp_path_factory) -> LiveConsole:
     passwords.write_text("".join(password_line(n, role, pw) + "\n" for n, (role, pw) in PEOPLE.items()))
     lab_log, console_log = tmp / "lab.log", tmp / "console.log"
     # the console under test is started here, with its password file; `lab up`'s own would answer
-    # the same status key, and a get takes one merged reply from either
-    others = ",".join(name for name in LAB_UP if name != "console")
+    # the same status key, and a get takes one merged reply from either. No Foxglove bridge: its
+    # CPU is better left to the pages measured here.
+    others = ",".join(name for name in LAB_UP if name not in ("console", "foxglove"))
     lab = subprocess.Popen([sys.executable, "-m", "ops.cli", "up", "--sim", "--scenario", "circle", "--duration", "1800",
                             "--port", str(port), "--seed", "3", "--forever", "--no-figures", "--quiet", "--only", others],
                            env=env, cwd=ROOT, stdout=open(lab_log, "w"), stderr=subprocess.STDOUT)
@@ -113,7 +114,7 @@ def live(tmp_path_factory) -> LiveConsole:
         _stop(lab)
 
 
-@pytest.fixture(scope="package")
+@pytest.fixture(scope="module")  # closed before the push tests measure pages of their own
 def browser():
     if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
         pytest.skip("needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver; .ci/run does)")

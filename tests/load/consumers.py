@@ -1,8 +1,10 @@
 """Badly behaved clients of a running lab, one process each (`python -m tests.load.consumers
 MODE`), for the slow-consumer tests and by hand: each joins the lab's router as a person's tool
 does (ZENOH_CONNECT, LAB_TRANSPORT and the certificates from the environment, the operator's
-identity unless LAB_IDENTITY names another), prints ``ready`` once subscribed, and at SIGTERM
-prints one JSON line of what it received and what its sequence numbers say it lost.
+identity unless LAB_IDENTITY names another), prints ``ready`` once subscribed, ``caught up``
+after SIGUSR1 once it reads at full speed again and has received a sample sent since (what it
+missed is behind it, so counted), and at SIGTERM one JSON line of what it received and what its
+sequence numbers say it lost.
 
 - ``slow``: one subscriber on ``<prefix>/**`` whose callback takes ``--per-sample`` seconds
   (default 0.2: a plotting script, a laptop on Wi-Fi).
@@ -37,13 +39,16 @@ from ops.client import person_bus
 from services.recorder.gaps import SequenceGaps
 
 
-def _seq(payload: bytes) -> int | None:
+def _seq_and_t(payload: bytes) -> tuple[int | None, float | None]:
     try:
         d = json.loads(payload)
     except ValueError:
-        return None
-    seq = d.get("seq") if isinstance(d, dict) else None
-    return seq if isinstance(seq, int) and not isinstance(seq, bool) else None
+        return None, None
+    if not isinstance(d, dict):
+        return None, None
+    seq, t = d.get("seq"), d.get("t")
+    return (seq if isinstance(seq, int) and not isinstance(seq, bool) else None,
+            t if isinstance(t, (int, float)) and not isinstance(t, bool) else None)
 
 
 class Tally:
@@ -55,7 +60,9 @@ class Tally:
         self.lock = threading.Lock()
 
     def add(self, key: str, payload: bytes) -> None:
-        seq = _seq(payload)
+        seq, t = _seq_and_t(payload)
+        if t is not None and RECOVERED_AT and t >= RECOVERED_AT[0]:
+            CAUGHT_UP.set()
         with self.lock:
             self.received += 1
             if seq is not None:
@@ -78,16 +85,27 @@ def _config(timeout_ms: int = 5000, rcvbuf: int | None = None) -> zenoh.Config:
 
 
 RECOVER = threading.Event()  # SIGUSR1: read at full speed again (what was missed shows as gaps)
+RECOVERED_AT: list[float] = []  # when, by this machine's clock (the lab's senders share it)
+CAUGHT_UP = threading.Event()  # since then a sample sent after it came in
 CLOSING = threading.Event()  # SIGTERM: report and leave
 
 
-def _wait_for_term() -> None:
-    signal.signal(signal.SIGUSR1, lambda *_: RECOVER.set())
+def _recover(*_) -> None:
+    RECOVERED_AT.append(time.time())
+    RECOVER.set()
+
+
+def _wait_for_term(listens: bool = True) -> None:
+    """Until SIGTERM; says ``caught up`` after SIGUSR1 once a client that ``listens`` has."""
+    signal.signal(signal.SIGUSR1, _recover)
     signal.signal(signal.SIGTERM, lambda *_: (RECOVER.set(), CLOSING.set()))
     signal.signal(signal.SIGINT, lambda *_: (RECOVER.set(), CLOSING.set()))
     print("ready", flush=True)
-    while not CLOSING.wait(0.2):
-        pass
+    said = False
+    while not CLOSING.wait(0.1):
+        if not said and RECOVER.is_set() and (CAUGHT_UP.is_set() or not listens):
+            print("caught up", flush=True)
+            said = True
 
 
 def slow(prefix: str, per_sample_s: float, rcvbuf: int | None) -> dict:
@@ -150,7 +168,7 @@ def churn(prefix: str, clients: int, hold_s: float) -> dict:
     threads = [threading.Thread(target=client, args=(i,), daemon=True) for i in range(clients)]
     for t in threads:
         t.start()
-    _wait_for_term()
+    _wait_for_term(listens=False)
     stop.set()
     for t in threads:
         t.join(5.0)
@@ -194,7 +212,7 @@ def hostile(prefix: str, who: list[str], commands: int) -> dict:
         session.put(f"{prefix}/control/params", codec.encode(ControlParams(t=now, values={"k_ct": 9.0})), **block)
         start = RecorderControl(t=now, action="start", name=f"hostile-{name}", source=name)
         list(session.get(f"{prefix}/recorder/control", payload=codec.encode(start), timeout=2.0))
-    _wait_for_term()
+    _wait_for_term(listens=False)
     for d in declared:
         d.undeclare()
     for session in sessions:

@@ -105,8 +105,8 @@ def run_live(tmp: Path, consumer: list[str] | None = None, *, seed: int = SEED, 
     """One live run; ``consumer`` is the `tests.load.consumers` arguments of the client to run
     beside it: started once the controller publishes (``consumer_after_path``: once it holds the
     run's path and pushes, so that nothing the client puts can come before the lab's own), told
-    to read at full speed again (SIGUSR1) when the path is done, so that what it missed shows as
-    sequence gaps in the second the lab still runs, and stopped when the run is over."""
+    to read at full speed again (SIGUSR1) when the path is done, the lab kept up (--forever) until
+    it has caught up so that what it missed shows as sequence gaps, then both stopped."""
     tmp.mkdir(parents=True, exist_ok=True)
     port = free_port()
     env = lab_env(port, tmp)
@@ -115,7 +115,7 @@ def run_live(tmp: Path, consumer: list[str] | None = None, *, seed: int = SEED, 
     with open(log_path, "w") as log:
         where = ["--start", start] if start else []
         lab = subprocess.Popen([sys.executable, "-m", "ops.cli", "up", "--sim", "--port", str(port), "--seed", str(seed),
-                                *where, "--no-figures", "--quiet"],
+                                *where, "--no-figures", "--quiet", "--forever"],
                                env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         proc = None
         gaps: dict = {}
@@ -137,14 +137,15 @@ def run_live(tmp: Path, consumer: list[str] | None = None, *, seed: int = SEED, 
                         raise RuntimeError(f"the consumer {consumer} did not start")
                 if watch.pushing.wait(60.0) and not watch.done.wait(STATE_AFTER_S):
                     state = _lab_state(node)  # the consumer, if any, has done its worst by now
-                if watch.done.wait(RUN_TIMEOUT_S) and proc is not None:
-                    proc.send_signal(signal.SIGUSR1)
-                gaps = _recorder_gaps(node) if watch.done.is_set() else {}
-                lab.wait(RUN_TIMEOUT_S)
+                if watch.done.wait(RUN_TIMEOUT_S):
+                    if proc is not None:
+                        _recover(proc)
+                    gaps = _recorder_gaps(node)
+                    _wait_for_line(log_path, RUN_OVER, 30.0)  # the lab's metrics taken
         finally:
             if lab.poll() is None:
                 lab.send_signal(signal.SIGINT)
-                lab.wait(15)
+                lab.wait(60)
             report = None
             if proc is not None:
                 if proc.poll() is None:
@@ -164,6 +165,29 @@ def run_live(tmp: Path, consumer: list[str] | None = None, *, seed: int = SEED, 
                    recorder_messages=int(rec.group(1)) if rec else None, recorder_lost=int(rec.group(2)) if rec else None,
                    recorder_gaps=gaps, state=state, frame_speeds=set(watch.speeds),
                    consumer=report, wall_s=round(time.monotonic() - started, 1), log=text)
+
+
+RUN_OVER = "the run is over; the lab stays up"  # what `lab up --forever` says when its metrics are in
+
+
+def _wait_for_line(path: Path, text: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while text not in path.read_text():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the lab never said '{text}' within {timeout_s:g} s")
+        time.sleep(0.1)
+
+
+def _recover(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Tell the consumer to read at full speed again and wait until it has caught up with the
+    lab, which runs on meanwhile (--forever), so what it missed lies behind what it has read."""
+    proc.send_signal(signal.SIGUSR1)
+    said: list[str] = []
+    reader = threading.Thread(target=lambda: said.append(proc.stdout.readline().strip()), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    if said != ["caught up"]:
+        raise RuntimeError(f"the consumer did not catch up within {timeout_s:g} s: {said}")
 
 
 def _recorder_gaps(node: Node) -> dict:
