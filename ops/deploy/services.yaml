@@ -9,32 +9,41 @@
 # read-only at /certs: the volume `certs` that the one-shot `certs` fills (compose.yaml), or a
 # lab computer's bundle (computerN.yaml). LAB_TRANSPORT=tcp asks for plain TCP (development
 # only: no access control, and every service warns).
+# What every service shares (YAML anchors; compose ignores x- keys at the top).
+x-build: &build
+  context: ../..
+  args:
+    BASE_IMAGE: ${LAB_BASE_IMAGE:-python:3.11-slim-bookworm}
+x-logging: &logging
+  driver: json-file
+  options: {max-size: 10m, max-file: "3"}
+# The meaning of `lab health` ($LAB_SERVICE answers lab/service/$LAB_SERVICE/status through
+# its router with health ok) for the price of a `stat`: the service asks its own status
+# through the router every 2 s, presenting its own certificate, and touches the health file
+# (LAB_HEALTH_FILE, set in the image) only when its own answer came back ok, with its loop
+# and node lock not stalled (services/bus/watchdog.py). Its text is the last answer, which
+# Docker keeps in `docker inspect`. A python probe here cost 0.3-0.4 s of CPU a check.
+x-healthcheck: &healthcheck
+  test: ["CMD-SHELL", "f=$${LAB_HEALTH_FILE:-/tmp/clusterbus-health}; read -r l < \"$$f\" && echo \"$$l\" && [ -z \"$$(find \"$$f\" -mmin +0.1)\" ] || { echo 'unhealthy: no ok answer to its own status query through the router for over 6 s'; exit 1; }"]
+  interval: 5s
+  timeout: 3s
+  start_period: 60s
+  retries: 3
+x-client: &client
+  image: ${LAB_IMAGE:-clusterbus:latest}
+  build: *build
+  init: true
+  stop_signal: SIGTERM
+  stop_grace_period: 10s
+  logging: *logging
+  restart: unless-stopped   # a driver comes back after a crash or a stall (its watchdog exits 3); `docker kill`/`stop` stay down
+  healthcheck: *healthcheck
+  volumes:
+    - certs:/certs:ro
+
 services:
   router:
-    image: ${LAB_IMAGE:-clusterbus:latest}
-    build: &build
-      context: ../..
-      args:
-        BASE_IMAGE: ${LAB_BASE_IMAGE:-python:3.11-slim-bookworm}
-    init: true
-    stop_signal: SIGTERM
-    stop_grace_period: 10s
-    logging: &logging
-      driver: json-file
-      options: {max-size: 10m, max-file: "3"}
-    restart: unless-stopped
-    # The meaning of `lab health` ($LAB_SERVICE answers lab/service/$LAB_SERVICE/status through
-    # its router with health ok) for the price of a `stat`: the service asks its own status
-    # through the router every 2 s, presenting its own certificate, and touches the health file
-    # (LAB_HEALTH_FILE, set in the image) only when its own answer came back ok, with its loop
-    # and node lock not stalled (services/bus/watchdog.py). Its text is the last answer, which
-    # Docker keeps in `docker inspect`. A python probe here cost 0.3-0.4 s of CPU a check.
-    healthcheck: &healthcheck
-      test: ["CMD-SHELL", "f=$${LAB_HEALTH_FILE:-/tmp/clusterbus-health}; read -r l < \"$$f\" && echo \"$$l\" && [ -z \"$$(find \"$$f\" -mmin +0.1)\" ] || { echo 'unhealthy: no ok answer to its own status query through the router for over 6 s'; exit 1; }"]
-      interval: 5s
-      timeout: 3s
-      start_period: 60s
-      retries: 3
+    <<: *client
     environment:
       LAB_SERVICE: router
       ZENOH_LISTEN: tcp/0.0.0.0:7447
@@ -42,23 +51,14 @@ services:
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
       LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
       LAB_CERTS_DIR: /certs
-    volumes:
-      - certs:/certs:ro
     ports:
       # 127.0.0.1 on a single machine; the lab computers' env files open it to the LAN.
       - "${LAB_ROUTER_BIND:-127.0.0.1}:${LAB_ROUTER_PORT:-7447}:7447"
 
   # The services are clients of their computer's router (compose's DNS name `router`, which
   # the router's certificate names).
-  uwb: &client
-    image: ${LAB_IMAGE:-clusterbus:latest}
-    build: *build
-    init: true
-    stop_signal: SIGTERM
-    stop_grace_period: 10s
-    logging: *logging
-    restart: unless-stopped   # a driver comes back after a crash or a stall (its watchdog exits 3); `docker kill`/`stop` stay down
-    healthcheck: *healthcheck
+  uwb:
+    <<: *client
     environment:
       LAB_SERVICE: uwb
       ZENOH_CONNECT: tcp/router:7447
@@ -66,8 +66,6 @@ services:
       LAB_LOG_LEVEL: ${LAB_LOG_LEVEL:-INFO}
       LAB_TRANSPORT: ${LAB_TRANSPORT:-tls}
       LAB_CERTS_DIR: /certs
-    volumes:
-      - certs:/certs:ro
 
   force:
     <<: *client
