@@ -27,6 +27,7 @@ from ops.client import person_bus
 from ops.launcher import free_port, wait_for_port
 from schemas.messages import ControlStatus, RadioFrame, ServiceStatus
 from services.bus import Node
+from tests.support.poll import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SEED = 3
@@ -141,7 +142,7 @@ def run_live(tmp: Path, consumer: list[str] | None = None, *, seed: int = SEED, 
                     if proc is not None:
                         _recover(proc)
                     gaps = _recorder_gaps(node)
-                    _wait_for_line(log_path, RUN_OVER, 30.0)  # the lab's metrics taken
+                    wait_for(lambda: RUN_OVER in log_path.read_text(), 30.0, "the lab's metrics taken", every_s=0.1)
         finally:
             if lab.poll() is None:
                 lab.send_signal(signal.SIGINT)
@@ -168,14 +169,6 @@ def run_live(tmp: Path, consumer: list[str] | None = None, *, seed: int = SEED, 
 
 
 RUN_OVER = "the run is over; the lab stays up"  # what `lab up --forever` says when its metrics are in
-
-
-def _wait_for_line(path: Path, text: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while text not in path.read_text():
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"the lab never said '{text}' within {timeout_s:g} s")
-        time.sleep(0.1)
 
 
 def _recover(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
