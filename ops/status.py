@@ -28,11 +28,13 @@ def collect(node, timeout: float = 2.0) -> list[dict]:
     from schemas.messages import ServiceStatus
     from services.bus import QueryError
 
-    alive = node.alive(timeout=timeout)
     try:
         answers = [s for _k, s in node.get("service/*/status", ServiceStatus, timeout=timeout, every_answer=True)]
     except QueryError:
         answers = []
+    # After the statuses: a service declares its token before it says "ok", so one that said so
+    # is seen alive too, not "ok, no token" while it starts.
+    alive = node.alive(timeout=timeout)
     rows = []
     for name in sorted(set(alive) | {s.service for s in answers}):
         mine = sorted((s for s in answers if s.service == name), key=lambda s: str(s.detail.get("host", "")))

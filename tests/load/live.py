@@ -204,6 +204,11 @@ def _lab_state(node: Node) -> dict:
 
 
 METRICS = ("rms_crosstrack_m",)
+# The live run's own jitter in those: ten runs of one seed here, five quiet and five beside a
+# stuck client, ended 15.8–16.3 s with an RMS of 0.293–0.305 m, and CI once saw 0.3108 m beside
+# a stuck client that did no harm (it ended sooner, command p99 0, no stale stop) against a quiet
+# 0.2926 m (6 %). The stall this guards against also shows in the completion time below.
+METRIC_JITTER = 0.10
 # A bad client may only delay a run: one that ends sooner is the live run's own jitter, so
 # completion is held one-sided, and by that jitter: runs of one seed beside harmless clients
 # ended 15.2–16.1 s, 6 % apart (CI once: quiet 15.21 s, beside a slow client 16.01 s, with the
@@ -219,7 +224,7 @@ def check_unharmed(run: LiveRun, quiet: LiveRun) -> None:
     print(f"\n{run.summary()}\nquiet: {quiet.summary()}")  # the figures, with -s
     assert run.metrics.get("completed"), run.log[-3000:]
     for name in METRICS:
-        assert run.metrics[name] == pytest.approx(quiet.metrics[name], rel=0.05), \
+        assert run.metrics[name] == pytest.approx(quiet.metrics[name], rel=METRIC_JITTER), \
             (name, run.metrics[name], quiet.metrics[name])
     assert run.metrics["done_at_s"] <= DONE_LATE * quiet.metrics["done_at_s"], (run.metrics["done_at_s"], quiet.metrics["done_at_s"])
     assert not run.stale_stops, run.stale_stops[:5]

@@ -1,9 +1,9 @@
 """A slow or stalled consumer hurts only itself: a simulated live experiment (the real router
 and services as processes, tests/load/live.py) beside each bad client of tests/load/consumers.py,
 held against one quiet run of the same seed. In each the run completes with its metrics within
-5 % of the quiet run's, the controller never stops on a stale input, the radio's command age
-p99 stays within 1.5× of the quiet run's, and the bad client is the one that loses samples,
-counted by its sequence gaps.
+the live run's own jitter of the quiet run's (10 %, `live.METRIC_JITTER`), the controller never
+stops on a stale input, the radio's command age p99 stays within 1.5× of the quiet run's, and
+the bad client is the one that loses samples, counted by its sequence gaps.
 
 Measured before the keys had their QoS (BLOCK everywhere), beside the slow client: the run
 ended 9.8 s late, command age p99 9.4 s, 285 stale stops."""

@@ -212,5 +212,5 @@ def test_a_second_signal_still_sends_the_stops(lab, modem, commands):
     radio.proc.send_signal(signal.SIGTERM)
     radio.proc.send_signal(signal.SIGTERM)
     radio.proc.wait(10)
-    stops = {f.addr for t, f in frames_on_wire(modem.received) if t > t0 and f.kind == "S"}
-    assert stops == {1, 2}
+    # the stand-in reads its socket on a thread of its own: the last bytes may come in after the exit
+    modem.wait_for(lambda rx: {f.addr for t, f in frames_on_wire(rx) if t > t0 and f.kind == "S"} == {1, 2})
