@@ -199,6 +199,14 @@ def _mahalanobis2(dx: float, dy: float, s00: float, s01: float, s11: float) -> f
     return (s11 * dx * dx - 2.0 * s01 * dx * dy + s00 * dy * dy) / det
 
 
+def _inverse_upper(s00: float, s01: float, s11: float) -> tuple[float, float, float]:
+    """The upper triangle of a 2×2 innovation covariance's inverse."""
+    det = s00 * s11 - s01 * s01
+    if not det > 0.0:  # only a NaN S gets past the gate: refuse it loudly, not into the state
+        raise np.linalg.LinAlgError("innovation covariance is not positive definite")
+    return s11 / det, -s01 / det, s00 / det
+
+
 # --- per tag ---------------------------------------------------------------------------------
 
 
@@ -415,10 +423,10 @@ class BodyFilter:
         u4, w4 = p04 + jx * p24, p14 + jy * p24
         u5, w5 = p05 + jx * p25, p15 + jy * p25
         s00, s01, s11 = u0 + jx * u2 + self._fix_var, w0 + jx * w2, w1 + jy * w2 + self._fix_var  # S = H P Hᵀ + R
-        inverse = self._gated_inverse(mount.tag, dx, dy, s00, s01, s11)
-        if isinstance(inverse, str):
-            return inverse
-        i00, i01, i11 = inverse
+        verdict = self._gate(mount.tag, dx, dy, s00, s01, s11)
+        if verdict is not None:
+            return verdict
+        i00, i01, i11 = _inverse_upper(s00, s01, s11)
         # K = P Hᵀ S⁻¹, row i: (ka_i, kb_i)
         ka0, kb0 = u0 * i00 + w0 * i01, u0 * i01 + w0 * i11
         ka1, kb1 = u1 * i00 + w1 * i01, u1 * i01 + w1 * i11
@@ -449,17 +457,13 @@ class BodyFilter:
     def velocity(self) -> tuple[float, float, float]:
         raise NotImplementedError
 
-    def _gated_inverse(self, tag: str, dx: float, dy: float, s00: float, s01: float,
-                       s11: float) -> tuple[float, float, float] | str:
-        """S⁻¹ (its upper triangle) of a fix's innovation that passes the gate, or the verdict on
-        one that does not (GATED, or REINIT after too many in a row)."""
+    def _gate(self, tag: str, dx: float, dy: float, s00: float, s01: float, s11: float) -> str | None:
+        """The verdict on a fix whose innovation (dx, dy), of covariance S, is beyond the gate
+        (GATED, or REINIT after too many in a row); None for one that passes."""
         if _mahalanobis2(dx, dy, s00, s01, s11) > self.cfg.gate_d2:
             run = self.gated_runs[tag] = self.gated_runs[tag] + 1
             return REINIT if run >= self.cfg.reinit_after else GATED
-        det = s00 * s11 - s01 * s01
-        if not det > 0.0:  # only a NaN S gets past the gate: refuse it loudly, not into the state
-            raise np.linalg.LinAlgError("innovation covariance is not positive definite")
-        return s11 / det, -s01 / det, s00 / det
+        return None
 
     def update_scalar(self, residual: float, h_pose: tuple[float, float, float], var: float) -> bool:
         """A scalar measurement z − h(x) = ``residual`` with ∂h/∂(x, y, θ) = ``h_pose`` and
@@ -755,10 +759,10 @@ class RobotFilter(BodyFilter):
         u6, w6 = m_xox + jx * m_tox + m_axox, m_yox + jy * m_tox + m_ayox
         u7, w7 = m_xoy + jx * m_toy + m_axoy, m_yoy + jy * m_toy + m_ayoy
         s00, s01, s11 = u0 + jx * u2 + u4 + self._fix_var, w0 + jx * w2 + w4, w1 + jy * w2 + w5 + self._fix_var
-        inverse = self._gated_inverse(mount.tag, dx, dy, s00, s01, s11)
-        if isinstance(inverse, str):
-            return inverse
-        i00, i01, i11 = inverse
+        verdict = self._gate(mount.tag, dx, dy, s00, s01, s11)
+        if verdict is not None:
+            return verdict
+        i00, i01, i11 = _inverse_upper(s00, s01, s11)
         ka0, kb0 = u0 * i00 + w0 * i01, u0 * i01 + w0 * i11
         ka1, kb1 = u1 * i00 + w1 * i01, u1 * i01 + w1 * i11
         ka2, kb2 = u2 * i00 + w2 * i01, u2 * i01 + w2 * i11
