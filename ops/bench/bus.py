@@ -7,8 +7,10 @@ half a period after the bare one, so both see the same machine; latency is the s
 against the receiver's (one host). The flat-out phase sends each variant as fast as one Python
 thread can, in ROUNDS bursts taking turns (bare, bus, bare, ...), and measures the receive
 rate of each burst and the loss; the rate ratio is the median of the rounds' ratios, so that a
-moment the machine is busy weighs on one round, not on the figure. Both over plain TCP; then the bus layer
-again over mutual TLS with the lab's access control (as the lab runs), against the plain run.
+moment the machine is busy weighs on one round, not on the figure. The publisher and the
+subscriber each keep a core of their own where there are two (`own_core`). Both over plain TCP;
+then the bus layer again over mutual TLS with the lab's access control (as the lab runs),
+against the plain run.
 """
 
 from __future__ import annotations
@@ -101,7 +103,18 @@ class Endpoints:
         self.bare.close()
 
 
+def own_core(which: int) -> None:
+    """Keep this process on the ``which``-th core it may use, when it may use two or more: at a
+    real-time round robin the scheduler otherwise at times runs the publisher and the subscriber
+    on one core, which halves whichever needs more CPU (the bus layer's subscriber: one round at
+    161 k msg/s, the next at 75 k). The router is left to the scheduler."""
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) >= 2:
+        os.sched_setaffinity(0, {cores[which]})
+
+
 def peer_sub(count_lat: int, count_flood: int) -> dict:
+    own_core(1)
     use_realtime_priority()  # as the services a pose runs between (uwb -> controller), and the router
     ends = Endpoints()
     latency = {v: [] for v in VARIANTS}
@@ -151,6 +164,7 @@ def burst_rates(times: list[float], gap_s: float) -> list[float]:
 
 
 def peer_pub(rate: float, count_lat: int, count_flood: int) -> dict:
+    own_core(0)
     use_realtime_priority()
     ends = Endpoints()
     lat_put = {v: ends.publisher(v, "latency") for v in VARIANTS}
