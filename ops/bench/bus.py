@@ -7,10 +7,10 @@ half a period after the bare one, so both see the same machine; latency is the s
 against the receiver's (one host). The flat-out phase sends each variant as fast as one Python
 thread can, in ROUNDS bursts taking turns (bare, bus, bare, ...), and measures the receive
 rate of each burst and the loss; the rate ratio is the median of the rounds' ratios, so that a
-moment the machine is busy weighs on one round, not on the figure. The publisher and the
-subscriber each keep a core of their own where there are two (`own_core`). Both over plain TCP;
-then the bus layer again over mutual TLS with the lab's access control (as the lab runs),
-against the plain run.
+moment the machine is busy weighs on one round, not on the figure. For the flood the publisher
+and the subscriber each keep a core of their own where there are two (`own_core`). Both over
+plain TCP; then the bus layer again over mutual TLS with the lab's access control (as the lab
+runs), against the plain run.
 """
 
 from __future__ import annotations
@@ -104,27 +104,36 @@ class Endpoints:
 
 
 def own_core(which: int) -> None:
-    """Keep this process on the ``which``-th core it may use, when it may use two or more: at a
-    real-time round robin the scheduler otherwise at times runs the publisher and the subscriber
-    on one core, which halves whichever needs more CPU (the bus layer's subscriber: one round at
-    161 k msg/s, the next at 75 k). The router is left to the scheduler."""
+    """Keep every thread of this process on the ``which``-th core it may use, when it may use two
+    or more: flat out at a real-time round robin the scheduler otherwise at times runs the
+    publisher and the subscriber on one core, which halves whichever needs more CPU (the bus
+    layer's subscriber: one round at 161 k msg/s, the next at 75 k). Only for the flood: the
+    latency phase runs as the lab does, and the router is left to the scheduler."""
     cores = sorted(os.sched_getaffinity(0))
-    if len(cores) >= 2:
-        os.sched_setaffinity(0, {cores[which]})
+    if len(cores) < 2:
+        return
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), {cores[which]})
+        except ProcessLookupError:
+            continue  # a thread that ended meanwhile
 
 
 def peer_sub(count_lat: int, count_flood: int) -> dict:
-    own_core(1)
     use_realtime_priority()  # as the services a pose runs between (uwb -> controller), and the router
     ends = Endpoints()
     latency = {v: [] for v in VARIANTS}
     arrivals: dict[str, list[float]] = {v: [] for v in VARIANTS}
     done = threading.Event()
+    pinned = threading.Event()
 
     for v in VARIANTS:
         ends.subscribe(v, "latency", lambda t, _s, v=v: latency[v].append(time.time() - t))
 
         def on_flood(_t, _seq, got=arrivals[v]):
+            if not pinned.is_set():  # the flood's first sample
+                pinned.set()
+                own_core(1)
             got.append(time.perf_counter())
             if all(len(x) >= count_flood for x in arrivals.values()):
                 done.set()
@@ -164,7 +173,6 @@ def burst_rates(times: list[float], gap_s: float) -> list[float]:
 
 
 def peer_pub(rate: float, count_lat: int, count_flood: int) -> dict:
-    own_core(0)
     use_realtime_priority()
     ends = Endpoints()
     lat_put = {v: ends.publisher(v, "latency") for v in VARIANTS}
@@ -180,6 +188,7 @@ def peer_pub(rate: float, count_lat: int, count_flood: int) -> dict:
                 time.sleep(delay)
             lat_put[v](time.time())
     sending = {v: 0.0 for v in VARIANTS}
+    own_core(0)
     for _ in range(ROUNDS):
         for v in VARIANTS:
             time.sleep(BURST_GAP_S)
