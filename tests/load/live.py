@@ -204,7 +204,7 @@ def _lab_state(node: Node) -> dict:
 
 
 METRICS = ("rms_crosstrack_m",)
-# The live run's own jitter in those: ten runs of one seed here, five quiet and five beside a
+# The live run's own jitter in those: eight runs of one seed here, four quiet and four beside a
 # stuck client, ended 15.8–16.3 s with an RMS of 0.293–0.305 m, and CI once saw 0.3108 m beside
 # a stuck client that did no harm (it ended sooner, command p99 0, no stale stop) against a quiet
 # 0.2926 m (6 %). The stall this guards against also shows in the completion time below.
