@@ -65,10 +65,11 @@ def stalled_client(url: str, ca: Path) -> FoxgloveClient:
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
     sock.connect(("127.0.0.1", int(url.rsplit(":", 1)[1])))
-    # the handshake runs while the lab starts up, through a narrow window: give it the crowd's time
+    # the handshake runs while the lab starts up, through a narrow window: give it the crowd's time;
+    # legacy: the connection outlives this function, read by another thread until the lab stops
     ws = websockets.sync.client.connect(url, sock=sock, subprotocols=[SUBPROTOCOL], max_size=None, max_queue=1,
                                         ssl=ssl.create_default_context(cafile=str(ca)), server_hostname="127.0.0.1",
-                                        open_timeout=30.0)
+                                        open_timeout=30.0, legacy=True)
     client = FoxgloveClient(ws)
     client.read_until(lambda: "lab/pose/box" in client.channels, 30)
     client.read_for(1.0)
