@@ -34,7 +34,7 @@ from ops.launcher import Stack, free_port
 from schemas import codec
 from schemas.messages import Pose2D
 from services.bus import BusSettings, Node
-from services.bus.priority import use_realtime_priority
+from services.bus.priority import for_each_thread, use_realtime_priority
 from services.bus.qos import Qos
 
 PAYLOAD_BYTES = 200
@@ -110,13 +110,8 @@ def own_core(which: int) -> None:
     layer's subscriber: one round at 161 k msg/s, the next at 75 k). Only for the flood: the
     latency phase runs as the lab does, and the router is left to the scheduler."""
     cores = sorted(os.sched_getaffinity(0))
-    if len(cores) < 2:
-        return
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            os.sched_setaffinity(int(tid), {cores[which]})
-        except ProcessLookupError:
-            continue  # a thread that ended meanwhile
+    if len(cores) >= 2:
+        for_each_thread(lambda tid: os.sched_setaffinity(tid, {cores[which]}))
 
 
 def peer_sub(count_lat: int, count_flood: int) -> dict:

@@ -16,6 +16,7 @@ default priority and says so in its status.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 
 # The motion path: every hop of a command (controller -> router -> radio), of the poses and
 # forces it is computed from, and of an e-stop.
@@ -27,17 +28,23 @@ def wants_realtime(service: str) -> bool:
     return service in REALTIME_SERVICES
 
 
+def for_each_thread(apply: Callable[[int], None]) -> None:
+    """``apply(tid)`` for every thread of this process, skipping one that ended meanwhile."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            apply(int(tid))
+        except ProcessLookupError:
+            continue
+
+
 def use_realtime_priority() -> str:
     """Real-time round robin for every thread of this process (those started later inherit it).
     Returns what the process runs at, for its status."""
     if not hasattr(os, "sched_setscheduler") or not os.path.isdir("/proc/self/task"):
         return "default (no real-time scheduling on this system)"
     param = os.sched_param(REALTIME_PRIORITY)
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            os.sched_setscheduler(int(tid), os.SCHED_RR, param)
-        except ProcessLookupError:
-            continue  # a thread that ended meanwhile
-        except PermissionError:
-            return f"default (real-time priority needs an rtprio limit of {REALTIME_PRIORITY} or CAP_SYS_NICE)"
+    try:
+        for_each_thread(lambda tid: os.sched_setscheduler(tid, os.SCHED_RR, param))
+    except PermissionError:
+        return f"default (real-time priority needs an rtprio limit of {REALTIME_PRIORITY} or CAP_SYS_NICE)"
     return f"real-time (round robin, priority {REALTIME_PRIORITY})"
