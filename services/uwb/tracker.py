@@ -17,8 +17,10 @@ Per body, an EKF whose measurements are the tag fixes themselves, h = p + R(θ)�
   baseline alone gives the heading to about 3° per pair of fixes. While both plates push, the
   robots tie it (`contact.py`): each plate reading says where its plate is on the box's back
   face, and every `contact_period_s` each plate's velocity across the face is the box's there
-  (gated: a plate leaving the face ties nothing). Nothing along the face: the plates slide
-  along it (the controller moves its contact points).
+  (gated: a plate leaving the face ties nothing). The plates' velocity along the face says
+  nothing (they slide along it: the controller moves its contact points), but the box pushed
+  across its face does not slide along it: its own speed along the face is tied to 0 — until
+  its fixes say it slides after all (SLIP_TRIP_M).
 A body is seeded from its tags' estimates once every tag of it has a live track, gates fixes
 on its own innovation too, and is stale after `coast_s` without an accepted fix. It is
 re-seeded from the tags' tracks once `reinit_after` fixes of any one of its tags gated in a
@@ -54,6 +56,15 @@ SEEDED = "seeded"  # first fix, or first after the track went stale
 REINIT = "reinit"  # re-seeded after reinit_after gated fixes in a row
 BODY_COUNTS = {v: f"body_{v}" for v in (ACCEPTED, GATED, SEEDED, REINIT)}  # a body's verdicts, as counted
 MAX_PREDICT_STEP_S = 0.1  # the unicycle model is integrated in steps no longer than this
+# A box that slides along its face after all (pushed off square, dragged) leaves its fixes on
+# one side of the estimate that the no-slip tie holds back. Their along-face innovation,
+# averaged over SLIP_TAU_S, turns the tie off beyond SLIP_TRIP_M; it comes back once that
+# average is under SLIP_CLEAR_M and the box's own speed along its face under SLIP_SPEED_M_S.
+# (Fix noise and bias leave the average within ~0.03 m; headless runs slide at ≤ 0.05 m/s.)
+SLIP_TAU_S = 1.0
+SLIP_TRIP_M = 0.08
+SLIP_CLEAR_M = 0.03
+SLIP_SPEED_M_S = 0.05
 _UPPER6 = np.triu_indices(6)  # P_upper's order, built once (numpy builds it slowly)
 _PAIRS6 = tuple((i, j) for i in range(6) for j in range(i, 6))  # (row, column) of each entry of P_upper
 _AT6 = tuple(tuple(_PAIRS6.index((min(i, k), max(i, k))) for k in range(6)) for i in range(6))  # P[i, k] in P_upper
@@ -114,6 +125,7 @@ class TrackerConfig:
     contact_normal_sigma_m_s: float = 0.02  # across the face: the mount's compression changing
     contact_rate_sigma_m_s: float = 0.005  # the odometry's forward speed (scale, slip, the mm of a SIP)
     contact_turn_sigma_rad_s: float = 0.01  # and its turn rate
+    contact_slip_sigma_m_s: float = 0.02  # the box's own sideways speed while pushed across its face
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
@@ -426,6 +438,7 @@ class BodyFilter:
         verdict = self._gate(mount.tag, dx, dy, s00, s01, s11)
         if verdict is not None:
             return verdict
+        self._accepted_innovation(c, s, dx, dy, now)
         i00, i01, i11 = _inverse_upper(s00, s01, s11)
         # K = P Hᵀ S⁻¹, row i: (ka_i, kb_i)
         ka0, kb0 = u0 * i00 + w0 * i01, u0 * i01 + w0 * i11
@@ -456,6 +469,10 @@ class BodyFilter:
 
     def velocity(self) -> tuple[float, float, float]:
         raise NotImplementedError
+
+    def _accepted_innovation(self, c: float, s: float, dx: float, dy: float, now: float) -> None:
+        """A fix's innovation (dx, dy) that passed the gate, the heading's cos and sin: for
+        filters that watch their innovations (the box's slip)."""
 
     def _gate(self, tag: str, dx: float, dy: float, s00: float, s01: float, s11: float) -> str | None:
         """The verdict on a fix whose innovation (dx, dy), of covariance S, is beyond the gate
@@ -813,7 +830,21 @@ class RobotFilter(BodyFilter):
 
 
 class RigidFilter(BodyFilter):
-    """Constant-velocity EKF on (x, y, θ, vx, vy, ω) for a body nobody commands (the box)."""
+    """Constant-velocity EKF on (x, y, θ, vx, vy, ω) for a body nobody commands (the box).
+    ``sliding``: its fixes say it slides along its face (SLIP_TRIP_M), so the no-slip tie is off."""
+
+    def __init__(self, body: Body, cfg: TrackerConfig) -> None:
+        super().__init__(body, cfg)
+        self.slip_m = 0.0  # the fixes' along-face innovation, averaged over SLIP_TAU_S
+        self.sliding = False
+
+    def seed(self, points: dict[str, tuple[float, float]], var_m2: float, now: float) -> None:
+        super().seed(points, var_m2, now)
+        self.slip_m, self.sliding = 0.0, False
+
+    def _accepted_innovation(self, c: float, s: float, dx: float, dy: float, now: float) -> None:
+        dt = now - self.t_fix if self.t_fix is not None else 0.0
+        self.slip_m += dt / (SLIP_TAU_S + dt) * (c * dy - s * dx - self.slip_m)
 
     def _seed_variances(self, pos_var: float, theta_var: float) -> list[float]:
         return [pos_var, pos_var, theta_var, 0.1, 0.1, 0.05]  # (0.3 m/s)², (0.22 rad/s)²
@@ -872,6 +903,27 @@ class RigidFilter(BodyFilter):
             return "lost"
         self._apply(ph, s_nn, e_n)
         return "tied"
+
+    def update_no_slip(self, sigma_m_s: float) -> bool:
+        """Pushed across its back face, the box does not slide along it: its velocity along the
+        face, h = −sin θ·vx + cos θ·vy, is 0 within ``sigma_m_s``. False while its fixes say it
+        slides after all (``sliding``, with hysteresis) or the speed is beyond the gate: nothing
+        taken."""
+        th, vx, vy = self.x[2], self.x[3], self.x[4]
+        c, s = math.cos(th), math.sin(th)
+        lateral = -s * vx + c * vy
+        if self.sliding:
+            self.sliding = abs(self.slip_m) >= SLIP_CLEAR_M or abs(lateral) >= SLIP_SPEED_M_S
+        else:
+            self.sliding = abs(self.slip_m) > SLIP_TRIP_M
+        if self.sliding:
+            return False
+        ph, hph = self._project([0.0, 0.0, -(c * vx + s * vy), -s, c, 0.0])
+        var = hph + sigma_m_s**2
+        if lateral * lateral / var > self.cfg.gate_d2:
+            return False
+        self._apply(ph, var, -lateral)
+        return True
 
 
 def _upper_of_diagonal(d: list[float]) -> tuple[float, ...]:
@@ -1012,6 +1064,7 @@ class Tracker:
             verdict = box.update_contact_velocity(*self._plate_motion(robot, bf, now), cfg)
             self.holding[robot] = verdict != "lost"
             self.counts[f"contact_{verdict}"] += 1
+        self.counts["contact_no_slip" if box.update_no_slip(cfg.contact_slip_sigma_m_s) else "contact_slip"] += 1
 
     def _plate_motion(self, robot: str, bf: "BodyFilter", now: float):
         """The plate's centre, its velocity and that velocity's covariance (2x2, from the robot's

@@ -1,7 +1,8 @@
 """The plates' contact with the box as a measurement of the box: zero in the simulator's
 formation, its gradients those of finite differences, it pulls a box estimate that is off
-across the box back onto the plates and leaves it alone along the box, it needs both plates
-pushing and fresh readings, and in the headless loop it sharpens the box."""
+across the box back onto the plates and leaves it alone along the box, it holds the box from
+sliding along its face until its fixes say it slides, it needs both plates pushing and fresh
+readings, and in the headless loop it sharpens the box."""
 
 from __future__ import annotations
 
@@ -176,16 +177,20 @@ def test_a_sliding_plate_ties_only_across_and_one_leaving_ties_nothing():
     assert f.x == before and f.P_upper == P_before
 
 
-def _pushed(tracker, seconds, t0=0.0, v=0.1, forces=True, slide=0.0):
+def _pushed(tracker, seconds, t0=0.0, v=0.1, forces=True, slide=0.0, sliding="box"):
     """The formation pushing the box along +x at ``v`` for ``seconds`` from ``t0``: noise-free
     fixes at 12 Hz, the robots' commands and (``forces``) both plates' 30 N at 2 Hz; with
-    ``slide`` (m/s) the box slides along its face (+y) past the plates from ``t0`` on."""
+    ``slide`` (m/s) the ``sliding`` ("box" or "plates") slides along the face (+y) past the
+    other from ``t0`` on."""
     dt = 1 / 12
     k0 = round(t0 / dt)
     for k in range(k0, k0 + round(seconds / dt)):
         t = k * dt
         box = BodyPose(BOX.x_m + v * t, BOX.y_m, 0.0)
-        poses = {"box": BodyPose(box.x_m, box.y_m + slide * (t - t0), 0.0), **formation_poses(box, 1.0, gap_m=-0.01)}
+        shift = slide * (t - t0)
+        robots = {n: BodyPose(r.x_m, r.y_m + shift * (sliding == "plates"), r.theta_rad)
+                  for n, r in formation_poses(box, 1.0, gap_m=-0.01).items()}
+        poses = {"box": BodyPose(box.x_m, box.y_m + shift * (sliding == "box"), 0.0), **robots}
         for robot in ("robot1", "robot2"):
             tracker.on_command(robot, v, 0.0, 0.5, t)
         if forces and k % 6 == 0:
@@ -215,10 +220,10 @@ def test_the_velocity_tie_follows_the_pushing_robots_and_stale_contact_falls_bac
     assert tracker.counts["contact_tied"] > quiet
 
 
-def _slide_lags(forces: bool) -> tuple[list[float], Tracker]:
-    """The box estimate's lag along its face while the box slides past the plates at 0.1 m/s
-    for 6 s, after 5 s of pushing, at each fix of one box tag; ``forces``: the plates' readings
-    (contact) or none (UWB alone)."""
+def _slide_lags(forces: bool, sliding: str = "box") -> tuple[list[float], Tracker]:
+    """The box estimate's error along its face while ``sliding`` (the box or the plates) slides
+    along it at 0.1 m/s for 6 s, after 5 s of pushing, at each fix of one box tag; ``forces``:
+    the plates' readings (contact) or none (UWB alone)."""
     tracker = Tracker(BODIES)
     _pushed(tracker, 5.0, forces=forces)
     lags = []
@@ -227,19 +232,53 @@ def _slide_lags(forces: bool) -> tuple[list[float], Tracker]:
     def watched(tag, x, y, t):
         out = on_fix(tag, x, y, t)
         if tag == BODIES.body("box").mounts[0].tag:
-            lags.append(abs(tracker.body_state("box", t).y_m - (BOX.y_m + 0.1 * (t - 5.0))))
+            true_y = BOX.y_m + 0.1 * (t - 5.0) * (sliding == "box")
+            lags.append(abs(tracker.body_state("box", t).y_m - true_y))
         return out
 
     tracker.on_fix = watched
-    _pushed(tracker, 6.0, t0=5.0, forces=forces, slide=0.1)
+    _pushed(tracker, 6.0, t0=5.0, forces=forces, slide=0.1, sliding=sliding)
     return lags, tracker
 
 
-def test_a_box_sliding_past_the_plates_is_followed_as_closely_as_without_contact():
-    """The plates slide along the face (the controller moves its contact points at up to
-    0.03 m/s): the contact must not hold the box back along it, where only its fixes know."""
+def test_plates_sliding_along_the_box_do_not_drag_it_with_them():
+    """The controller moves its contact points (up to 0.03 m/s): the robots slide along the face
+    while the box goes straight on; the contact must not carry the box along with them."""
+    lags, tracker = _slide_lags(forces=True, sliding="plates")
+    alone, _ = _slide_lags(forces=False, sliding="plates")
+    assert tracker.counts["contact_tied"] >= 30 and tracker.counts["contact_no_slip"] >= 15
+    assert tracker.counts["contact_slip"] == 0 and tracker.counts["body_reinit"] == 0
+    assert max(lags) <= max(alone) + 0.005 and lags[-1] < 0.01
+
+
+def test_a_box_that_slides_after_all_is_let_go_by_the_no_slip_tie_and_caught_up():
+    """Pushed off square or dragged, the box slides along its face at 0.1 m/s: its fixes soon
+    disagree with the no-slip tie, which stops (`contact_slip`) until they agree again, so the
+    estimate lags for a moment (SLIP_TRIP_M and the averaging) and then follows as without it."""
     lags, tracker = _slide_lags(forces=True)
     alone, _ = _slide_lags(forces=False)
     assert tracker.counts["contact_tied"] >= 30 and tracker.counts["body_reinit"] == 0
-    assert max(lags) <= max(alone) + 0.005 and lags[-1] <= alone[-1] + 0.005
-    assert lags[-1] < 0.05  # and caught up
+    assert tracker.counts["contact_slip"] >= 5
+    assert max(lags) < 0.15 and max(alone) < 0.03
+    assert lags[-1] <= alone[-1] + 0.005 and lags[-1] < 0.02  # caught up
+
+
+def test_the_no_slip_tie_is_the_kalman_update_of_zero_speed_along_the_face():
+    for theta in (0.0, 0.7, -2.5):
+        f, P = _box_filter(theta, rates=(0.1, 0.02, 0.01))
+        x0 = np.array(f.x)
+        assert f.update_no_slip(0.02)
+        _, _, th, vx, vy, _w = x0
+        c, s = math.cos(th), math.sin(th)
+        H = np.array([[0.0, 0.0, -(c * vx + s * vy), -s, c, 0.0]])
+        x1, P1 = _kalman(x0, P, H, np.array([[0.02**2]]), np.array([-(-s * vx + c * vy)]))
+        assert f.x == pytest.approx(list(x1), abs=1e-12)
+        assert f.P == pytest.approx(P1, abs=1e-12)
+    f, _ = _box_filter(0.0, P_diag=(0.01, 0.01, 0.001, 1e-6, 1e-6, 1e-6), rates=(0.1, 0.5, 0.0))
+    before = list(f.x)
+    assert not f.update_no_slip(0.02) and f.x == before  # 0.5 m/s along the face: beyond the gate
+    f.slip_m = 0.1  # the fixes lag on one side: sliding, until they agree and it slows again
+    f.x[4] = 0.0
+    assert not f.update_no_slip(0.02) and f.sliding
+    f.slip_m = 0.0
+    assert f.update_no_slip(0.02) and not f.sliding
