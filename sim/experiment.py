@@ -301,7 +301,8 @@ class _Run:
             b = self.tracker.on_fix(tag, gx, gy, now).body
         if b is None:
             return False
-        self.poses[b.body] = PoseInput(b.x_m, b.y_m, b.theta_rad, now, b.vx_m_s, b.vy_m_s, b.omega_rad_s, b.stale)
+        self.poses[b.body] = PoseInput(b.x_m, b.y_m, b.theta_rad, now, b.vx_m_s, b.vy_m_s, b.omega_rad_s, b.stale,
+                                       (b.cov[0], b.cov[1], b.cov[4]))
         return b.body == "box"
 
     def _measured_fix(self, tag: str, gx: float, gy: float, now: float):

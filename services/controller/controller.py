@@ -8,8 +8,10 @@ returns a NaN, and commands zero motion whenever it cannot be sure of the box an
 Inputs (`ControllerInputs`, plain dataclasses of floats):
 
 * `box`, `robot1`, `robot2`: `PoseInput(x_m, y_m, theta_rad, received_s, vx_m_s, vy_m_s,
-  omega_rad_s, stale)` in the global frame (conventions in `kinematics`); rates may be None (the
-  box's are then estimated from successive poses); `stale` is the estimator's own flag.
+  omega_rad_s, stale, cov_xy)` in the global frame (conventions in `kinematics`); rates may be
+  None (the box's are then estimated from successive poses); `stale` is the estimator's own
+  flag; `cov_xy`, the position's covariance (xx, xy, yy), may be None (the box's sets how far
+  ahead the best law aims: `laws.lookahead_distance`).
 * `force1`, `force2`: `ForceInput(force_n, received_s, stale)`, plate compression positive.
 * `estop_engaged`, `estop_reason`: the latched e-stop.
 
@@ -79,6 +81,7 @@ class PoseInput:
     vy_m_s: float | None = None
     omega_rad_s: float | None = None
     stale: bool = False
+    cov_xy: tuple[float, float, float] | None = None  # the position's covariance (xx, xy, yy), m²
 
 
 @dataclass(frozen=True, slots=True)
@@ -402,7 +405,10 @@ class Controller:
         v_ref = max(0.0, 0.5 * (self._v_prev[0] + self._v_prev[1]))  # what the box is being pushed at
         self._v_fwd = p.v_fwd_m_s if p.law == "thesis" else \
             laws.capture_speed(point.crosstrack_m, p.v_fwd_m_s, p.v_capture_m_s, p.capture_band_m)
-        theta_d, psi, omega_cmd, torque = self._line_control(point, dt, pushing, bth, box_omega, v_ref, lever1, lever2)
+        aim_m = laws.lookahead_distance(point.bearing_rad, box.cov_xy, p.lookahead_m, p.lookahead_min_m,
+                                        p.lookahead_noise_rad)
+        theta_d, psi, omega_cmd, torque = self._line_control(point, dt, pushing, bth, box_omega, v_ref, lever1, lever2,
+                                                             aim_m)
         f_des = laws.allocate_forces(torque, p.force_nominal_n, lever1, lever2, p.force_min_n, p.force_max_n, p.lever_min_m)
 
         if pushing and p.law == "hybrid":
@@ -563,14 +569,14 @@ class Controller:
 
     def _line_control(
         self, point: PathPoint, dt: float, pushing: bool, bth: float, box_omega: float, v_ref: float,
-        lever1: float, lever2: float,
+        lever1: float, lever2: float, lookahead_m: float,
     ) -> tuple[float, float, float, float]:
         """The line controller: desired box heading θ_D, ψ, the cluster's turn-rate command
         (0 for the thesis law) and the torque on the box T_O."""
         p = self._params
         if p.law in ("best", "hybrid"):  # the hybrid law shares the best law's line controller
             contribution = self._crosstrack_i.step(point.crosstrack_m, dt if pushing else 0.0, p.k_i_ct, p.i_max_m, p.i_band_m)
-            theta_d, psi = laws.best_line_heading(point.bearing_rad, point.crosstrack_m + contribution, p.lookahead_m, p.psi_max_rad)
+            theta_d, psi = laws.best_line_heading(point.bearing_rad, point.crosstrack_m + contribution, lookahead_m, p.psi_max_rad)
             omega_ref = point.curvature_1_m * v_ref if p.curvature_ff else 0.0
             torque = laws.best_torque(theta_d, bth, omega_ref, box_omega, p.k_h, p.k_omega)
             slack = self._v_fwd - p.push_v_min_m_s

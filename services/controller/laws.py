@@ -341,6 +341,22 @@ class CrosstrackIntegral:
         return k_i * self.value_m_s
 
 
+def lookahead_distance(bearing_rad: float, cov_xy: tuple[float, float, float] | None, far_m: float, near_m: float,
+                       noise_rad: float) -> float:
+    """How far ahead the best law aims, Δ: far enough that the box's crosstrack uncertainty σ
+    (its position's covariance (xx, xy, yy) across the path's bearing φ, along (−sin φ, cos φ))
+    turns the aim by at most ``noise_rad`` — Δ = σ / noise_rad —, within [``near_m``,
+    ``far_m``]; ``far_m`` without a usable covariance. Nearer converges sooner after a capture;
+    a noisy pose aimed at that near would steer the box on its noise."""
+    if cov_xy is None:
+        return far_m
+    s, c = math.sin(bearing_rad), math.cos(bearing_rad)
+    var = s * s * cov_xy[0] - 2.0 * s * c * cov_xy[1] + c * c * cov_xy[2]
+    if not var >= 0.0:  # NaN or not a covariance: the far aim
+        return far_m
+    return min(max(math.sqrt(var) / noise_rad, min(near_m, far_m)), far_m)
+
+
 def best_line_heading(bearing_rad: float, crosstrack_eff_m: float, lookahead_m: float, psi_max_rad: float) -> tuple[float, float]:
     """Lookahead (line-of-sight) heading: θ_D = φ_B − ψ with ψ = atan(e/Δ) — the direction from
     the box to the point Δ ahead of its projection on the path's tangent. Like eq. 2.30 with

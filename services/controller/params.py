@@ -87,7 +87,11 @@ class ControllerParams:
     k_h: float = 40.0  # T_O = k_H·(θ_D − θ_O), N·m/rad
 
     # line controller, best law (adds to k_h above)
-    lookahead_m: float = 0.8  # ψ = atan((e_CT + k_i·∫e_CT)/lookahead): aim this far ahead on the path
+    lookahead_m: float = 0.8  # ψ = atan((e_CT + k_i·∫e_CT)/Δ): aim at most this far ahead on the path
+    # ... and nearer, down to lookahead_min_m, as the box's crosstrack σ falls: Δ = σ/lookahead_noise_rad
+    # (controller.lookahead); the UWB alone gives σ ≈ 0.05 m (Δ = 0.8 m), with contact ≈ 0.024 m
+    lookahead_min_m: float = 0.6
+    lookahead_noise_rad: float = 0.06
     k_i_ct: float = 0.04  # crosstrack integral gain, 1/s
     i_max_m: float = 0.8  # clamp of the integral's contribution, metres of crosstrack
     # integrate only while |e_CT| is below this: the integral is for the steady offsets on the
@@ -238,6 +242,8 @@ _NUMBER_RANGES: dict[str, tuple[float, float, bool]] = {
     "psi_max_rad": (0.0, math.pi / 2, True),
     "k_h": (0.0, 1000.0, False),
     "lookahead_m": (0.1, 20.0, False),
+    "lookahead_min_m": (0.1, 20.0, False),
+    "lookahead_noise_rad": (0.001, 1.0, False),
     "k_i_ct": (0.0, 2.0, False),
     "i_max_m": (0.0, 5.0, False),
     "i_band_m": (0.0, 10.0, False),

@@ -132,7 +132,9 @@ class ControllerService:
             self.node.count("rejected")
             self.node.throttled.warning(f"pose-body:{body}", f"pose on {key} names body {msg.body!r}; ignored")
             return
-        pose = PoseInput(msg.x_m, msg.y_m, msg.theta_rad, time.monotonic(), msg.vx_m_s, msg.vy_m_s, msg.omega_rad_s, msg.stale)
+        cov = msg.cov
+        pose = PoseInput(msg.x_m, msg.y_m, msg.theta_rad, time.monotonic(), msg.vx_m_s, msg.vy_m_s, msg.omega_rad_s, msg.stale,
+                         (cov[0], cov[1], cov[4]) if len(cov) == 9 else None)
         setattr(self.inputs, body, pose)
         if body == "box":
             self.step()  # event-driven: a box fix goes out to the robots at once

@@ -67,6 +67,26 @@ def test_experiment_one_pushing_turns_the_box_toward_the_line(law):
     assert out.measured.d == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("law", ["best", "hybrid"])
+def test_a_sharper_box_pose_aims_nearer_and_turns_harder_toward_the_line(law):
+    """0.2 m right of experiment 1's line: ψ = atan(e/Δ), Δ = σ/lookahead_noise_rad within
+    [lookahead_min_m, lookahead_m] — the far aim for the UWB alone (σ 0.05 m) or no covariance,
+    the near one for a pose sharpened by the plates' contact (σ 0.02 m)."""
+    p = ControllerParams(law=law)
+
+    def psi(cov_xy):
+        def make(now):
+            inputs = in_formation(now, box=(-5.0, -5.2, 0.0))
+            inputs.box = dataclasses.replace(inputs.box, cov_xy=cov_xy)
+            return inputs
+        return run(Controller(p, LINE), 0.0, 0.3, make=make)[-1].psi_rad
+
+    far, noisy, sharp = psi(None), psi((0.0025, 0.0, 0.0025)), psi((0.0004, 0.0, 0.0004))
+    assert far == pytest.approx(-math.atan(0.2 / p.lookahead_m), abs=0.01)
+    assert noisy == pytest.approx(far, abs=1e-12)
+    assert sharp == pytest.approx(-math.atan(0.2 / p.lookahead_min_m), abs=0.01) and sharp < far - 0.05
+
+
 def test_hybrid_law_takes_both_robots_v_and_omega_from_both_loops():
     # fixed slots: the box here stands still while the law turns it, and moving contacts feed the
     # formation sideways with the box's own turn, which sends robot 2's loops' headings to opposite

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from services.controller import laws
@@ -110,6 +111,23 @@ def test_best_line_heading_is_line_of_sight_and_bounded():
     assert -math.pi / 2 <= psi < -1.5
     theta_d, _ = laws.best_line_heading(0.3, 0.0, 0.8, math.pi / 2)
     assert theta_d == pytest.approx(0.3)  # on the path: the path's bearing
+
+
+def test_the_aim_comes_nearer_as_the_box_s_crosstrack_uncertainty_falls():
+    far, near, noise = 0.8, 0.6, 0.06
+    assert laws.lookahead_distance(0.0, None, far, near, noise) == far  # no covariance: the far aim
+    # along +x the crosstrack is y: only yy counts; σ = 0.042 m aims 0.7 m ahead
+    assert laws.lookahead_distance(0.0, (9.0, 0.0, 0.042**2), far, near, noise) == pytest.approx(0.7)
+    assert laws.lookahead_distance(0.0, (9.0, 0.0, 0.1**2), far, near, noise) == far  # noisy: at most far
+    assert laws.lookahead_distance(0.0, (9.0, 0.0, 0.01**2), far, near, noise) == near  # sharp: at least near
+    # heading φ: the variance along (−sin φ, cos φ), correlations included
+    phi, cov = 0.7, (0.003, 0.001, 0.002)
+    n = np.array([-math.sin(phi), math.cos(phi)])
+    sigma = math.sqrt(n @ np.array([[cov[0], cov[1]], [cov[1], cov[2]]]) @ n)
+    assert laws.lookahead_distance(phi, cov, far, near, noise) == pytest.approx(sigma / noise)
+    for broken in ((math.nan, 0.0, 0.0), (-1.0, 0.0, -1.0)):
+        assert laws.lookahead_distance(0.3, broken, far, near, noise) == far
+    assert laws.lookahead_distance(0.0, (0.0, 0.0, 0.0), 0.5, 0.6, noise) == 0.5  # near above far: far wins
 
 
 def test_turn_rate_and_speed_offsets_turn_the_box_with_its_pushers():
