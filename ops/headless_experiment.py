@@ -23,7 +23,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     scenario = build_scenario(args)
     check_scenario(scenario)
-    result = run_experiment(scenario, radio_protocol=args.radio_protocol or "basicx")
+    result = run_experiment(scenario, radio_protocol=args.radio_protocol or "basicx", use_contact=args.contact)
     metrics = dict(result.metrics)
     if not args.no_figures:
         out = Path(args.out or f"out/experiments/{scenario.name}-{scenario.controller}-seed{scenario.seed}")

@@ -80,7 +80,8 @@ def service_envs(scenario, args: argparse.Namespace, ports: dict[str, int], stat
             sim_env[var] = str(value)
     return {
         "sim": sim_env,
-        "uwb": {"UWB_SERIAL_URL": f"socket://127.0.0.1:{ports['uwb']}"},
+        "uwb": {"UWB_SERIAL_URL": f"socket://127.0.0.1:{ports['uwb']}",
+                **({"UWB_CONTACT": "on"} if getattr(args, "contact", False) else {})},
         "force": {"FORCE_SERIAL_URL": f"socket://127.0.0.1:{ports['force']}",
                   "FORCE_STATE_FILE": os.path.join(state_dir, "force-tare.json")},
         "controller": {"CONTROL_PARAMS": json.dumps({"law": scenario.controller, **scenario.controller_params})},

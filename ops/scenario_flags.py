@@ -4,7 +4,8 @@
 
 --seed, --duration, --noise (UWB σ, m), --outliers (fraction), --mass (box, kg), --friction
 (floor μ), --start X,Y,THETA (box pose; robots start behind it), --radio-protocol basicx|aria
-(the robots' link; aria carries their odometry back), --controller thesis|best|hybrid;
+(the robots' link; aria carries their odometry back), --contact (the uwb tracker ties the box
+to the robots while both plates push: `UWB_CONTACT=on`), --controller thesis|best|hybrid;
 --set NAME=VALUE overrides a controller parameter (repeatable; the same names as
 `lab/control/params`). A bad scenario file or flag is a CommandError naming the field. Nothing
 here runs a simulation.
@@ -62,6 +63,8 @@ def add_scenario_flags(p: argparse.ArgumentParser) -> None:
     add_world_flags(p)
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--controller", choices=CONTROLLERS, help="line-control law (default: the scenario's, best)")
+    p.add_argument("--contact", action="store_true",
+                   help="the uwb tracker ties the box to the robots while both plates push (UWB_CONTACT=on)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter override (repeatable)")
 
 

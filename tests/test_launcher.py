@@ -152,6 +152,19 @@ def test_lab_up_sim_only_adds_to_what_pushes_the_box():
         live_services(argparse.Namespace(only="consle,recorder"))
 
 
+@pytest.mark.parametrize("contact", [False, True])
+def test_lab_up_sim_contact_turns_the_uwb_tracker_s_contact_on(tmp_path, contact):
+    from ops.live_experiment import device_ports, service_envs
+    from ops.scenario_flags import build_scenario
+    from services.uwb.service import UwbConfig
+
+    args = argparse.Namespace(scenario="line", seed=None, duration=None, noise=None, outliers=None, mass=None,
+                              friction=None, start=None, controller=None, set=None, radio_protocol=None,
+                              contact=contact)
+    envs = service_envs(build_scenario(args), args, device_ports("basicx"), str(tmp_path))
+    assert UwbConfig.from_env(envs["uwb"]).contact is contact
+
+
 @pytest.mark.parametrize("protocol", ["basicx", "aria"])
 def test_lab_up_sim_wires_the_radio_protocol_to_the_sim_and_the_radio(tmp_path, protocol):
     from ops.live_experiment import device_ports, service_envs

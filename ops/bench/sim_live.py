@@ -11,7 +11,7 @@ the sensors came up settles in 16.4, 15.0 and 15.7 s. The target is on the RMS c
 the run; settle time, settled RMS and the time until the push began (a fetch's approach and
 engage) are shown beside it. `--scenario all` compares every scenario file in sim/scenarios/, each
 run whole (about ten minutes); `--radio-protocol aria` runs both on the Pioneers' own links, with
-their odometry.
+their odometry; `--contact` ties the box to the plates in both runs' uwb tracker.
 """
 
 from __future__ import annotations
@@ -36,12 +36,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, help="seconds (default 18, --long the whole scenario)")
     p.add_argument("--radio-protocol", choices=RADIO_PROTOCOLS, default="basicx",
                    help="the robots' link in both runs (aria: with their odometry)")
+    p.add_argument("--contact", action="store_true", help="the plates' contact in both runs' uwb tracker")
 
 
 def _namespace(args: argparse.Namespace, scenario: str, duration: float | None) -> argparse.Namespace:
     return argparse.Namespace(
         scenario=scenario, seed=args.seed, duration=duration, noise=None, outliers=None, mass=None,
-        friction=None, start=None, radio_protocol=args.radio_protocol, controller=args.controller, set=None, out=None,
+        friction=None, start=None, radio_protocol=args.radio_protocol, contact=args.contact, controller=args.controller,
+        set=None, out=None,
         no_figures=True,
         forever=False, quiet=True, port=free_port(), prefix="lab",
     )
@@ -62,7 +64,8 @@ def _compare(args: argparse.Namespace, scenario: str) -> dict:
 
     duration = args.duration if args.duration is not None else (None if args.long or args.scenario == "all" else 18.0)
     ns = _namespace(args, scenario, duration)
-    headless = run_experiment(build_scenario(ns), radio_protocol=args.radio_protocol, keep_series=False).metrics
+    headless = run_experiment(build_scenario(ns), radio_protocol=args.radio_protocol, use_contact=args.contact,
+                              keep_series=False).metrics
     with open(os.devnull, "w") as quiet:
         live, status = live_metrics(ns, out=quiet)
     if live is None:
@@ -74,7 +77,7 @@ def _compare(args: argparse.Namespace, scenario: str) -> dict:
         return round(abs(a - b) / max(abs(b), 1e-9), 3)
 
     out = {"scenario": scenario, "controller": args.controller, "seed": args.seed,
-           "radio_protocol": args.radio_protocol, "duration_s": live["duration_s"]}
+           "radio_protocol": args.radio_protocol, "contact": args.contact, "duration_s": live["duration_s"]}
     for k in COMPARED:
         out[f"live_{k}"] = live.get(k)
         out[f"inprocess_{k}"] = headless.get(k)
