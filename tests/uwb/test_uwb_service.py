@@ -222,7 +222,7 @@ def test_odometry_turns_the_robot_between_fixes_and_stale_odometry_is_let_go(lab
 def test_with_contact_on_the_plates_tie_the_box_to_the_robots(lab, hub):
     """UWB_CONTACT=on: robots pushing in formation behind the box, both plates at 30 N — each
     reading is a measurement of the box (`contacts`), and the plates' velocities tie the box's
-    on its fixes (`contact_tied`); a reading that names another robot is refused, and one plate
+    on its fixes (`contact_tied`, with the box's along its face: `contact_no_slip`); a reading that names another robot is refused, and one plate
     alone ties nothing."""
     from sim.physics import BodyPose, formation_poses
 
@@ -246,8 +246,10 @@ def test_with_contact_on_the_plates_tie_the_box_to_the_robots(lab, hub):
     st = status(client)
     assert st.detail["lines"]["force_mismatched"] == 1
     assert 2 <= st.counters["contacts"] <= 4 and st.detail["tracker"]["contact_applied"] == st.counters["contacts"]
-    # robot2's readings from 2 s on: about 1 s of both, a tie of each robot every 0.3 s
+    # robot2's readings from 2 s on: about 1 s of both, a tie of each robot every 0.3 s, and
+    # with them the box's own no-slip tie (the box stands still: it does not slide)
     assert 2 <= st.detail["tracker"]["contact_tied"] <= 10
+    assert st.detail["tracker"]["contact_no_slip"] >= 1 and st.detail["tracker"].get("contact_slip", 0) == 0
 
 
 def test_bursts_of_10000_bad_lines_are_counted_and_memory_stays_flat(lab, hub):
