@@ -250,6 +250,12 @@ class Controller:
             return self._halt(now_s, "idle", "no path", measured, measured_rates, f_meas)
         turn_in = p.turn_in_radius_m if p.law != "thesis" else 0.0
         point = self._tracker.update(box.x_m, box.y_m, p.lookahead_m, turn_in) if box_ok and not self._tracker.done else None
+        aim_m = p.lookahead_m
+        if point is not None and p.law != "thesis":
+            aim_m = laws.lookahead_distance(point.bearing_rad, box.cov_xy, p.lookahead_m, p.lookahead_min_m,
+                                            p.lookahead_noise_rad)
+            if aim_m != p.lookahead_m:  # the same point again, its lookahead point at the aim (for the display)
+                point = self._tracker.update(box.x_m, box.y_m, aim_m, turn_in)
         if self._tracker.done:
             self._task.finish_path(self._task_limits())
         if self._task.state in ("done", "aborted"):
@@ -265,7 +271,7 @@ class Controller:
         if self._task.state == "disengage":
             return self._disengage(now_s, dt, box, r1, r2, measured, measured_rates, f_meas)
         assert point is not None
-        return self._active(now_s, dt, box, box_omega, r1, r2, measured, measured_rates, f_meas, point)
+        return self._active(now_s, dt, box, box_omega, r1, r2, measured, measured_rates, f_meas, point, aim_m)
 
     # --- pieces of the tick -------------------------------------------------------------------------
 
@@ -369,10 +375,11 @@ class Controller:
         measured_rates: ClusterVars | None,
         f_meas: tuple[float, ...],
         point: PathPoint,
+        aim_m: float,
     ) -> ControllerOutputs:
         """Approaching or pushing: measure the robots against their slots behind the box, choose
-        the mode, run the line controller, the position loop and (pushing) the force loop, and
-        turn the selected requests into rate-limited commands."""
+        the mode, run the line controller (aiming ``aim_m`` ahead), the position loop and
+        (pushing) the force loop, and turn the selected requests into rate-limited commands."""
         p = self._params
         bx, by, bth = box.x_m, box.y_m, box.theta_rad
         lever1 = laws.lever_arm(r1.x_m, r1.y_m, bx, by, bth)
@@ -405,8 +412,6 @@ class Controller:
         v_ref = max(0.0, 0.5 * (self._v_prev[0] + self._v_prev[1]))  # what the box is being pushed at
         self._v_fwd = p.v_fwd_m_s if p.law == "thesis" else \
             laws.capture_speed(point.crosstrack_m, p.v_fwd_m_s, p.v_capture_m_s, p.capture_band_m)
-        aim_m = laws.lookahead_distance(point.bearing_rad, box.cov_xy, p.lookahead_m, p.lookahead_min_m,
-                                        p.lookahead_noise_rad)
         theta_d, psi, omega_cmd, torque = self._line_control(point, dt, pushing, bth, box_omega, v_ref, lever1, lever2,
                                                              aim_m)
         f_des = laws.allocate_forces(torque, p.force_nominal_n, lever1, lever2, p.force_min_n, p.force_max_n, p.lever_min_m)

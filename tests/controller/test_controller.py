@@ -74,17 +74,21 @@ def test_a_sharper_box_pose_aims_nearer_and_turns_harder_toward_the_line(law):
     the near one for a pose sharpened by the plates' contact (σ 0.02 m)."""
     p = ControllerParams(law=law)
 
-    def psi(cov_xy):
+    def last(cov_xy):
         def make(now):
             inputs = in_formation(now, box=(-5.0, -5.2, 0.0))
             inputs.box = dataclasses.replace(inputs.box, cov_xy=cov_xy)
             return inputs
-        return run(Controller(p, LINE), 0.0, 0.3, make=make)[-1].psi_rad
+        return run(Controller(p, LINE), 0.0, 0.3, make=make)[-1]
 
-    far, noisy, sharp = psi(None), psi((0.0025, 0.0, 0.0025)), psi((0.0004, 0.0, 0.0004))
-    assert far == pytest.approx(-math.atan(0.2 / p.lookahead_m), abs=0.01)
-    assert noisy == pytest.approx(far, abs=1e-12)
-    assert sharp == pytest.approx(-math.atan(0.2 / p.lookahead_min_m), abs=0.01) and sharp < far - 0.05
+    far, noisy, sharp = last(None), last((0.0025, 0.0, 0.0025)), last((0.0004, 0.0, 0.0004))
+    assert far.psi_rad == pytest.approx(-math.atan(0.2 / p.lookahead_m), abs=0.01)
+    assert noisy.psi_rad == pytest.approx(far.psi_rad, abs=1e-12)
+    assert sharp.psi_rad == pytest.approx(-math.atan(0.2 / p.lookahead_min_m), abs=0.01)
+    assert sharp.psi_rad < far.psi_rad - 0.05
+    # the lookahead point shown (console, Foxglove) is where the law aims: Δ ahead of the box on the line
+    for out, aim in ((far, p.lookahead_m), (sharp, p.lookahead_min_m)):
+        assert out.lookahead_xy == pytest.approx((-5.0 + aim, -5.0))
 
 
 def test_hybrid_law_takes_both_robots_v_and_omega_from_both_loops():
