@@ -25,8 +25,9 @@ every law and the others with `--beyond-laws` (default the best law): 260 runs; 
 wall time. The runs go to parallel processes, one per core, each single-threaded, so
 each run's CPU-time real-time factor is one core's. `--noise-free` runs the same with exact UWB
 fixes (no noise, outliers, bias or dropouts; the 12 Hz rate and the hub's latency stay): what a
-law could do with perfect tags, to tell control from sensing; no targets then. Each finished run
-prints a progress line on stderr ("experiments: 12/80 runs, 1 min 40 s").
+law could do with perfect tags, to tell control from sensing; no targets then. `--sensing`
+runs the laws table on one of the sensing variants instead of the UWB alone on BasicX (the lab's
+default). Each finished run prints a progress line on stderr ("experiments: 12/80 runs, 1 min 40 s").
 
 The targets (`targets`, `targets_met`) are issue 20's, met by the best of the laws, issue 21's
 for the sensing variants, and issue 17's real-time factors.
@@ -89,6 +90,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", help=f"comma-separated, of {', '.join(SCENARIOS)} (default line,circle; --long all)")
     p.add_argument("--noise-free", action="store_true",
                    help="exact UWB fixes: no noise, outliers, bias or dropouts (control apart from sensing)")
+    p.add_argument("--sensing", choices=SENSING, default="uwb",
+                   help="the laws table's sensing (default uwb: the UWB alone on BasicX, the lab's default)")
 
 
 def job_scenario(name: str, law: str, seed: int, sets: dict, noise_free: bool = False):
@@ -109,17 +112,19 @@ def job_scenario(name: str, law: str, seed: int, sets: dict, noise_free: bool = 
     return scenario
 
 
-def _one(job: tuple[str, str, int, dict, bool, str]) -> dict:
+def _one(job: tuple[str, str, int, dict, bool, str, bool]) -> dict:
+    """One run; ``in_table``: a run of the laws table (not one of the line's other sensing
+    variants), measured against the world alone right after it."""
     from sim.experiment import run_experiment
 
-    name, law, seed, sets, noise_free, sensing = job
+    name, law, seed, sets, noise_free, sensing, in_table = job
     radio, odometry, contact = SENSING[sensing]
     in_sensing_table = name == "line" and law == SENSING_LAW
     m = run_experiment(job_scenario(name, law, seed, sets, noise_free), keep_series=False, radio_protocol=radio,
                        use_odometry=odometry, use_contact=contact, pose_errors=in_sensing_table).metrics
     out = {k: m[k] for k in RUN_FIELDS} | {"scenario": name, "sensing": sensing}
     out.update({k: m[k] for k in ESTIMATE_FIELDS if in_sensing_table})
-    if name in THESIS_EXPERIMENTS and sensing == "uwb":
+    if name in THESIS_EXPERIMENTS and in_table:
         # the baseline in the same process, just after: the machine's speed varies between them less
         out["world_only_realtime_factor_cpu"] = _world_only_rtf(15.0)
     return out
@@ -171,7 +176,7 @@ def _names(text: str | None, known: tuple[str, ...] | dict, what: str) -> list[s
     return names
 
 
-def plan(args: argparse.Namespace) -> list[tuple[str, str, int, dict, bool, str]]:
+def plan(args: argparse.Namespace) -> list[tuple[str, str, int, dict, bool, str, bool]]:
     """The runs, longest first (the circle's 150 s), so the pool's last runs are short ones."""
     from ops.scenario_flags import parse_sets
 
@@ -188,10 +193,11 @@ def plan(args: argparse.Namespace) -> list[tuple[str, str, int, dict, bool, str]
             name_laws = laws if args.long or args.seeds or name == "line" else [law for law in laws if law == SENSING_LAW]
         else:
             name_laws = beyond
-        runs += [(name, law, seed, sets, args.noise_free, "uwb") for law in name_laws for seed in range(1, seeds + 1)]
+        runs += [(name, law, seed, sets, args.noise_free, args.sensing, True)
+                 for law in name_laws for seed in range(1, seeds + 1)]
     if "line" in scenarios and SENSING_LAW in laws:
-        runs += [("line", SENSING_LAW, seed, sets, args.noise_free, sensing)
-                 for sensing in SENSING if sensing != "uwb" for seed in range(1, seeds + 1)]
+        runs += [("line", SENSING_LAW, seed, sets, args.noise_free, sensing, False)
+                 for sensing in SENSING if sensing != args.sensing for seed in range(1, seeds + 1)]
     return runs
 
 
@@ -206,8 +212,8 @@ def run(args: argparse.Namespace) -> dict:
         results = [future.result() for future in futures]  # in job order
     seeds = max(job[2] for job in jobs)
     out: dict = {"seeds": seeds, "runs": len(results), "uwb": "noise-free" if args.noise_free else "default",
-                 "wall_s": round(time.monotonic() - started, 1)}
-    table = [r for r in results if r["sensing"] == "uwb"]
+                 "laws_sensing": args.sensing, "wall_s": round(time.monotonic() - started, 1)}
+    table = [r for r, job in zip(results, jobs) if job[6]]
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in table:
         groups.setdefault((r["scenario"], r["controller"]), []).append(r)

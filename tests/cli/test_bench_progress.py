@@ -23,7 +23,7 @@ def test_progress_line(capsys):
 
 
 def _stand_in(job):
-    name, law, seed, _sets, _noise_free, sensing = job
+    name, law, seed, _sets, _noise_free, sensing, _in_table = job
     run = {field: 0 for field in experiments.RUN_FIELDS}
     run.update({"scenario": name, "controller": law, "seed": seed, "sensing": sensing, "settle_time_s": 10.0 + seed,
                 "rms_crosstrack_m": 0.1, "rms_crosstrack_settled_m": 0.02, "completed": True,
@@ -42,7 +42,7 @@ def test_experiments_bench_prints_a_line_per_run_on_stderr(monkeypatch, capsys):
     monkeypatch.setattr(experiments, "_one", _stand_in)
     monkeypatch.setattr(experiments, "_world_only_rtf", lambda seconds=30.0: 100.0)
     args = argparse.Namespace(seeds=3, long=False, laws="thesis,best", beyond_laws="best", scenarios=None, set=None,
-                              noise_free=False, jobs=2, json=True)
+                              noise_free=False, sensing="uwb", jobs=2, json=True)
     ops.bench._run("ops.bench.experiments", args)
     out = capsys.readouterr()
     result = json.loads(out.out)  # stdout: one JSON object, nothing else
@@ -56,13 +56,13 @@ def test_experiments_bench_prints_a_line_per_run_on_stderr(monkeypatch, capsys):
 
 def _args(**changes):
     args = dict(seeds=None, long=False, laws="thesis,best,hybrid", beyond_laws="best", scenarios=None, set=None,
-                noise_free=False)
+                noise_free=False, sensing="uwb")
     return argparse.Namespace(**(args | changes))
 
 
 def test_the_default_run_is_small_and_the_long_one_has_every_scenario_and_sensing_variant():
     default = experiments.plan(_args())
-    assert sorted((n, law, s) for n, law, _seed, _sets, _nf, s in default) == sorted(
+    assert sorted((n, law, s) for n, law, _seed, _sets, _nf, s, _table in default) == sorted(
         [("circle", "best", "uwb")] + [("line", law, "uwb") for law in ("thesis", "best", "hybrid")]
         + [("line", "best", s) for s in ("uwb_odometry", "uwb_contact", "uwb_contact_odometry")])
     assert default[0][0] == "circle"  # the longest first
@@ -73,6 +73,14 @@ def test_the_default_run_is_small_and_the_long_one_has_every_scenario_and_sensin
     heavy = experiments.job_scenario("heavy", "best", 4, {})
     assert (heavy.name, heavy.physics.box.mass_kg, heavy.physics.box.mu_floor, heavy.seed) == ("heavy", 17.0, 0.5, 4)
     assert experiments.job_scenario("fetch", "hybrid", 1, {}).robots_start == "random"
+
+
+def test_sensing_runs_the_laws_table_on_a_variant_and_the_line_compares_the_others():
+    runs = experiments.plan(_args(sensing="uwb_contact_odometry"))
+    table = [(n, law, s) for n, law, _seed, _sets, _nf, s, in_table in runs if in_table]
+    assert {s for _n, _law, s in table} == {"uwb_contact_odometry"} and ("circle", "best", "uwb_contact_odometry") in table
+    others = sorted(s for n, law, _seed, _sets, _nf, s, in_table in runs if not in_table)
+    assert others == ["uwb", "uwb_contact", "uwb_odometry"]
 
 
 def _runs(name, law, n, **fields):
