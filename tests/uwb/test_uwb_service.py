@@ -222,8 +222,8 @@ def test_odometry_turns_the_robot_between_fixes_and_stale_odometry_is_let_go(lab
 def test_with_contact_on_the_plates_tie_the_box_to_the_robots(lab, hub):
     """UWB_CONTACT=on: robots pushing in formation behind the box, both plates at 30 N — each
     reading is a measurement of the box (`contacts`), and the plates' velocities tie the box's
-    on its fixes (`contact_tied`, with the box's along its face: `contact_no_slip`); a reading that names another robot is refused, and one plate
-    alone ties nothing."""
+    on its fixes (`contact_tied`, with the box's along its face: `contact_no_slip`); a reading
+    that names another robot is refused, and one plate alone ties nothing."""
     from sim.physics import BodyPose, formation_poses
 
     box = BodyPose(1.0, -5.0, 0.0)
