@@ -89,7 +89,7 @@ class ControllerParams:
     # line controller, best law (adds to k_h above)
     lookahead_m: float = 0.8  # ψ = atan((e_CT + k_i·∫e_CT)/Δ): aim at most this far ahead on the path
     # ... and nearer, down to lookahead_min_m, as the box's crosstrack σ falls: Δ = σ/lookahead_noise_rad
-    # (controller.lookahead); the UWB alone gives σ ≈ 0.05 m (Δ = 0.8 m), with contact ≈ 0.024 m
+    # (laws.lookahead_distance); the UWB alone gives σ ≈ 0.05 m (Δ = 0.8 m), with contact ≈ 0.024 m
     lookahead_min_m: float = 0.6
     lookahead_noise_rad: float = 0.06
     k_i_ct: float = 0.04  # crosstrack integral gain, 1/s

@@ -60,7 +60,7 @@ MAX_PREDICT_STEP_S = 0.1  # the unicycle model is integrated in steps no longer 
 # one side of the estimate that the no-slip tie holds back. Their along-face innovation,
 # averaged over SLIP_TAU_S, turns the tie off beyond SLIP_TRIP_M; it comes back once that
 # average is under SLIP_CLEAR_M and the box's own speed along its face under SLIP_SPEED_M_S.
-# (Fix noise and bias leave the average within ~0.03 m; headless runs slide at ≤ 0.05 m/s.)
+# (Headless runs slide at ≤ 0.05 m/s and trip it 0–5 times in 160–380 ties, line and circle.)
 SLIP_TAU_S = 1.0
 SLIP_TRIP_M = 0.08
 SLIP_CLEAR_M = 0.03
