@@ -144,11 +144,16 @@ def path_length_m(xy) -> float:
 
 def lost_contacts(in_contact, transporting, min_samples: int = CONTACT_LOST_SAMPLES) -> int:
     """How many times a contact was lost while transporting: runs of at least ``min_samples``
-    samples in which ``transporting`` holds and ``in_contact`` does not."""
-    count, run = 0, 0
+    samples in which ``transporting`` holds and ``in_contact`` does not, once the plate has
+    touched in that stretch of transporting (a plate that has not reached the box yet, at the
+    start or after a re-forming, has lost nothing)."""
+    count, run, held = 0, 0, False
     for touching, moving in zip(in_contact, transporting):
-        run = run + 1 if moving and not touching else 0
-        count += run == min_samples
+        if not moving or touching:
+            run, held = 0, bool(moving)
+        elif held:
+            run += 1
+            count += run == min_samples
     return count
 
 

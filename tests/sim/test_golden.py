@@ -5,7 +5,9 @@ that means to alter the run records them anew, saying why in its commit. The tra
 contact and collision figures were added on 2026-12-17 from the same runs (reading them moved
 none of the others). The best law's line was recorded anew on 2026-12-17 after its contact
 points began to move along the box (services/controller, `contact_points`), and again after it
-began to push faster far from the path (`v_capture_m_s`)."""
+began to push faster far from the path (`v_capture_m_s`). `contact_lost` was recorded anew on
+2026-12-18 once a plate that had not yet reached the box (at the start, after a re-forming) no
+longer counted as one that lost it: none of these runs' plates loses the box once on it."""
 
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ GOLDEN = {
         "stopped_after_push_s": 0.0, "tracker_gated": 78,
         "collisions_robot_box": 0, "collisions_robot_robot": 0, "robot1_travel_m": 11.521, "robot2_travel_m": 11.713,
         "box_travel_m": 11.605, "plate_work_j": 601.9, "chassis_work_j": 35.4, "max_crosstrack_captured_m": 0.2927,
-        "force_tracking_rms_pushing_n": 10.345, "contact_lost": 2,
+        "force_tracking_rms_pushing_n": 10.345, "contact_lost": 0,
     },
     ("circle", "thesis", 1): {
         "completed": True, "controller": "thesis", "done_at_s": None, "duration_s": 150.0, "final_mode": "pushing",
@@ -37,7 +39,7 @@ GOLDEN = {
         "stopped_after_push_s": 0.0, "tracker_gated": 218,
         "collisions_robot_box": 10, "collisions_robot_robot": 0, "robot1_travel_m": 22.126, "robot2_travel_m": 42.754,
         "box_travel_m": 31.967, "plate_work_j": 1633.6, "chassis_work_j": 120.9, "max_crosstrack_captured_m": 1.1815,
-        "force_tracking_rms_pushing_n": 10.567, "contact_lost": 6,
+        "force_tracking_rms_pushing_n": 10.567, "contact_lost": 0,
     },
 }
 TIMING = {"wall_s", "realtime_factor", "realtime_factor_cpu"}  # the machine's, not the run's

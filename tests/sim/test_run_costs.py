@@ -87,6 +87,9 @@ def test_lost_contacts_count_runs_of_two_samples_off_the_box_while_transporting(
     assert lost_contacts(contact, [True] * 12) == 3  # the single sample off is a bounce
     assert lost_contacts(contact, [True] * 6 + [False] * 6) == 1  # not transporting: not lost
     assert lost_contacts(contact, [True] * 12, min_samples=1) == 4
+    # not yet touched (the start, or after a re-forming): nothing to lose
+    assert lost_contacts([off, off, off, on, off, off], [True] * 6) == 1
+    assert lost_contacts([on, off, off, off, off, on], [True, True, False, True, True, True]) == 0
 
 
 def test_transport_metrics_of_a_known_series():
@@ -100,13 +103,13 @@ def test_transport_metrics_of_a_known_series():
     s.mode = ["approaching", "pushing", "pushing", "pushing", "pushing", "stopped"]
     s.force_desired_n = [(28.0, 28.0)] * 6
     s.force_measured_n = [(0.0, 0.0), (25.0, 31.0), (28.0, 28.0), (24.0, 32.0), (28.0, 28.0), (0.0, 0.0)]
-    s.force_true_n = [(0.0, 0.0), (30.0, 0.0), (30.0, 0.0), (30.0, 30.0), (0.0, 30.0), (0.0, 0.0)]
+    s.force_true_n = [(0.0, 0.0), (30.0, 30.0), (30.0, 0.0), (30.0, 0.0), (0.0, 30.0), (0.0, 0.0)]
     m = transport_metrics(s)
     assert m["robot1_travel_m"] == 7.0 and m["robot2_travel_m"] == 0.0 and m["box_travel_m"] == 1.0
     assert m["plate_work_j"] == pytest.approx(6.0) and m["chassis_work_j"] == pytest.approx(0.5)  # 0.1 s samples
     assert m["max_crosstrack_captured_m"] == 0.45  # from the first sample within 0.3 m on
     assert m["force_tracking_rms_pushing_n"] == pytest.approx(math.sqrt((9 + 9 + 16 + 16) / 8), abs=1e-3)
-    assert m["contact_lost"] == 1  # robot 2's plate, two samples off while pushing
+    assert m["contact_lost"] == 1  # robot 2's plate, on the box, then two samples off while pushing
     s.crosstrack_true_m = [-2.0] * 6
     assert transport_metrics(s)["max_crosstrack_captured_m"] is None  # never captured
 
