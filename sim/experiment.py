@@ -41,7 +41,7 @@ import numpy as np
 
 from analysis import figures
 from analysis.metrics import SETTLE_BAND_M, run_metrics
-from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput
+from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput, position_cov
 from services.controller.params import ControllerParams
 from services.controller.paths import Circle, PathTracker, path_from_message
 from services.controller.service import COMMAND_TTL_S
@@ -307,7 +307,7 @@ class _Run:
         if b is None:
             return False
         self.poses[b.body] = PoseInput(b.x_m, b.y_m, b.theta_rad, now, b.vx_m_s, b.vy_m_s, b.omega_rad_s, b.stale,
-                                       (b.cov[0], b.cov[1], b.cov[4]))
+                                       position_cov(b.cov))
         return b.body == "box"
 
     def _measured_fix(self, tag: str, gx: float, gy: float, now: float):

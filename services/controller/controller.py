@@ -84,6 +84,12 @@ class PoseInput:
     cov_xy: tuple[float, float, float] | None = None  # the position's covariance (xx, xy, yy), m²
 
 
+def position_cov(cov) -> tuple[float, float, float] | None:
+    """`PoseInput.cov_xy` of a pose's row-major 3x3 covariance over (x, y, θ); None unless it has
+    nine entries."""
+    return (cov[0], cov[1], cov[4]) if len(cov) == 9 else None
+
+
 @dataclass(frozen=True, slots=True)
 class ForceInput:
     force_n: float

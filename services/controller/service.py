@@ -23,7 +23,7 @@ from schemas import codec
 from schemas.messages import ClusterPose, ClusterState, ControlParams, ControlStatus, Force, Path, Pose2D, VelocityCommand
 from services.bus import Node, QueryError, Request, run_service
 from services.bus.settings import SettingsError, env_choice, env_float, env_str
-from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput
+from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput, position_cov
 from services.controller.kinematics import ClusterVars
 from services.controller.params import LAWS, ControllerParams, ParamError
 from services.controller.paths import PathError, path_from_message, path_to_message
@@ -132,9 +132,8 @@ class ControllerService:
             self.node.count("rejected")
             self.node.throttled.warning(f"pose-body:{body}", f"pose on {key} names body {msg.body!r}; ignored")
             return
-        cov = msg.cov
         pose = PoseInput(msg.x_m, msg.y_m, msg.theta_rad, time.monotonic(), msg.vx_m_s, msg.vy_m_s, msg.omega_rad_s, msg.stale,
-                         (cov[0], cov[1], cov[4]) if len(cov) == 9 else None)
+                         position_cov(msg.cov))
         setattr(self.inputs, body, pose)
         if body == "box":
             self.step()  # event-driven: a box fix goes out to the robots at once
