@@ -204,13 +204,15 @@ class _Run:
     """
 
     def __init__(self, scenario: Scenario, radio_protocol: str, parse_lines: bool, use_odometry: bool = True,
-                 compare_trackers: bool = False, use_contact: bool = False, pose_errors: bool = False) -> None:
+                 compare_trackers: bool = False, use_contact: bool = False, pose_errors: bool = False,
+                 log_world: bool = False) -> None:
         self.scenario = scenario
         self.parse_lines = parse_lines
         params = ControllerParams(law=scenario.controller).replace(dict(scenario.controller_params))
         aria = radio_protocol == "aria"
-        self.world = SimWorld(scenario, d_m=params.formation_d_m, radio_protocol=radio_protocol,
-                              odometry=scenario.odometry if aria else None)
+        self.world_args = {"d_m": params.formation_d_m, "radio_protocol": radio_protocol,
+                           "odometry": scenario.odometry if aria else None}
+        self.world = (_LoggedWorld if log_world else SimWorld)(scenario, **self.world_args)
         self.sip_readers = {r: RobotOdometry() for r in ROBOTS} if aria else {}  # the radio service's
         self.path = path_from_message(scenario.path)
         self.controller = Controller(params)  # the path comes once the controller has every input
@@ -303,7 +305,9 @@ class _Run:
         if self.errors:
             b = self._measured_fix(tag, gx, gy, now)
         else:
-            b = self.tracker.on_fix(tag, gx, gy, now).body
+            fix = self.tracker.begin_fix(tag, gx, gy, now)
+            fix.update_track()  # the tag's own state (the service's `finish`) feeds nothing here
+            b = fix.body
         if b is None:
             return False
         self.poses[b.body] = PoseInput(b.x_m, b.y_m, b.theta_rad, now, b.vx_m_s, b.vy_m_s, b.omega_rad_s, b.stale,
@@ -545,9 +549,46 @@ class _Run:
         return out
 
 
+class _LoggedWorld(SimWorld):
+    """A run's world that keeps every input it is given, in order, for `_world_alone_cpu_s`."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.inputs: list[tuple] = []
+
+    def advance(self, duration_s: float, *, until_due: bool = False) -> list[DeviceLine]:
+        self.inputs.append(("advance", duration_s, until_due))
+        return super().advance(duration_s, until_due=until_due)
+
+    def receive_radio(self, link: str, data: bytes) -> None:
+        self.inputs.append(("receive_radio", link, data))
+        super().receive_radio(link, data)
+
+    def take_radio_out(self) -> list[tuple[str, bytes]]:
+        self.inputs.append(("take_radio_out",))
+        return super().take_radio_out()
+
+
+def _world_alone_cpu_s(run: _Run) -> float:
+    """The CPU seconds of the run's world alone: a fresh world given the run's inputs again, with
+    none of the services (it is seeded, so it does the same steps, contacts and radio frames)."""
+    assert isinstance(run.world, _LoggedWorld)
+    world = SimWorld(run.scenario, **run.world_args)
+    cpu0 = time.process_time()
+    for name, *args in run.world.inputs:
+        if name == "advance":
+            world.advance(args[0], until_due=args[1])
+        else:
+            getattr(world, name)(*args)
+    cpu = time.process_time() - cpu0
+    if world.truth("box") != run.world.truth("box"):
+        raise RuntimeError("the world's replay did not end where its run did")
+    return cpu
+
+
 def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_series: bool = True,
                    parse_lines: bool = False, use_odometry: bool = True, use_contact: bool = False,
-                   compare_trackers: bool = False, pose_errors: bool = False) -> ExperimentResult:
+                   compare_trackers: bool = False, pose_errors: bool = False, world_alone: bool = False) -> ExperimentResult:
     """One closed-loop run; see the module docstring for the chain. ``parse_lines`` sends every
     hub line through its text and the Dart parser (the same numbers arrive either way; the
     test suite checks that). On ARIA links the robots send their odometry back and the
@@ -555,10 +596,13 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
     box to the robots while both plates feel force (off by default: the recorded BasicX runs
     stay as they were); ``compare_trackers`` runs a UWB-alone tracker beside it (see the
     module docstring); ``pose_errors`` holds the controller's tracker alone against the truth
-    (``estimate_*``)."""
+    (``estimate_*``); ``world_alone`` runs the run's world again by itself after it, and the
+    metrics gain its real-time factor (``world_alone_realtime_factor_cpu``): the baseline the
+    services' cost shows against."""
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
-    run = _Run(scenario, radio_protocol, parse_lines, use_odometry, compare_trackers, use_contact, pose_errors)
+    run = _Run(scenario, radio_protocol, parse_lines, use_odometry, compare_trackers, use_contact, pose_errors,
+               log_world=world_alone)
     world = run.world
     dt = scenario.physics.dt_s
     while run.running():
@@ -592,6 +636,8 @@ def run_experiment(scenario: Scenario, *, radio_protocol: str = "basicx", keep_s
     wall = time.perf_counter() - wall0
     cpu = time.process_time() - cpu0
     metrics = run.metrics(wall, cpu)
+    if world_alone:
+        metrics["world_alone_realtime_factor_cpu"] = round(world.time_s / _world_alone_cpu_s(run), 1)
     return ExperimentResult(scenario, metrics, run.series if keep_series else Series(), wall)
 
 

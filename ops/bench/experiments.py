@@ -1,8 +1,8 @@
 """`lab bench experiments`: the thesis's two experiments and the scenarios beyond them, headless,
 over several seeds, for every control law in the same run — the thesis law is the baseline —
 with the sensing variants on the line, and the headless real-time factor on one core, each
-run's against the simulated world alone (physics and devices, a fixed command, no services)
-measured right after it in its process.
+run's against its simulated world alone (physics and devices given the run's own commands
+again, no services) measured right after it in its process.
 
 The laws table has a row per scenario and law, each figure the mean / the worst over the seeds:
 settle time, RMS crosstrack after settling and over the run, the worst crosstrack once the box
@@ -114,26 +114,25 @@ def job_scenario(name: str, law: str, seed: int, sets: dict, noise_free: bool = 
 
 def _one(job: tuple[str, str, int, dict, bool, str, bool]) -> dict:
     """One run; ``in_table``: a run of the laws table (not one of the line's other sensing
-    variants), measured against the world alone right after it."""
+    variants), whose world runs again alone after it (the real-time factor's baseline)."""
     from sim.experiment import run_experiment
 
     name, law, seed, sets, noise_free, sensing, in_table = job
     radio, odometry, contact = SENSING[sensing]
     in_sensing_table = name == "line" and law == SENSING_LAW
+    timed = name in THESIS_EXPERIMENTS and in_table
     m = run_experiment(job_scenario(name, law, seed, sets, noise_free), keep_series=False, radio_protocol=radio,
-                       use_odometry=odometry, use_contact=contact, pose_errors=in_sensing_table).metrics
+                       use_odometry=odometry, use_contact=contact, pose_errors=in_sensing_table, world_alone=timed).metrics
     out = {k: m[k] for k in RUN_FIELDS} | {"scenario": name, "sensing": sensing}
     out.update({k: m[k] for k in ESTIMATE_FIELDS if in_sensing_table})
-    if name in THESIS_EXPERIMENTS and in_table:
-        # the baseline in the same process, just after: the machine's speed varies between them less
-        out["world_only_realtime_factor_cpu"] = _world_only_rtf(15.0)
+    if timed:
+        out["world_alone_realtime_factor_cpu"] = m["world_alone_realtime_factor_cpu"]
     return out
 
 
-def _world_only_rtf(seconds: float = 30.0) -> float:
-    """Baseline for the real-time factor, in this process: the simulated lab alone (physics,
-    hub, plate firmware, modem, robot-side radio) driven by a fixed command, no filters and
-    no controller — what the closed loop adds shows against it."""
+def _fixed_command_rtf(seconds: float = 30.0) -> float:
+    """The machine's speed, for comparing sessions: the line's world alone (physics, hub, plate
+    firmware, modem, robot-side radio) driven straight on by a fixed command, no services."""
     from services.radio.encoders import BasicxEncoder
     from sim.scenario import builtin
     from sim.world import SimWorld
@@ -285,13 +284,13 @@ def _sensing_row(variant: str, rows: list[dict]) -> dict:
 
 
 def _realtime(results: list[dict]) -> dict:
-    out: dict = {"world_only_realtime_factor_cpu": _world_only_rtf()}
+    out: dict = {"fixed_command_realtime_factor_cpu": _fixed_command_rtf()}
     rtf = [r["realtime_factor_cpu"] for r in results if r["realtime_factor_cpu"]]
     out["realtime_factor_cpu_mean"] = round(statistics.fmean(rtf), 1) if rtf else None
     out["realtime_factor_cpu_min"] = round(min(rtf), 1) if rtf else None
-    # each thesis run's real-time factor against the world alone, measured right after it in its process
-    to_world = [r["realtime_factor_cpu"] / r["world_only_realtime_factor_cpu"] for r in results
-                if r["realtime_factor_cpu"] and r.get("world_only_realtime_factor_cpu")]
+    # each thesis run's real-time factor against its own world's alone, run right after it in its process
+    to_world = [r["realtime_factor_cpu"] / r["world_alone_realtime_factor_cpu"] for r in results
+                if r["realtime_factor_cpu"] and r.get("world_alone_realtime_factor_cpu")]
     out["realtime_factor_to_world_mean"] = round(statistics.fmean(to_world), 3) if to_world else None
     out["realtime_factor_to_world_min"] = round(min(to_world), 3) if to_world else None
     return out

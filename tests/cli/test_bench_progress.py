@@ -28,7 +28,7 @@ def _stand_in(job):
     run.update({"scenario": name, "controller": law, "seed": seed, "sensing": sensing, "settle_time_s": 10.0 + seed,
                 "rms_crosstrack_m": 0.1, "rms_crosstrack_settled_m": 0.02, "completed": True,
                 "realtime_factor_cpu": 80.0, "max_force_n": 50.0, "pushing_from_s": 0.5,
-                "world_only_realtime_factor_cpu": 100.0})
+                "world_alone_realtime_factor_cpu": 100.0})
     return run | {field: 0.01 for field in experiments.ESTIMATE_FIELDS}
 
 
@@ -40,7 +40,7 @@ class _Threads(ThreadPoolExecutor):
 def test_experiments_bench_prints_a_line_per_run_on_stderr(monkeypatch, capsys):
     monkeypatch.setattr(experiments, "ProcessPoolExecutor", _Threads)
     monkeypatch.setattr(experiments, "_one", _stand_in)
-    monkeypatch.setattr(experiments, "_world_only_rtf", lambda seconds=30.0: 100.0)
+    monkeypatch.setattr(experiments, "_fixed_command_rtf", lambda seconds=30.0: 100.0)
     args = argparse.Namespace(seeds=3, long=False, laws="thesis,best", beyond_laws="best", scenarios=None, set=None,
                               noise_free=False, sensing="uwb", jobs=2, json=True)
     ops.bench._run("ops.bench.experiments", args)

@@ -36,6 +36,17 @@ def test_same_seed_same_run_other_seed_another():
     assert c.series.box_xy != a.series.box_xy
 
 
+@pytest.mark.parametrize("radio", ["basicx", "aria"])
+def test_the_world_alone_replays_the_run_and_costs_less(radio):
+    """The real-time factor's baseline: the run's world given its inputs again ends where the
+    run did (`_world_alone_cpu_s` raises otherwise) and, with no services, runs faster."""
+    plain = run_experiment(short_line(2, 8.0), radio_protocol=radio)
+    timed = dict(run_experiment(short_line(2, 8.0), radio_protocol=radio, world_alone=True).metrics)
+    world_alone = timed.pop("world_alone_realtime_factor_cpu")
+    assert stable(timed) == stable(plain.metrics)
+    assert world_alone > timed["realtime_factor_cpu"]
+
+
 def test_the_loop_closes_the_box_moves_toward_the_line():
     result = run_experiment(short_line(1, 25.0))
     s = result.series
