@@ -260,8 +260,8 @@ class Controller:
         if point is not None and p.law != "thesis":
             aim_m = laws.lookahead_distance(point.bearing_rad, box.cov_xy, p.lookahead_m, p.lookahead_min_m,
                                             p.lookahead_noise_rad)
-            if aim_m != p.lookahead_m:  # the same point again, its lookahead point at the aim (for the display)
-                point = self._tracker.update(box.x_m, box.y_m, aim_m, turn_in)
+            if aim_m != p.lookahead_m:  # its lookahead point at the aim (for the display)
+                point = self._tracker.ahead(box.x_m, box.y_m, aim_m)
         if self._tracker.done:
             self._task.finish_path(self._task_limits())
         if self._task.state in ("done", "aborted"):

@@ -168,13 +168,20 @@ class PathTracker:
         self._radial = (1.0, 0.0)  # last radial direction, for a box exactly at a circle's centre
 
     def update(self, x: float, y: float, lookahead_m: float, turn_in_radius_m: float = 0.0) -> PathPoint:
-        """The path at box centre (x, y); may advance the segment (at a corner R·sin(|Δφ|/2)
-        early for a turn-in radius R) or latch done."""
+        """The path at box centre (x, y), as `ahead`; first it may advance the segment (at a
+        corner R·sin(|Δφ|/2) early for a turn-in radius R) or latch done."""
+        if isinstance(self.path, Polyline):
+            self._advance(x, y, turn_in_radius_m)
+        return self.ahead(x, y, lookahead_m)
+
+    def ahead(self, x: float, y: float, lookahead_m: float) -> PathPoint:
+        """The path at box centre (x, y) on the active segment, its lookahead point
+        ``lookahead_m`` further along; advances nothing."""
         if isinstance(self.path, Circle):
             return self._circle(x, y, lookahead_m)
-        return self._polyline(x, y, lookahead_m, turn_in_radius_m)
+        return self._polyline(x, y, lookahead_m)
 
-    def _polyline(self, x: float, y: float, lookahead_m: float, turn_in_radius_m: float) -> PathPoint:
+    def _advance(self, x: float, y: float, turn_in_radius_m: float) -> None:
         p = self.path
         last = len(p.lengths) - 1
         while not self.done:
@@ -188,6 +195,9 @@ class PathTracker:
                 self.done = True
             else:
                 self.segment += 1
+
+    def _polyline(self, x: float, y: float, lookahead_m: float) -> PathPoint:
+        p = self.path
         i = self.segment
         ax, ay = p.points[i]
         tx, ty = p.tangents[i]
@@ -214,12 +224,7 @@ class PathTracker:
     def bearing_ahead(self, x: float, y: float, distance_m: float) -> float:
         """The path's bearing ``distance_m`` along it from the box centre's closest point on the
         active segment (a circle's tangent there); advances nothing."""
-        if isinstance(self.path, Circle):
-            return self._circle(x, y, distance_m).lookahead_bearing_rad
-        p = self.path
-        ax, ay = p.points[self.segment]
-        tx, ty = p.tangents[self.segment]
-        return p.bearings[self._walk(self.segment, (x - ax) * tx + (y - ay) * ty, distance_m)[0]]
+        return self.ahead(x, y, distance_m).lookahead_bearing_rad
 
     def _circle(self, x: float, y: float, lookahead_m: float) -> PathPoint:
         c = self.path

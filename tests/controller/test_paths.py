@@ -5,6 +5,7 @@ and validation of Path messages with a clear reason for each kind of bad path.""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -66,6 +67,16 @@ def test_a_turn_in_radius_advances_at_a_corner_r_sin_half_its_turn_early():
     assert straight.update(1.99, 0.0, 1.0, turn_in_radius_m=2.0).segment == 0
     right = PathTracker(polyline([[0.0, 0.0], [4.0, 0.0], [4.0 + math.sqrt(3.0), -1.0]]))  # 30° right
     assert right.update(4.0 - 2.0 * math.sin(math.pi / 12) + 0.01, 0.0, 1.0, turn_in_radius_m=2.0).segment == 1
+
+
+def test_ahead_is_update_at_another_lookahead_without_advancing():
+    tracker = PathTracker(polyline([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]]))
+    assert tracker.ahead(4.2, 0.5, 1.0).segment == 0  # past the corner: only update moves on
+    at_08 = tracker.update(4.2, 0.5, 0.8)
+    assert at_08.segment == 1
+    at_06 = tracker.ahead(4.2, 0.5, 0.6)
+    assert at_06 == replace(at_08, lookahead_xy=pytest.approx((4.0, 1.1)))
+    assert tracker.update(4.2, 0.5, 0.6) == at_06
 
 
 def test_bearing_ahead_runs_round_corners_and_advances_nothing():
