@@ -38,6 +38,11 @@ x-client: &client
   logging: *logging
   restart: unless-stopped   # a driver comes back after a crash or a stall (its watchdog exits 3); `docker kill`/`stop` stay down
   healthcheck: *healthcheck
+  # ARP gives up on a peer container that is gone (its router restarting) after 3 × 200 ms, not
+  # 3 × 1 s: a reconnect attempt made meanwhile fails in 0.6 s instead of hanging 3 s, so the
+  # service is back within a retry of its router listening again.
+  sysctls:
+    net.ipv4.neigh.eth0.retrans_time_ms: 200
   volumes:
     - certs:/certs:ro
 
