@@ -30,7 +30,8 @@ import math
 from dataclasses import dataclass, field, replace
 
 import pymunk
-from pymunk._chipmunk_cffi import lib as _cp  # private: used by _body_state alone
+from pymunk._chipmunk_cffi import ffi as _ffi
+from pymunk._chipmunk_cffi import lib as _cp  # private: used by _body_state and _plate_contacts alone
 
 from services.scalar import clamp, wrap_angle
 from services.workspace import WORKSPACE_HALF_X_M, WORKSPACE_HALF_Y_M
@@ -201,9 +202,9 @@ class LabPhysics:
             "robot1": self._add_robot("robot1", params.robot, robot1, group=1),
             "robot2": self._add_robot("robot2", params.robot, robot2, group=2),
         }
-        self._plate_owner = {r.plate_shape: r for r in self.robots.values()}
-        self._chassis_owner = {shape: r for r in self.robots.values() for shape in r.body.shapes}
         self._contacts: dict[str, ContactTruth] | None = None
+        self._arbiter_sums = {name: [0.0, 0.0, 0.0, 0.0] for name in self.robots}
+        self._visit_arbiter = self._arbiter_visitor()
 
     # --- building ------------------------------------------------------------------------------
 
@@ -331,45 +332,54 @@ class LabPhysics:
     def _plate_contacts(self) -> dict[str, ContactTruth]:
         """Each plate's contact with the box over the last step, from the box's arbiters: the
         normal impulse only (the friction part slides the plate along the box, not into it)."""
-        if self._contacts is not None:
-            return self._contacts
-        impulse = {name: 0.0 for name in self.robots}
-        moment = {name: 0.0 for name in self.robots}
-        work = {name: 0.0 for name in self.robots}  # impulse on the box · its velocity there
-        chassis_work = dict(work)
-        box = self.box
-        owner, chassis_owner = self._plate_owner, self._chassis_owner
+        if self._contacts is None:
+            sums = self._arbiter_sums
+            for totals in sums.values():
+                totals[:] = (0.0, 0.0, 0.0, 0.0)
+            _cp.cpBodyEachArbiter(self.box._body, self._visit_arbiter, _ffi.NULL)
+            dt = self.params.dt_s
+            self._contacts = {
+                name: ContactTruth(impulse > 0.0, impulse / dt, moment / impulse if impulse > 0 else None, work / dt,
+                                   chassis_work / dt)
+                for name, (impulse, moment, work, chassis_work) in sums.items()
+            }
+        return self._contacts
 
-        def visit(arbiter: pymunk.Arbiter) -> None:
-            a, b = arbiter.shapes
-            robot = owner.get(a) or owner.get(b)
-            j = arbiter.total_impulse
-            if robot is None:
-                robot = chassis_owner.get(a) or chassis_owner.get(b)
-                points = arbiter.contact_point_set.points if robot is not None else None
-                if points:
-                    chassis_work[robot.name] += j.dot(box.velocity_at_world_point(_midpoint(points)))
+    def _arbiter_visitor(self):
+        """The C callback for `_plate_contacts`: one box arbiter into its robot's sums (impulse,
+        moment, work, chassis work). Through chipmunk's own calls, not pymunk's Arbiter: the
+        same numbers without a Python object per arbiter, shape and vector."""
+        box = self.box._body
+        plates = {r.plate_shape._shape: self._arbiter_sums[r.name] for r in self.robots.values()}
+        chassis = {shape._shape: self._arbiter_sums[r.name] for r in self.robots.values() for shape in r.body.shapes}
+        shape_a, shape_b = _ffi.new("cpShape *[1]"), _ffi.new("cpShape *[1]")
+
+        @_ffi.callback("void(cpBody *, cpArbiter *, void *)")
+        def visit(_body, arbiter, _data) -> None:
+            _cp.cpArbiterGetShapes(arbiter, shape_a, shape_b)
+            a, b = shape_a[0], shape_b[0]
+            totals = plates.get(a) or plates.get(b)
+            j = _cp.cpArbiterTotalImpulse(arbiter)
+            if totals is None:
+                totals = chassis.get(a) or chassis.get(b)
+                point = _midpoint(_cp.cpArbiterGetContactPointSet(arbiter)) if totals is not None else None
+                if point is not None:
+                    v = _cp.cpBodyGetVelocityAtWorldPoint(box, point)
+                    totals[3] += j.x * v.x + j.y * v.y
                 return
-            jn = abs(j.dot(arbiter.normal))
+            n = _cp.cpArbiterGetNormal(arbiter)
+            jn = abs(j.x * n.x + j.y * n.y)
             if jn <= 0.0:
                 return
-            points = arbiter.contact_point_set.points
-            if points:
-                point = _midpoint(points)
-                moment[robot.name] += jn * box.world_to_local(point).y
+            point = _midpoint(_cp.cpArbiterGetContactPointSet(arbiter))
+            if point is not None:
+                totals[1] += jn * _cp.cpBodyWorldToLocal(box, point).y
                 # the box's arbiters list the box's shape first; the impulse is the one on it
-                work[robot.name] += j.dot(box.velocity_at_world_point(point))
-            impulse[robot.name] += jn
+                v = _cp.cpBodyGetVelocityAtWorldPoint(box, point)
+                totals[2] += j.x * v.x + j.y * v.y
+            totals[0] += jn
 
-        box.each_arbiter(visit)
-        dt = self.params.dt_s
-        self._contacts = {
-            name: ContactTruth(impulse[name] > 0.0, impulse[name] / dt,
-                               moment[name] / impulse[name] if impulse[name] > 0 else None, work[name] / dt,
-                               chassis_work[name] / dt)
-            for name in self.robots
-        }
-        return self._contacts
+        return visit
 
     # --- reading --------------------------------------------------------------------------------
 
@@ -428,10 +438,14 @@ class LabPhysics:
         return r.v_set, r.omega_set
 
 
-def _midpoint(points) -> tuple[float, float]:
-    """The mean of a contact's points, each halfway between the two shapes' surfaces."""
+def _midpoint(point_set) -> tuple[float, float] | None:
+    """The mean of a chipmunk contact point set's points, each halfway between the two shapes'
+    surfaces; None for a set of none."""
+    points = point_set.points[0:point_set.count]
+    if not points:
+        return None
     n = 2 * len(points)
-    return sum(p.point_a.x + p.point_b.x for p in points) / n, sum(p.point_a.y + p.point_b.y for p in points) / n
+    return sum(p.pointA.x + p.pointB.x for p in points) / n, sum(p.pointA.y + p.pointB.y for p in points) / n
 
 
 def _set_pose(body: pymunk.Body, pose: BodyPose) -> None:
@@ -444,9 +458,9 @@ def _set_pose(body: pymunk.Body, pose: BodyPose) -> None:
 def _body_state(body: pymunk.Body) -> tuple[float, float, float, float, float, float]:
     """(x, y, angle, vx, vy, ω) of ``body``, the numbers its pymunk properties give, read from
     chipmunk through pymunk's own cffi binding. The properties cost a Python property call and
-    a Vec2d each, and the physics reads bodies several times a step: this is the one place that
-    uses pymunk's private API (pinned in constraints.txt; tests/sim/test_physics.py fails when
-    an upgrade changes it)."""
+    a Vec2d each, and the physics reads bodies several times a step. Pymunk's private API is used
+    here and by `_plate_contacts` alone (pinned in constraints.txt; tests/sim/test_physics.py
+    fails when an upgrade changes it)."""
     b = body._body
     p, v = _cp.cpBodyGetPosition(b), _cp.cpBodyGetVelocity(b)
     return p.x, p.y, _cp.cpBodyGetAngle(b), v.x, v.y, _cp.cpBodyGetAngularVelocity(b)

@@ -64,6 +64,7 @@ SENSING = {
     "uwb_contact_odometry": ("aria", True, True),
 }
 SENSING_LAW = "best"
+TIMING_RUNS = 3  # a timed run's repeats (`_one`)
 # the thesis's published results (Chin 2017, §4.1–4.2)
 THESIS = {"line_settle_s": 100.0, "line_rms_settled_m": 0.3, "circle_rms_m": 1.6}
 # UwbParams fields that `--noise-free` zeroes
@@ -114,19 +115,25 @@ def job_scenario(name: str, law: str, seed: int, sets: dict, noise_free: bool = 
 
 def _one(job: tuple[str, str, int, dict, bool, str, bool]) -> dict:
     """One run; ``in_table``: a run of the laws table (not one of the line's other sensing
-    variants), whose world runs again alone after it (the real-time factor's baseline)."""
+    variants), whose world runs again alone after it (the real-time factor's baseline). Such a
+    run is timed TIMING_RUNS times, each followed by its world's replay, and keeps the fastest
+    of each: a shared machine's stolen time makes a single timing 10-30 % slow."""
     from sim.experiment import run_experiment
 
     name, law, seed, sets, noise_free, sensing, in_table = job
     radio, odometry, contact = SENSING[sensing]
     in_sensing_table = name == "line" and law == SENSING_LAW
     timed = name in THESIS_EXPERIMENTS and in_table
-    m = run_experiment(job_scenario(name, law, seed, sets, noise_free), keep_series=False, radio_protocol=radio,
-                       use_odometry=odometry, use_contact=contact, pose_errors=in_sensing_table, world_alone=timed).metrics
+    scenario = job_scenario(name, law, seed, sets, noise_free)
+    runs = [run_experiment(scenario, keep_series=False, radio_protocol=radio, use_odometry=odometry,
+                           use_contact=contact, pose_errors=in_sensing_table, world_alone=timed).metrics
+            for _ in range(TIMING_RUNS if timed else 1)]
+    m = runs[0]
     out = {k: m[k] for k in RUN_FIELDS} | {"scenario": name, "sensing": sensing}
     out.update({k: m[k] for k in ESTIMATE_FIELDS if in_sensing_table})
     if timed:
-        out["world_alone_realtime_factor_cpu"] = m["world_alone_realtime_factor_cpu"]
+        out["realtime_factor_cpu"] = max(r["realtime_factor_cpu"] for r in runs)
+        out["world_alone_realtime_factor_cpu"] = max(r["world_alone_realtime_factor_cpu"] for r in runs)
     return out
 
 

@@ -280,6 +280,57 @@ def test_the_private_chipmunk_reading_is_pymunk_s_own():
     assert _body_state(body) == (1.25, -3.5, 7.0, 0.3, -0.4, -1.5)
 
 
+def _contacts_through_pymunk(lab: LabPhysics) -> dict[str, tuple]:
+    """The plates' contact truth from pymunk's own Arbiter objects: (impulse, moment, work,
+    chassis work) per robot, as `_plate_contacts` sums them through chipmunk directly."""
+    sums = {name: [0.0, 0.0, 0.0, 0.0] for name in lab.robots}
+    plates = {r.plate_shape: r.name for r in lab.robots.values()}
+    chassis = {shape: r.name for r in lab.robots.values() for shape in r.body.shapes}
+
+    def midpoint(points):
+        n = 2 * len(points)
+        return sum(p.point_a.x + p.point_b.x for p in points) / n, sum(p.point_a.y + p.point_b.y for p in points) / n
+
+    def visit(arbiter):
+        a, b = arbiter.shapes
+        j, robot = arbiter.total_impulse, plates.get(a) or plates.get(b)
+        if robot is None:
+            robot = chassis.get(a) or chassis.get(b)
+            if robot is not None:
+                sums[robot][3] += j.dot(lab.box.velocity_at_world_point(midpoint(arbiter.contact_point_set.points)))
+            return
+        jn = abs(j.dot(arbiter.normal))
+        if jn > 0.0:
+            point = midpoint(arbiter.contact_point_set.points)
+            sums[robot][0] += jn
+            sums[robot][1] += jn * lab.box.world_to_local(point).y
+            sums[robot][2] += j.dot(lab.box.velocity_at_world_point(point))
+
+    lab.box.each_arbiter(visit)
+    return {name: tuple(v) for name, v in sums.items()}
+
+
+def test_the_direct_contact_walk_equals_pymunk_s_arbiters():
+    """`_plate_contacts` walks the box's arbiters through chipmunk directly: its figures must be
+    those pymunk's Arbiter objects give, plates and a chassis corner alike."""
+    box = BodyPose(0.0, 0.0, 0.0)
+    robot1, robot2 = formation_poses(box, 1.0).values()
+    lab = LabPhysics(PhysicsParams(), box, robot1, BodyPose(robot2.x_m + 0.05, robot2.y_m, 0.5))
+    seen = set()
+    for _ in range(240):
+        lab.command("robot1", 0.3, 0.0)
+        lab.command("robot2", 0.3, 0.0)
+        lab.step()
+        dt = lab.params.dt_s
+        for name, (impulse, moment, work, chassis_work) in _contacts_through_pymunk(lab).items():
+            c = lab.contact(name)
+            assert (c.in_contact, c.force_n, c.power_w, c.chassis_power_w) == (impulse > 0, impulse / dt, work / dt,
+                                                                               chassis_work / dt)
+            assert c.lever_m == (moment / impulse if impulse > 0 else None)
+            seen.update({f"{name} plate"} if impulse > 0 else set(), {f"{name} chassis"} if chassis_work else set())
+    assert {"robot1 plate", "robot2 chassis"} <= seen  # both kinds of arbiter were walked
+
+
 def test_the_direct_chipmunk_readings_equal_pymunk_s_properties():
     """physics.py reads bodies through chipmunk directly on its per-step path; the numbers must
     be pymunk's own."""
