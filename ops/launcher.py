@@ -55,17 +55,31 @@ def free_port() -> int:
         return port
 
 
-def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen | None = None) -> None:
+def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen | None = None, what: str = "the router") -> None:
+    """Block until something listens on 127.0.0.1:``port``; ``proc`` (``what``) exiting first
+    fails at once."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
-            raise CommandError(f"the router exited with status {proc.returncode} before listening on port {port}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
+            raise CommandError(f"{what} exited with status {proc.returncode} before listening on port {port}")
+        if listening(port):
+            return
+        time.sleep(0.05)
     raise CommandError(f"nothing listens on 127.0.0.1:{port} after {timeout_s:.0f} s")
+
+
+def listening(port: int) -> bool:
+    """Whether a socket listens on 127.0.0.1:``port``, found by failing to bind it, not by
+    connecting: the router logs a warning for every connection that ends before its TLS
+    handshake, and a simulated device takes one as its client. (SO_REUSEADDR: a closed
+    connection's TIME_WAIT on the port does not count.)"""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+    return False
 
 
 @dataclass
@@ -88,7 +102,7 @@ class Stack:
 
     def __post_init__(self) -> None:
         self._print_lock = threading.Lock()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"  # tls/ on the wire when secure: `bus_endpoint`
 
     # --- starting ---------------------------------------------------------------------------
 
@@ -155,6 +169,10 @@ class Stack:
             raise CommandError(str(exc)) from None
         if made_ca:
             self.say("lab", f"made the lab's certificates in {bus.certs_dir} (first use; `lab certs list` shows them)")
+
+    def bus_endpoint(self) -> str:
+        """The router's endpoint as the children see it (tls/ when the lab is secure)."""
+        return self.client_settings().describe()["connect"][0]
 
     def client_settings(self, who: str | None = None) -> BusSettings:
         """How the launcher (or a test) joins its lab: as its children do, LAB_TRANSPORT and the
@@ -272,7 +290,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         for name in names:
             stack.start(name)
         stack.wait_alive(["router", *names])
-        stack.say("lab", f"up: router on {stack.endpoint} + {', '.join(names) or 'no services yet'}; Ctrl-C stops")
+        stack.say("lab", f"up: router on {stack.bus_endpoint()} + {', '.join(names) or 'no services yet'}; Ctrl-C stops")
         stack.say_where_served(names)
         status = stack.watch(stop)
     except CommandError as exc:

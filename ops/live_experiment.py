@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ops import CommandError
-from ops.launcher import Stack, _stop_on_signals, free_port
+from ops.launcher import Stack, _stop_on_signals, free_port, wait_for_port
 from ops.registry import LAB_UP
 from ops.scenario_flags import build_scenario, check_scenario
 from schemas.messages import ControlStatus, Force, Pose2D
@@ -211,9 +211,12 @@ def live_metrics(args: argparse.Namespace, out=None) -> tuple[dict | None, int]:
         try:
             stack.start_router()
             for name in names:
-                stack.start(name, env=envs.get(name, {}))
+                child = stack.start(name, env=envs.get(name, {}))
+                if name == "sim":  # the devices listen before the services dial them: no refusals logged
+                    for port in ports.values():
+                        wait_for_port(port, STARTUP_S, child.proc, what="the simulator")
             stack.wait_alive(["router", *names], timeout_s=STARTUP_S)
-            stack.say("lab", f"up: router on {stack.endpoint} + {', '.join(names)}; simulated devices on "
+            stack.say("lab", f"up: router on {stack.bus_endpoint()} + {', '.join(names)}; simulated devices on "
                              f"uwb :{ports['uwb']}, force :{ports['force']}, radio :{ports['radio']}"
                              + (f" and :{ports['radio2']} (aria)" if "radio2" in ports else ""))
             stack.say_where_served(names)  # where to watch the run live

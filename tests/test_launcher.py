@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -13,7 +14,7 @@ import time
 import pytest
 
 from ops import CommandError
-from ops.launcher import free_port, wait_for_port
+from ops.launcher import free_port, listening, wait_for_port
 from ops.live_experiment import LIVE_ORDER, live_services
 from ops.registry import LAB_UP
 
@@ -80,6 +81,23 @@ def test_lab_status_without_a_router_fails_clearly():
     assert out.returncode == 1
     assert f"tcp/127.0.0.1:{port}" in out.stderr and "Traceback" not in out.stderr
     assert time.monotonic() - t0 < 15
+
+
+def test_a_listening_port_is_found_without_connecting_to_it():
+    """`listening` binds rather than dials: a listener is found, yet it never sees a client, and
+    a connection closed a moment ago (TIME_WAIT on the port) is not taken for a listener."""
+    port = free_port()
+    assert not listening(port)
+    with socket.create_server(("127.0.0.1", port)) as server:
+        server.setblocking(False)
+        assert listening(port)
+        with pytest.raises(BlockingIOError):
+            server.accept()  # nobody connected
+        with socket.create_connection(("127.0.0.1", port)) as client:
+            conn, _ = server.accept()
+            conn.close()  # the server's side closes first: its end of the port goes to TIME_WAIT
+            client.recv(1)
+    assert not listening(port)
 
 
 def test_lab_router_listens_where_zenoh_listen_says():

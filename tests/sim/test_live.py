@@ -38,5 +38,9 @@ def test_lab_up_sim_runs_the_experiment_and_prints_metrics(tmp_path):
     # where to watch: the URL, or why the service cannot serve (another lab has the default port)
     assert "lab       | Foxglove: " in proc.stdout and "lab       | console: " in proc.stdout, proc.stdout[-3000:]
     assert "DIED" not in proc.stdout
+    # the launcher waits for the router and the simulated devices without dialling them, and
+    # starts the services once the devices listen: neither side logs a refused or cut connection
+    noise = [line for line in proc.stdout.splitlines() if "tls handshake" in line or "Connection refused" in line]
+    assert not noise, noise
     if "recorder" in SERVICES:  # the run is recorded: raw device lines, poses, commands, truth
         assert os.path.getsize(m["recording"]) > 10_000
