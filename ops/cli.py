@@ -98,7 +98,13 @@ def main(argv: list[str] | None = None) -> int:
     # that: `lab replay --loop &` would then never stop on kill -INT. Ctrl-C stops every lab
     # command, as it stops the services (which install their own handlers).
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    args = build_parser(argv).parse_args(argv)
+    parser = build_parser(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        if args.command == "estop" and not args.release:  # a stop always stops: the rest is its reason
+            args.words = [*args.words, *unknown]
+        else:
+            parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     from services.bus import BusUnavailable, SettingsError  # loaded by most commands' modules anyway
 
     try:

@@ -1,4 +1,7 @@
-"""`lab estop [--reason TEXT]` engages the emergency stop; `lab estop --release` releases it.
+"""`lab estop [REASON…]` engages the emergency stop; `lab estop --release` releases it.
+
+A stop always stops: the reason may be given as words or with --reason, and whatever else is on
+the line (a mistyped flag) joins the reason instead of refusing the engage (ops/cli.py).
 
 An engage is a `clusterbus.EStop.v1` put on `lab/estop` with a fresh id, three times 50 ms apart
 so that a single lost sample cannot swallow it. A release first asks every latch holder (radio,
@@ -29,11 +32,12 @@ ASK_TIMEOUT_S = 0.5
 
 def cmd_estop(args: argparse.Namespace) -> int:
     source = f"lab-cli@{socket.gethostname()}"[:64]
+    reason = " ".join(filter(None, [args.reason, *args.words]))
     with cli_node() as node:
         if args.release:
             check_allowed(node, "estop/release", "release the e-stop")
-            return _release(node, (args.reason or "released from the command line")[:256], source)
-        return _engage(node, (args.reason or "operator e-stop from the command line")[:256], source)
+            return _release(node, (reason or "released from the command line")[:256], source)
+        return _engage(node, (reason or "operator e-stop from the command line")[:256], source)
 
 
 def _engage(node, reason: str, source: str) -> int:
@@ -112,4 +116,5 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("estop", help="engage the emergency stop (or --release it); confirms with every latch holder")
     p.add_argument("--release", action="store_true", help="release every engage in force")
     p.add_argument("--reason", help="why (kept in the e-stop message and the recording)")
+    p.add_argument("words", nargs="*", metavar="REASON", help="why, as plain words (the same as --reason)")
     p.set_defaults(func=cmd_estop)

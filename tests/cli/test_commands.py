@@ -246,6 +246,17 @@ def test_estop_with_nobody_to_act_on_it_exits_1(lab, cli):
     assert out.returncode == 1 and "E-STOP ENGAGED" in out.stderr and "no radio or controller" in out.stderr
 
 
+def test_an_estop_typed_in_a_hurry_still_engages(lab, cli):
+    """Words after `lab estop`, even a mistyped flag, are its reason: the engage goes out all the
+    same. A release stays strict."""
+    lab.start("controller")
+    out = cli("estop", "box", "tipping", "--reaosn")
+    assert out.returncode == 0 and "E-STOP ENGAGED (box tipping --reaosn); confirmed by controller" in out.stdout, out
+    release = cli("estop", "--release", "--bogus")
+    assert release.returncode == 2 and "unrecognized arguments: --bogus" in release.stderr
+    assert cli("estop", "--release", "all", "clear").returncode == 0
+
+
 def test_path_and_params_without_a_controller(lab, cli):
     for args in (("path", "line", "-6,-5", "6,-5"), ("params",), ("params", "set", "k_ct=1")):
         out = cli(*args)
