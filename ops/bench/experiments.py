@@ -2,7 +2,8 @@
 over several seeds, for every control law in the same run — the thesis law is the baseline —
 with the sensing variants on the line, and the headless real-time factor on one core, each
 run's against its simulated world alone (physics and devices given the run's own commands
-again, no services) measured right after it in its process.
+again, no services) measured right after it in its process — in the default run three times,
+the fastest of each kept (one timing on a shared machine can be 10-30 % slow).
 
 The laws table has a row per scenario and law, each figure the mean / the worst over the seeds:
 settle time, RMS crosstrack after settling and over the run, the worst crosstrack once the box
@@ -64,7 +65,7 @@ SENSING = {
     "uwb_contact_odometry": ("aria", True, True),
 }
 SENSING_LAW = "best"
-TIMING_RUNS = 3  # a timed run's repeats (`_one`)
+TIMING_RUNS = 3  # the default bench's timings of a run (`_one`); --long's many seeds are timed once each
 # the thesis's published results (Chin 2017, §4.1–4.2)
 THESIS = {"line_settle_s": 100.0, "line_rms_settled_m": 0.3, "circle_rms_m": 1.6}
 # UwbParams fields that `--noise-free` zeroes
@@ -113,25 +114,23 @@ def job_scenario(name: str, law: str, seed: int, sets: dict, noise_free: bool = 
     return scenario
 
 
-def _one(job: tuple[str, str, int, dict, bool, str, bool]) -> dict:
-    """One run; ``in_table``: a run of the laws table (not one of the line's other sensing
-    variants), whose world runs again alone after it (the real-time factor's baseline). Such a
-    run is timed TIMING_RUNS times, each followed by its world's replay, and keeps the fastest
-    of each: a shared machine's stolen time makes a single timing 10-30 % slow."""
+def _one(job: tuple[str, str, int, dict, bool, str, int]) -> dict:
+    """One run, timed ``timings`` times (0: a run the real-time factor leaves out), each timing
+    followed by its world's replay alone (the factor's baseline); the fastest of each is kept,
+    as a shared machine's stolen time makes a single timing 10-30 % slow."""
     from sim.experiment import run_experiment
 
-    name, law, seed, sets, noise_free, sensing, in_table = job
+    name, law, seed, sets, noise_free, sensing, timings = job
     radio, odometry, contact = SENSING[sensing]
     in_sensing_table = name == "line" and law == SENSING_LAW
-    timed = name in THESIS_EXPERIMENTS and in_table
     scenario = job_scenario(name, law, seed, sets, noise_free)
     runs = [run_experiment(scenario, keep_series=False, radio_protocol=radio, use_odometry=odometry,
-                           use_contact=contact, pose_errors=in_sensing_table, world_alone=timed).metrics
-            for _ in range(TIMING_RUNS if timed else 1)]
+                           use_contact=contact, pose_errors=in_sensing_table, world_alone=timings > 0).metrics
+            for _ in range(max(timings, 1))]
     m = runs[0]
     out = {k: m[k] for k in RUN_FIELDS} | {"scenario": name, "sensing": sensing}
     out.update({k: m[k] for k in ESTIMATE_FIELDS if in_sensing_table})
-    if timed:
+    if timings:
         out["realtime_factor_cpu"] = max(r["realtime_factor_cpu"] for r in runs)
         out["world_alone_realtime_factor_cpu"] = max(r["world_alone_realtime_factor_cpu"] for r in runs)
     return out
@@ -182,8 +181,9 @@ def _names(text: str | None, known: tuple[str, ...] | dict, what: str) -> list[s
     return names
 
 
-def plan(args: argparse.Namespace) -> list[tuple[str, str, int, dict, bool, str, bool]]:
-    """The runs, longest first (the circle's 150 s), so the pool's last runs are short ones."""
+def plan(args: argparse.Namespace) -> list[tuple[str, str, int, dict, bool, str, int]]:
+    """The runs, longest first (the circle's 150 s), so the pool's last runs are short ones; the
+    thesis experiments' runs of the laws table are timed (`_one`)."""
     from ops.scenario_flags import parse_sets
 
     seeds = args.seeds or (20 if args.long else 1)
@@ -199,10 +199,11 @@ def plan(args: argparse.Namespace) -> list[tuple[str, str, int, dict, bool, str,
             name_laws = laws if args.long or args.seeds or name == "line" else [law for law in laws if law == SENSING_LAW]
         else:
             name_laws = beyond
-        runs += [(name, law, seed, sets, args.noise_free, args.sensing, True)
+        timings = (TIMING_RUNS if seeds == 1 else 1) if name in THESIS_EXPERIMENTS else 0
+        runs += [(name, law, seed, sets, args.noise_free, args.sensing, timings)
                  for law in name_laws for seed in range(1, seeds + 1)]
     if "line" in scenarios and SENSING_LAW in laws:
-        runs += [("line", SENSING_LAW, seed, sets, args.noise_free, sensing, False)
+        runs += [("line", SENSING_LAW, seed, sets, args.noise_free, sensing, 0)
                  for sensing in SENSING if sensing != args.sensing for seed in range(1, seeds + 1)]
     return runs
 

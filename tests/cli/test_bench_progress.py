@@ -23,7 +23,7 @@ def test_progress_line(capsys):
 
 
 def _stand_in(job):
-    name, law, seed, _sets, _noise_free, sensing, _in_table = job
+    name, law, seed, _sets, _noise_free, sensing, _timings = job
     run = {field: 0 for field in experiments.RUN_FIELDS}
     run.update({"scenario": name, "controller": law, "seed": seed, "sensing": sensing, "settle_time_s": 10.0 + seed,
                 "rms_crosstrack_m": 0.1, "rms_crosstrack_settled_m": 0.02, "completed": True,
@@ -62,7 +62,7 @@ def _args(**changes):
 
 def test_the_default_run_is_small_and_the_long_one_has_every_scenario_and_sensing_variant():
     default = experiments.plan(_args())
-    assert sorted((n, law, s) for n, law, _seed, _sets, _nf, s, _table in default) == sorted(
+    assert sorted((n, law, s) for n, law, _seed, _sets, _nf, s, _timings in default) == sorted(
         [("circle", "best", "uwb")] + [("line", law, "uwb") for law in ("thesis", "best", "hybrid")]
         + [("line", "best", s) for s in ("uwb_odometry", "uwb_contact", "uwb_contact_odometry")])
     assert default[0][0] == "circle"  # the longest first
@@ -70,6 +70,12 @@ def test_the_default_run_is_small_and_the_long_one_has_every_scenario_and_sensin
     assert len(long) == 20 * (3 + 3 + 4 + 3)
     assert {(n, law) for n, law, *_ in long if n not in ("line", "circle")} == {
         (n, "best") for n in ("dogleg", "scurve", "fetch", "heavy")}
+    # the thesis experiments' laws-table runs are timed: three times in the small run, once each
+    # over --long's 20 seeds; the sensing variants and the other scenarios not at all
+    def timings(runs):
+        return {(n in ("line", "circle") and s == "uwb", t) for n, _law, _seed, _sets, _nf, s, t in runs}
+    assert timings(default) == {(True, experiments.TIMING_RUNS), (False, 0)}
+    assert timings(long) == {(True, 1), (False, 0)}
     heavy = experiments.job_scenario("heavy", "best", 4, {})
     assert (heavy.name, heavy.physics.box.mass_kg, heavy.physics.box.mu_floor, heavy.seed) == ("heavy", 17.0, 0.5, 4)
     assert experiments.job_scenario("fetch", "hybrid", 1, {}).robots_start == "random"
@@ -77,9 +83,9 @@ def test_the_default_run_is_small_and_the_long_one_has_every_scenario_and_sensin
 
 def test_sensing_runs_the_laws_table_on_a_variant_and_the_line_compares_the_others():
     runs = experiments.plan(_args(sensing="uwb_contact_odometry"))
-    table = [(n, law, s) for n, law, _seed, _sets, _nf, s, in_table in runs if in_table]
+    table = [(n, law, s) for n, law, _seed, _sets, _nf, s, timings in runs if timings]
     assert {s for _n, _law, s in table} == {"uwb_contact_odometry"} and ("circle", "best", "uwb_contact_odometry") in table
-    others = sorted(s for n, law, _seed, _sets, _nf, s, in_table in runs if not in_table)
+    others = sorted(s for n, law, _seed, _sets, _nf, s, timings in runs if not timings)
     assert others == ["uwb", "uwb_contact", "uwb_odometry"]
 
 
