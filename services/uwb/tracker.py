@@ -88,7 +88,9 @@ class TrackerConfig:
     robot_slip_q: float = 0.0005  # position noise from skid and bumps, m²/s
     robot_turn_slip_q: float = 0.0001  # heading noise, rad²/s
     box_q: float = 0.02  # box acceleration noise spectral density, m²/s³
-    box_alpha_q: float = 0.002  # box angular acceleration noise spectral density, rad²/s³
+    # box angular acceleration noise spectral density, rad²/s³: enough to follow the turn rate
+    # the pushers change within a second or two (on the circle, 0.002 lagged it)
+    box_alpha_q: float = 0.01
     # A robot's own odometry (odom/<robot>) as its motion between fixes: the variance each
     # increment adds, in proportion to the motion (a random walk: the scale and track errors
     # of a skid-steer robot, which the fixes then correct) and to the time (what the encoders

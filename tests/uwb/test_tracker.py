@@ -206,7 +206,8 @@ def test_box_heading_from_its_two_end_tags():
     est = pairs[-1][0]
     assert abs(math.degrees(wrap_angle(est.theta_rad - truth[2]))) < 1.5
     assert math.hypot(est.x_m - 1.0, est.y_m + 5.0) < 0.1  # σ ≈ 0.05 m per axis for the CV model
-    assert math.sqrt(est.cov[8]) < math.radians(1.5)
+    # ~3° a pair of fixes, averaged over as many as the angular noise (box_alpha_q) lets it keep
+    assert math.sqrt(est.cov[8]) < math.radians(2.0)
 
 
 def test_rigid_fit_is_exact_for_two_tags():
