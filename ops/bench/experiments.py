@@ -31,7 +31,7 @@ runs the laws table on one of the sensing variants instead of the UWB alone on B
 default). Each finished run prints a progress line on stderr ("experiments: 12/80 runs, 1 min 40 s").
 
 The targets (`targets`, `targets_met`) are issue 20's, met by the best of the laws, issue 21's
-for the sensing variants, and issue 17's real-time factors.
+for the sensing variants, and issue 17's real-time factor against the world alone.
 """
 
 from __future__ import annotations
@@ -337,7 +337,10 @@ SENSING_TARGETS = (
     ("box_pos_rms_m", FUSED, "box_pos_rms_m", 0.035),
     ("box_heading_rms_deg", FUSED, "box_heading_rms_deg", 0.8),
 )
-REALTIME_TARGETS = {"realtime_factor": 50.0, "realtime_factor_to_world": 0.5}  # issue 17
+# issue 17: the headless run against its world alone. The factor itself is the machine's (issue
+# 5's ≥ 50× held on one machine and not on a 2x slower one): it is shown beside the machine's own
+# reference, fixed_command_realtime_factor_cpu, and is no target.
+REALTIME_TO_WORLD_TARGET = 0.5
 
 
 def targets(groups: dict[tuple[str, str], list[dict]], sensing: list[dict], out: dict) -> list[dict]:
@@ -371,10 +374,7 @@ def targets(groups: dict[tuple[str, str], list[dict]], sensing: list[dict], out:
             _key, variant, value = min(candidates)
             rows.append({"target": target, "goal": f"≤ {goal:g}", "by": variant, "value": value,
                          "met": _at_most(goal)(value)})
-    rtf_min, to_world = out["realtime_factor_cpu_min"], out["realtime_factor_to_world_mean"]
-    rows.append({"target": "realtime_factor", "goal": f"≥ {REALTIME_TARGETS['realtime_factor']:g}", "by": "min",
-                 "value": rtf_min, "met": (rtf_min or 0) >= REALTIME_TARGETS["realtime_factor"]})
-    rows.append({"target": "realtime_factor_to_world", "goal": f"≥ {REALTIME_TARGETS['realtime_factor_to_world']:g}",
-                 "by": "mean", "value": to_world,
-                 "met": (to_world or 0) >= REALTIME_TARGETS["realtime_factor_to_world"]})
+    to_world = out["realtime_factor_to_world_mean"]
+    rows.append({"target": "realtime_factor_to_world", "goal": f"≥ {REALTIME_TO_WORLD_TARGET:g}", "by": "mean",
+                 "value": to_world, "met": (to_world or 0) >= REALTIME_TO_WORLD_TARGET})
     return rows

@@ -119,5 +119,5 @@ def test_a_target_is_met_by_the_best_of_the_laws_and_says_no_when_none_meets_it(
     assert rows["circle_formation_breaks_per_20_runs"]["value"] == 0 and rows["circle_formation_breaks_per_20_runs"]["met"]
     assert rows["circle_rms_m_mean"]["by"] == "best" and not rows["circle_rms_m_mean"]["met"]  # 0.08 > 0.06
     assert rows["heavy_completed"]["value"] == "19/20" and not rows["heavy_completed"]["met"]
-    assert rows["realtime_factor"]["met"] and not rows["realtime_factor_to_world"]["met"]
+    assert not rows["realtime_factor_to_world"]["met"] and "realtime_factor" not in rows  # the machine's, no target
     assert "line_settle_s" not in rows and "fetch_approach_s" not in rows  # not run: not listed
