@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "health": ("ops.health", "exit 0 if SERVICE answers its status query with health ok"),
     "config": ("ops.config", "every setting of every service: default, range, meaning"),
     "bench": ("ops.bench", "run a benchmark and print its figures"),
-    "experiment": ("ops.headless_experiment", "run a simulated experiment headless (line, circle or a .toml scenario)"),
+    "experiment": ("ops.headless_experiment", "run a simulated experiment headless (line, circle, sim/scenarios/NAME or a .toml)"),
     "sim": ("ops.sim_devices", "run the simulated lab (device ports + ground truth) in real time, or replay a recording"),
     "record": ("ops.record", "start, stop and list recording sessions (MCAP)"),
     "history": ("ops.history", "a key's recent samples from the recorder's ring buffer"),

@@ -1,4 +1,4 @@
-"""`lab experiment line|circle|FILE.toml`: one closed-loop run of the simulated lab, headless and
+"""`lab experiment line|circle|NAME|FILE.toml`: one closed-loop run of the simulated lab, headless and
 faster than real time (`sim.experiment`), deterministic for a seed. Prints one JSON line of
 metrics (settle time, RMS crosstrack overall / after settling / as measured, maximum force,
 completed, real-time factor, ...) and writes the thesis's figures (overhead paths, crosstrack,
@@ -33,8 +33,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("experiment", help="run a simulated experiment headless (line, circle or a .toml scenario)")
-    p.add_argument("scenario", help="line (thesis §4.1), circle (§4.2) or a scenario FILE.toml")
+    p = sub.add_parser("experiment", help="run a simulated experiment headless (line, circle, sim/scenarios/NAME or a .toml)")
+    p.add_argument("scenario", help="line (thesis §4.1), circle (§4.2), a name in sim/scenarios/ (dogleg, scurve, fetch, …) or a FILE.toml")
     add_scenario_flags(p)
     p.add_argument("--out", help="directory for the PNG figures (default out/experiments/NAME-CONTROLLER-seedN)")
     p.add_argument("--no-figures", action="store_true", help="print the metrics only")

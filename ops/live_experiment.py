@@ -338,7 +338,7 @@ def add_sim_flags(up: argparse.ArgumentParser) -> None:
 
     up.add_argument("--sim", action="store_true",
                     help="run the lab against the simulator and push the scenario end to end, then print its metrics")
-    up.add_argument("--scenario", default="line", help="with --sim: line (default), circle or a FILE.toml")
+    up.add_argument("--scenario", default="line", help="with --sim: line (default), circle, a sim/scenarios/ name or a FILE.toml")
     add_scenario_flags(up)
     up.add_argument("--out", help="with --sim: directory for the figures (default out/live/NAME-CONTROLLER-seedN)")
     up.add_argument("--no-figures", action="store_true", help="with --sim: print the metrics only")

@@ -34,7 +34,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="run the simulated lab (device ports + ground truth) in real time, or replay a recording")
-    p.add_argument("--scenario", help="line (default), circle or FILE.toml: what is on the floor")
+    p.add_argument("--scenario", help="line (default), circle, a name in sim/scenarios/ or FILE.toml: what is on the floor")
     add_world_flags(p)
     p.add_argument("--rate", type=float, help="simulated seconds per wall second (default 1)")
     p.add_argument("--host", help="address the device ports listen on (default 127.0.0.1)")

@@ -12,7 +12,7 @@ Experiment 1 (thesis §4.1): the path y = −5 pushed left to right; the box sta
 quadrant near y = −7.5, parallel to the path (heading +x). Experiment 2 (§4.2): a circle of
 radius 2.5 m about the origin, clockwise; the box starts on it at the top, heading along it.
 
-Pure: parsing and data only (``load_scenario`` reads the one file it is given).
+Pure: parsing and data only (``load_scenario`` and ``resolve`` read the one file they are given or name).
 """
 
 from __future__ import annotations
@@ -132,14 +132,22 @@ def builtin(name: str) -> Scenario:
     return BUILTIN[name]()
 
 
+SHIPPED_DIR = FilePath(__file__).resolve().parent / "scenarios"  # the scenario files that come with the simulator
+
+
 def resolve(spec: str) -> Scenario:
-    """A built-in name (line, circle) or the path of a TOML scenario file."""
+    """A built-in name (line, circle), the name of a scenario file in sim/scenarios/ (dogleg,
+    scurve, fetch, …) or the path of a TOML scenario file."""
     if spec in BUILTIN:
         return builtin(spec)
     path = FilePath(spec)
-    if path.suffix != ".toml":
-        raise ScenarioError(f"{spec!r} is neither a built-in scenario ({', '.join(BUILTIN)}) nor a .toml file")
-    return load_scenario(path)
+    if path.suffix == ".toml":
+        return load_scenario(path)
+    if "/" not in spec and (SHIPPED_DIR / f"{spec}.toml").is_file():
+        return load_scenario(SHIPPED_DIR / f"{spec}.toml")
+    shipped = ", ".join(sorted(p.stem for p in SHIPPED_DIR.glob("*.toml")))
+    raise ScenarioError(f"{spec!r} is neither a built-in scenario ({', '.join(BUILTIN)}), one of sim/scenarios/ "
+                        f"({shipped}) nor a .toml file")
 
 
 # --- TOML ------------------------------------------------------------------------------------

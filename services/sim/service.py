@@ -76,7 +76,7 @@ class SimConfig:
                 start = parse_start(raw_start)
             except ValueError as exc:
                 raise SettingsError(f"SIM_START={exc}") from None
-        scenario = env_str(env, "SIM_SCENARIO", "line", doc="`line`, `circle` or a scenario `.toml` file")
+        scenario = env_str(env, "SIM_SCENARIO", "line", doc="`line`, `circle`, a sim/scenarios/ name (`dogleg`, …) or a `.toml` file")
         try:
             resolve(scenario)
         except ScenarioError as exc:

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
 from sim.scenario import ScenarioError, builtin, load_scenario, parse_scenario, resolve
+
+SCENARIOS_DIR = Path(__file__).resolve().parents[2] / "sim" / "scenarios"
 
 
 def test_builtin_experiments_match_the_thesis_setups():
@@ -85,8 +88,17 @@ def test_not_toml_and_missing_file_are_clear(tmp_path):
         load_scenario(f)
     with pytest.raises(ScenarioError, match="no such scenario file"):
         load_scenario(tmp_path / "absent.toml")
-    with pytest.raises(ScenarioError, match="neither a built-in"):
+    with pytest.raises(ScenarioError, match=r"neither a built-in .* sim/scenarios/ \(dogleg, .*fetch"):
         resolve("square")
+
+
+def test_a_shipped_scenario_is_found_by_its_name():
+    """`lab experiment dogleg`, `lab up --sim --scenario fetch`: a file of sim/scenarios/ by its
+    name, the same scenario as by its path; a path-like name is not looked up there."""
+    for name in ("dogleg", "scurve", "fetch"):
+        assert resolve(name) == resolve(str(SCENARIOS_DIR / f"{name}.toml"))
+    with pytest.raises(ScenarioError, match="neither a built-in"):
+        resolve("../scenarios/dogleg")
 
 
 def test_command_line_overrides():
@@ -104,9 +116,8 @@ def test_command_line_overrides():
 
 
 def test_the_shipped_scenario_files_load():
-    from pathlib import Path
 
-    files = sorted((Path(__file__).resolve().parents[2] / "sim" / "scenarios").glob("*.toml"))
+    files = sorted(SCENARIOS_DIR.glob("*.toml"))
     assert len(files) >= 3
     for f in files:
         s = load_scenario(f)
@@ -124,5 +135,5 @@ def test_robot_starts_formation_random_or_listed():
     assert random.box_start == builtin("line").box_start  # the base's box stays
     listed = parse_scenario({"base": "line", "start": {"robots": [[1, 2, 0.5], [3, 4, -0.5]]}})
     assert listed.robots_start == (BodyPose(1.0, 2.0, 0.5), BodyPose(3.0, 4.0, -0.5))
-    fetch = resolve(str(__import__("pathlib").Path(__file__).resolve().parents[2] / "sim" / "scenarios" / "fetch.toml"))
+    fetch = resolve(str(SCENARIOS_DIR / "fetch.toml"))
     assert fetch.robots_start == "random" and fetch.controller_params["disengage_m"] > 0
