@@ -220,7 +220,7 @@ def run(args: argparse.Namespace) -> dict:
     seeds = max(job[2] for job in jobs)
     out: dict = {"seeds": seeds, "runs": len(results), "uwb": "noise-free" if args.noise_free else "default",
                  "laws_sensing": args.sensing, "wall_s": round(time.monotonic() - started, 1)}
-    table = [r for r, job in zip(results, jobs) if job[6]]
+    table = [r for r in results if r["sensing"] == args.sensing]  # the laws table's (not the line's other variants)
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in table:
         groups.setdefault((r["scenario"], r["controller"]), []).append(r)

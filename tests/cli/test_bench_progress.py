@@ -41,17 +41,22 @@ def test_experiments_bench_prints_a_line_per_run_on_stderr(monkeypatch, capsys):
     monkeypatch.setattr(experiments, "ProcessPoolExecutor", _Threads)
     monkeypatch.setattr(experiments, "_one", _stand_in)
     monkeypatch.setattr(experiments, "_fixed_command_rtf", lambda seconds=30.0: 100.0)
-    args = argparse.Namespace(seeds=3, long=False, laws="thesis,best", beyond_laws="best", scenarios=None, set=None,
-                              noise_free=False, sensing="uwb", jobs=2, json=True)
+    args = argparse.Namespace(seeds=3, long=False, laws="thesis,best", beyond_laws="best", scenarios="line,circle,dogleg",
+                              set=None, noise_free=False, sensing="uwb", jobs=2, json=True)
     ops.bench._run("ops.bench.experiments", args)
     out = capsys.readouterr()
     result = json.loads(out.out)  # stdout: one JSON object, nothing else
-    # line and circle with both laws, and the line's three other sensing variants with the best
-    assert result["runs"] == 21 and [r["seed"] for r in result["per_run"]][:3] == [1, 2, 3]  # in job order
+    # line and circle with both laws, the dog-leg with the best, and the line's three other sensing
+    # variants with the best; every scenario in the laws table, the variants only in the sensing one
+    assert result["runs"] == 24 and [r["seed"] for r in result["per_run"]][:3] == [1, 2, 3]  # in job order
+    assert [(r["scenario"], r["law"]) for r in result["laws"]] == [
+        ("line", "thesis"), ("line", "best"), ("circle", "thesis"), ("circle", "best"), ("dogleg", "best")]
+    assert {r["sensing"]: r["runs"] for r in result["sensing"]} == {
+        "uwb": 3, "uwb_odometry": 3, "uwb_contact": 3, "uwb_contact_odometry": 3}
     assert result["realtime_factor_to_world_mean"] == 0.8  # each run against the world alone in its process
     lines = out.err.splitlines()
-    assert len(lines) == 21
-    assert all(re.fullmatch(rf"experiments: {i}/21 runs, \d+ s", line) for i, line in enumerate(lines, 1)), lines
+    assert len(lines) == 24
+    assert all(re.fullmatch(rf"experiments: {i}/24 runs, \d+ s", line) for i, line in enumerate(lines, 1)), lines
 
 
 def _args(**changes):
