@@ -47,13 +47,13 @@ from multiprocessing import get_context
 from ops.bench import progress
 
 LAWS = ("thesis", "best", "hybrid")
-# the scenarios: a built-in or a file under sim/scenarios/, and the flags' overrides
+# the scenarios: a built-in or a file of sim/scenarios/ by its name (sim.scenario.resolve), and the flags' overrides
 SCENARIOS = {
     "line": ("line", {}),
     "circle": ("circle", {}),
-    "dogleg": ("dogleg.toml", {}),
-    "scurve": ("scurve.toml", {}),
-    "fetch": ("fetch.toml", {}),
+    "dogleg": ("dogleg", {}),
+    "scurve": ("scurve", {}),
+    "fetch": ("fetch", {}),
     "heavy": ("line", {"mass_kg": 17.0, "mu_floor": 0.5}),
 }
 THESIS_EXPERIMENTS = ("line", "circle")
@@ -99,15 +99,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def job_scenario(name: str, law: str, seed: int, sets: dict, noise_free: bool = False):
     """The scenario one benchmark run uses (``name`` one of SCENARIOS)."""
     from dataclasses import replace
-    from pathlib import Path
 
-    from sim.scenario import builtin, load_scenario
+    from sim.scenario import resolve
 
     spec, overrides = SCENARIOS[name]
-    base = load_scenario(Path(__file__).resolve().parents[2] / "sim" / "scenarios" / spec) if spec.endswith(".toml") \
-        else builtin(spec)
-    scenario = base.with_overrides(seed=seed, controller=law, controller_params=sets, **overrides)
-    if name != spec.removesuffix(".toml"):
+    scenario = resolve(spec).with_overrides(seed=seed, controller=law, controller_params=sets, **overrides)
+    if name != spec:
         scenario = replace(scenario, name=name)
     if noise_free:
         scenario = replace(scenario, uwb=replace(scenario.uwb, **NOISE_FREE_UWB))

@@ -116,7 +116,6 @@ def test_command_line_overrides():
 
 
 def test_the_shipped_scenario_files_load():
-
     files = sorted(SCENARIOS_DIR.glob("*.toml"))
     assert len(files) >= 3
     for f in files:
