@@ -380,7 +380,7 @@ def test_three_computers_survive_a_cut_a_dead_controller_and_a_dead_router(compo
     for fault, stops in watchdog.items():
         for robot, f in stops.items():
             assert f.reason == "stale" and TTL_S <= f.cmd_age_s <= TTL_S + 0.05, (fault, robot, f)
-    # back by itself: a retry of 0.5 s, and for a dial begun as the router's container came up,
-    # the kernel's SYN retransmits (1 s, 2 s) on top (docs/deploy.md)
+    # back by itself: a retry of 0.5 s; once in CI one service took 3.7 s, for a reason not
+    # found (docs/deploy.md)
     for service in COMPUTERS[2][1:]:
         assert times[f"router2_listening_to_{service}_answers_s"] <= 4.5, times
