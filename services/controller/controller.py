@@ -767,12 +767,16 @@ class Controller:
         """Engaging: turn square to the box, creep onto it at push_v_min once square within
         ENGAGE_SQUARE_RAD (a robot turned further meets the face with a chassis corner before its
         plate), and stand once the plate feels it, so the first robot in contact does not push
-        the box round before the other arrives."""
+        the box round before the other arrives; standing, it turns no more, as turning with the
+        plate on the face swings a chassis corner into it."""
         p = self._params
         requests = []
         for force, pose in zip(f_meas, (r1, r2)):
+            if force >= p.contact_n:
+                requests.append((0.0, 0.0))
+                continue
             square = abs(wrap_angle(bth - pose.theta_rad)) <= ENGAGE_SQUARE_RAD
-            v = p.push_v_min_m_s if square and force < p.contact_n else 0.0
+            v = p.push_v_min_m_s if square else 0.0
             requests.append((v, laws.heading_rate(bth, pose.theta_rad, p.k_heading, p.omega_max_rad_s)))
         return requests
 

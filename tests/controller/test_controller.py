@@ -150,6 +150,24 @@ def test_approaching_until_the_robots_are_in_their_slots():
     assert out.mode == "approaching"
 
 
+def test_engaging_a_robot_whose_plate_feels_the_box_stands_without_turning():
+    """Turning in place with its plate on the face would swing a chassis corner into the box
+    (its heading at rest is the UWB's, several degrees out): a robot in contact stands still;
+    the other, square and not yet in contact, creeps on."""
+    ctl = Controller(ControllerParams(), LINE)
+    assert run(ctl, 0.0, 1.0, offset=(-0.6, 0.0), force=(0.0, 0.0))[-1].mode == "approaching"
+
+    def robot2_in_contact_and_turned(now: float) -> ControllerInputs:
+        inputs = in_formation(now, force=(0.0, 12.0))
+        turned = dataclasses.replace(inputs.robot2, theta_rad=inputs.robot2.theta_rad + math.radians(4.0))
+        return dataclasses.replace(inputs, robot2=turned)
+
+    out = run(ctl, 1.0, 1.0, make=robot2_in_contact_and_turned)[-1]
+    assert out.mode == "engaging"
+    assert (out.robot2.v_m_s, out.robot2.omega_rad_s) == (0.0, 0.0)
+    assert out.robot1.v_m_s == pytest.approx(ControllerParams().push_v_min_m_s)
+
+
 @pytest.mark.parametrize("law", ["best", "hybrid"])
 def test_moving_contacts_keep_pushing_while_the_robots_slide_along_the_face_within_its_band(law):
     ctl = Controller(ControllerParams(law=law), LINE)
