@@ -34,7 +34,7 @@ def _wait_status(port, want, timeout=20):
         # exit status 1 also means "a service is degraded" (no device on this machine): still a table
         if out.returncode in (0, 1) and out.stdout.strip():
             rows = json.loads(out.stdout)
-            if want <= {r["service"] for r in rows}:
+            if want <= {r["service"] for r in rows if r["health"] != "no answer"}:  # alive is not enough: answered
                 return rows
         time.sleep(0.3)
     raise AssertionError(f"services {want} never showed up in `lab status`")
@@ -136,8 +136,8 @@ def test_children_of_a_killed_launcher_stop_too():
     port = free_port()
     up = subprocess.Popen(_lab("up", "--port", str(port)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        rows = _wait_status(port, {"router"})
-        pids = [r["detail"]["pid"] for r in rows]
+        rows = _wait_status(port, {"router", *LAB_UP})
+        pids = [r["detail"]["pid"] for r in rows if "detail" in r]
         up.kill()  # kill -9: no chance to stop its children itself
         up.wait(5)
         deadline = time.monotonic() + 10
