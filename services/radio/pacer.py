@@ -7,7 +7,8 @@ passed in (seconds on the radio's clock), frames are the safety core's decisions
   operating system or the modem: a stop waits at most for the one frame in flight.
 - At most one frame waits per robot: a newer decision replaces it (the latest command wins).
 - An e-stop frame goes before any other, then a stop, then a drive; among equals, the robot that
-  has waited longest.
+  has waited longest (since its first frame waiting: a replaced frame keeps its robot's place,
+  or on a full link the robot offered second would lose its turn every time).
 - `keepalive_load` is the share of the link the keep-alives take, checked at start.
 """
 
@@ -54,8 +55,11 @@ class LinkPacer:
         self._order = 0
 
     def offer(self, decision: Decision) -> None:
-        if decision.robot in self._waiting:
+        waiting = self._waiting.get(decision.robot)
+        if waiting is not None:
             self.superseded += 1
+            waiting.decision = decision
+            return
         self._order += 1
         self._waiting[decision.robot] = _Waiting(decision, self._order)
 

@@ -53,6 +53,21 @@ def test_the_latest_frame_per_robot_wins_and_stops_go_first():
     assert pacer.take(pacer.next_send_s()).kind == "estop"
 
 
+def test_on_a_full_link_both_robots_get_their_turn():
+    """Both robots commanded together, faster than the link carries both frames: each gets half
+    the frames, where keeping the order of the latest offer starved the robot offered second."""
+    pacer, sent = LinkPacer(9600), {"robot1": 0, "robot2": 0}
+    wire = wire_time_s(21, 9600)
+    for step in range(4000):  # both commanded every 1.5 frame times: the link carries 1.5 of 2
+        now = step * 1.5 * wire
+        pacer.offer(decision("robot1"))
+        pacer.offer(decision("robot2"))
+        while pacer.next_send_s() <= now:
+            sent[pacer.take(now).robot] += 1
+            pacer.sent(now, 21)
+    assert abs(sent["robot1"] - sent["robot2"]) <= 1, sent
+
+
 def test_a_stop_waits_at_most_for_the_frame_in_flight_however_heavy_the_load():
     """Commands for two robots at 200 Hz each on a 9600-baud link: the stop's wait is bounded by
     one frame, where an unpaced writer's queue grows without bound."""
