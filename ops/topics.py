@@ -25,7 +25,7 @@ import zenoh
 
 from ops import CommandError
 from ops.client import cli_node
-from schemas import codec, key_matches, topic_for_key, topics
+from schemas import Topic, codec, key_matches, topic_for_key, topics
 from services.bus.qos import key_qos
 from services.recorder.gaps import SequenceGaps
 
@@ -86,8 +86,9 @@ class RateMeter:
         return out
 
 
-def classify(observed_hz: float | None, expected_hz: float | None, listed: bool) -> str:
-    """ok / slow / fast / event / not in topic list."""
+def classify(observed_hz: float | None, expected_hz: float | None, listed: bool, max_hz: float | None = None) -> str:
+    """ok / slow / fast / event / not in topic list; ``max_hz`` the highest rate of a stream
+    whose rate varies (``expected_hz`` its floor)."""
     if not listed:
         return "not in topic list"
     if not expected_hz:
@@ -96,7 +97,7 @@ def classify(observed_hz: float | None, expected_hz: float | None, listed: bool)
         return "slow"
     if observed_hz < expected_hz * (1 - RATE_TOLERANCE):
         return "slow"
-    if observed_hz > expected_hz * (1 + RATE_TOLERANCE):
+    if observed_hz > (max_hz or expected_hz) * (1 + RATE_TOLERANCE):
         return "fast"
     return "ok"
 
@@ -133,22 +134,31 @@ def writers_text(writers: list[str]) -> str:
     return ", ".join("every identity" if w == "*" else w for w in writers) or "-"
 
 
+def expected_text(rate_hz: float | None, max_hz: float | None) -> str:
+    """A key's listed rate as `lab topics` and `lab hz` print it: 12, 12-24 (varies), - (none)."""
+    if not rate_hz:
+        return "-"
+    return f"{rate_hz:g}-{max_hz:g}" if max_hz else f"{rate_hz:g}"
+
+
 def topic_rows(meters: dict[str, RateMeter], now_s: float) -> list[dict]:
     rows = []
     for key in sorted(meters):
         topic = topic_for_key(key)
         stats = meters[key].stats(now_s)
         expected = topic.rate_hz if topic else None
+        expected_max = topic.rate_max_hz if topic else None
         rows.append({
             "key": key,
             "rate_hz": None if stats["rate_hz"] is None else round(stats["rate_hz"], 2),
             "expected_hz": expected,
+            "expected_max_hz": expected_max,
             "messages": meters[key].total,
             "lost": stats["lost"],
             "schema": topic.schema if topic else None,
             "writers": list(topic.writers) if topic else [],
             "qos": key_qos(key).text(),  # how its samples travel (topics.toml [qos])
-            "state": classify(stats["rate_hz"], expected, topic is not None),
+            "state": classify(stats["rate_hz"], expected, topic is not None, expected_max),
         })
     return rows
 
@@ -187,7 +197,7 @@ def cmd_topics(args: argparse.Namespace) -> int:
         table = [("key", "rate Hz", "expected", "msgs", "lost", "state", "qos", "writers")]
         for r in rows:
             table.append((f"{prefix}/{r['key']}", "-" if r["rate_hz"] is None else f"{r['rate_hz']:.2f}",
-                          "-" if not r["expected_hz"] else f"{r['expected_hz']:g}", str(r["messages"]),
+                          expected_text(r["expected_hz"], r["expected_max_hz"]), str(r["messages"]),
                           str(r["lost"]), r["state"], r["qos"], writers_text(r["writers"])))
         widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
         for row in table:
@@ -260,7 +270,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
 # --- lab hz ------------------------------------------------------------------------------------
 
 
-def hz_line(key: str, stats: dict, expected: float | None) -> str:
+def hz_line(key: str, stats: dict, topic: Topic | None) -> str:
     if stats["rate_hz"] is None:
         return f"{key}: {stats['n']} message(s) in the window, no rate yet"
     parts = [f"{key}: {stats['rate_hz']:.2f} Hz"]
@@ -269,8 +279,8 @@ def hz_line(key: str, stats: dict, expected: float | None) -> str:
     parts.append(f"min {stats['min_s']:.4f} s max {stats['max_s']:.4f} s std {stats['std_s']:.4f} s")
     parts.append(f"n={stats['n']}")
     parts.append(f"lost {stats['lost']}")
-    if expected:
-        parts.append(f"expected {expected:g} Hz")
+    if topic is not None and topic.rate_hz:
+        parts.append(f"expected {expected_text(topic.rate_hz, topic.rate_max_hz)} Hz")
     return "  ".join(parts)
 
 
@@ -297,10 +307,7 @@ def cmd_hz(args: argparse.Namespace) -> int:
                 time.sleep(args.every if remaining is None else max(0.0, min(args.every, remaining)))
                 now = time.monotonic()
                 with lock:
-                    lines = []
-                    for k in sorted(meters):
-                        topic = topic_for_key(k)
-                        lines.append(hz_line(f"{prefix}/{k}", meters[k].stats(now), topic.rate_hz if topic else None))
+                    lines = [hz_line(f"{prefix}/{k}", meters[k].stats(now), topic_for_key(k)) for k in sorted(meters)]
                 print("\n".join(lines) if lines else f"{prefix}/{key}: no messages yet", flush=True)
                 if remaining is not None and remaining <= args.every:
                     break

@@ -35,6 +35,7 @@ class Topic:
     writers: tuple[str, ...] = ()
     answered_by: tuple[str, ...] = ()
     asked_by: tuple[str, ...] = ()  # () = everyone may ask; else a get on it acts, and only these may
+    rate_max_hz: float | None = None  # a stream whose rate varies: at most this (rate_hz its floor)
 
 
 def _files():
@@ -113,6 +114,8 @@ def parse_topics(data: dict) -> tuple[Topic, ...]:
             raise ValueError(f"{where}: a {topic.kind} key needs writers")
         if topic.kind == "queryable" and (topic.writers or not topic.answered_by):
             raise ValueError(f"{where}: a queryable has no writers and needs answered_by")
+        if topic.rate_max_hz is not None and not topic.rate_hz < topic.rate_max_hz:
+            raise ValueError(f"{where}: rate_max_hz {topic.rate_max_hz:g} must be above rate_hz {topic.rate_hz:g}")
         if topic.kind == "liveliness" and topic.answered_by:
             raise ValueError(f"{where}: a liveliness key is not answered")
         if topic.asked_by and ("*" in topic.key or EVERYONE in topic.asked_by or not topic.answered_by):

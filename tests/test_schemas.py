@@ -77,6 +77,15 @@ def test_every_topic_has_a_schema_and_every_schema_a_topic():
     assert len({t.key for t in topics}) == len(topics), "a key is listed twice"
 
 
+def test_a_varying_rate_s_ceiling_is_above_its_floor():
+    base = {"key": "cmd/*", "schema": "clusterbus.VelocityCommand.v1", "kind": "stream", "rate_hz": 10.0,
+            "record": True, "description": "v, omega", "writers": ["controller"]}
+    [cmd] = schemas.parse_topics({"services": ["controller"], "topic": [{**base, "rate_max_hz": 24.0}]})
+    assert (cmd.rate_hz, cmd.rate_max_hz) == (10.0, 24.0)
+    with pytest.raises(ValueError, match=r"entry 0 \(cmd/\*\): rate_max_hz 10 must be above rate_hz 10"):
+        schemas.parse_topics({"services": ["controller"], "topic": [{**base, "rate_max_hz": 10.0}]})
+
+
 def test_design_keys_are_all_listed():
     for key in ["uwb/tag/0021F7B1/raw", "uwb/tag/0021F7B1/est", "pose/robot1", "pose/box", "force/robot1/raw",
                 "force/robot2", "cluster/state", "control/status", "control/path", "control/params",

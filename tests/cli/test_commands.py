@@ -74,6 +74,7 @@ def test_rate_meter_closed_form():
 def test_classify_and_keys():
     assert classify(12.1, 12.0, True) == "ok" and classify(5.0, 12.0, True) == "slow"
     assert classify(20.0, 12.0, True) == "fast" and classify(None, 0.0, True) == "event"
+    assert classify(23.0, 12.0, True, 24.0) == "ok" and classify(30.0, 12.0, True, 24.0) == "fast"  # a rate that varies
     assert classify(3.0, None, False) == "not in topic list"
     assert relative_key("lab/pose/box", "lab") == "pose/box" and relative_key("pose/*", "lab") == "pose/*"
     with pytest.raises(CommandError):
@@ -136,8 +137,8 @@ def test_topics_echo_and_hz_on_live_traffic(lab, cli):
         assert topics.returncode == 0
         rows = {r["key"]: r for r in json.loads(topics.stdout)["keys"]}
         box = rows["pose/box"]
-        assert box["rate_hz"] == pytest.approx(25.0, rel=0.25) and box["expected_hz"] == 12.0
-        assert box["state"] == "fast" and box["schema"] == "clusterbus.Pose2D.v1" and box["lost"] == 0
+        assert box["rate_hz"] == pytest.approx(25.0, rel=0.25) and (box["expected_hz"], box["expected_max_hz"]) == (12.0, 24.0)
+        assert box["state"] == "ok" and box["schema"] == "clusterbus.Pose2D.v1" and box["lost"] == 0
         assert box["writers"] == ["uwb", "replay"]
         assert "uwb/tag/*/raw" in json.loads(topics.stdout)["silent"]
         table = cli("topics", "--seconds", "1")
@@ -157,7 +158,7 @@ def test_topics_echo_and_hz_on_live_traffic(lab, cli):
         assert hz.returncode == 0
         last = hz.stdout.strip().splitlines()[-1]
         rate = float(last.split(": ", 1)[1].split(" Hz")[0])
-        assert rate == pytest.approx(25.0, rel=0.2) and "lost 0" in last and "expected 12 Hz" in last
+        assert rate == pytest.approx(25.0, rel=0.2) and "lost 0" in last and "expected 12-24 Hz" in last
     finally:
         stream.close()
 
