@@ -9,8 +9,10 @@ accepted for `coast_s`; a stale track is re-seeded by its next fix, and a track 
 Per body, an EKF whose measurements are the tag fixes themselves, h = p + R(θ)·offset:
 - a robot (`RobotFilter`): state (x, y, θ, v, ω) with the non-holonomic unicycle model
   ẋ = v cos θ, ẏ = v sin θ, θ̇ = ω, and v, ω relaxing to the commanded v, ω of `cmd/<robot>`
-  (time constant `robot_tau_s`, spread `robot_v_sigma_m_s` / `robot_omega_sigma_rad_s`; wider
-  when no command is in force, when the radio will have stopped the robot). Two tags 0.5 m
+  (time constant `robot_tau_s`, no faster than the robot's firmware ramps them,
+  `robot_accel_m_s2` / `robot_rot_accel_rad_s2`; spread `robot_v_sigma_m_s` /
+  `robot_omega_sigma_rad_s`; wider when no command is in force, when the radio will have
+  stopped the robot). Two tags 0.5 m
   apart at σ = 0.15 m give a heading of σ ≈ 24° per pair; the motion model is what makes the
   heading usable.
 - a rigid body (`RigidFilter`, the box): constant velocity on (x, y, θ, vx, vy, ω); its 4 m
@@ -79,6 +81,11 @@ class TrackerConfig:
     tag_q: float = 0.05  # tag acceleration noise spectral density, m²/s³
     seed_speed_sigma_m_s: float = 0.5  # velocity uncertainty of a freshly seeded tag
     robot_tau_s: float = 0.3  # how fast a Pioneer's v, ω follow a new command
+    # ... but no faster than its firmware's ramps (ARIA's TransAccel and RotAccel, p3at.p): a
+    # reversal of ω from +1.2 to −1.2 rad/s takes the robot 1.4 s, which the lag alone would
+    # have it do in about 0.6 s, putting the heading up to 66° off after a spin in place
+    robot_accel_m_s2: float = 0.3
+    robot_rot_accel_rad_s2: float = math.radians(100.0)
     robot_v_sigma_m_s: float = 0.05  # spread of actual v around the commanded v
     robot_omega_sigma_rad_s: float = 0.03  # fast spread of actual ω around the commanded ω
     robot_bias_sigma_rad_s: float = 0.02  # spread of the slowly varying turn-rate bias
@@ -204,6 +211,15 @@ class Command:
     v_m_s: float
     omega_rad_s: float
     until: float  # the command may be acted on until this time (now + ttl at receipt)
+
+
+def _follow(rate: float, target: float, a: float, step_max: float) -> tuple[float, float]:
+    """A robot's v or ω one step on: the lag's move toward ``target``, ``(1 − a)·(target −
+    rate)``, at most ``step_max`` (the firmware's ramp). Returns (new rate, its ∂/∂rate)."""
+    move = (1.0 - a) * (target - rate)
+    if abs(move) > step_max:
+        return rate + math.copysign(step_max, move), 1.0
+    return rate + move, a
 
 
 def _mahalanobis2(dx: float, dy: float, s00: float, s01: float, s11: float) -> float:
@@ -530,7 +546,8 @@ class BodyFilter:
 
 class RobotFilter(BodyFilter):
     """Unicycle EKF on (x, y, θ, v, ω, b), driven by the commanded (v, ω): v and ω relax to
-    the command (time constant `robot_tau_s`), ω to the commanded ω plus a slowly varying
+    the command (time constant `robot_tau_s`, each step's change at most the firmware's ramp,
+    `robot_accel_m_s2` / `robot_rot_accel_rad_s2`), ω to the commanded ω plus a slowly varying
     turn-rate bias b (skid in turns, uneven wheels; `robot_bias_tau_s`). While the robot's
     odometry is usable, its increments drive (x, y, θ) instead (`_odometry_step`), and the
     sixth state is the odometry's turn-scale error k in b's place: b waits aside, k is kept
@@ -629,21 +646,23 @@ class RobotFilter(BodyFilter):
             sv, sw = cfg.robot_idle_v_sigma_m_s, cfg.robot_idle_omega_sigma_rad_s
         a = math.exp(-dt / cfg.robot_tau_s)
         beta = math.exp(-dt / cfg.robot_bias_tau_s)
-        b = 0.5 * (1.0 + a)  # ∂(mean rate over the step)/∂(rate at its start)
-        g = 0.5 * (1.0 - a) * k_b  # ∂(mean turn rate over the step)/∂bias
-        v1, w1 = a * v + (1.0 - a) * v_c, a * w + (1.0 - a) * w_c
+        # each rate's ∂(rate at the end)/∂(rate at the start): a, or 1 while its ramp limits it
+        v1, av = _follow(v, v_c, a, cfg.robot_accel_m_s2 * dt)
+        w1, aw = _follow(w, w_c, a, cfg.robot_rot_accel_rad_s2 * dt)
+        bv, bw = 0.5 * (1.0 + av), 0.5 * (1.0 + aw)  # ∂(mean rate over the step)/∂(rate at its start)
+        g = 0.5 * (1.0 - aw) * k_b  # ∂(mean turn rate over the step)/∂bias (0 on the ramp)
         v_bar, w_bar = 0.5 * (v + v1), 0.5 * (w + w1)
         th_mid = th + 0.5 * w_bar * dt
         c, s = math.cos(th_mid), math.sin(th_mid)
         self.x = [x + v_bar * c * dt, y + v_bar * s * dt, wrap_angle(th + w_bar * dt), v1, w1, beta * bias]
         # The Jacobian F is upper triangular: the identity but for these entries, and
-        # F33 = F44 = a, F55 = beta.
+        # F33 = av, F44 = aw, F55 = beta.
         f02, f12 = -v_bar * s * dt, v_bar * c * dt  # ∂(x', y')/∂θ_mid
-        f03, f13 = b * c * dt, b * s * dt
-        f04, f14 = f02 * 0.5 * b * dt, f12 * 0.5 * b * dt
+        f03, f13 = bv * c * dt, bv * s * dt
+        f04, f14 = f02 * 0.5 * bw * dt, f12 * 0.5 * bw * dt
         f05, f15 = f02 * 0.5 * g * dt, f12 * 0.5 * g * dt
-        f24, f25 = b * dt, g * dt
-        f45 = (1.0 - a) * k_b
+        f24, f25 = bw * dt, g * dt
+        f45 = (1.0 - aw) * k_b
         (p00, p01, p02, p03, p04, p05,
               p11, p12, p13, p14, p15,
                    p22, p23, p24, p25,
@@ -664,8 +683,8 @@ class RobotFilter(BodyFilter):
         fp15 = p15 + f12 * p25 + f13 * p35 + f14 * p45 + f15 * p55
         fp22, fp23 = p22 + f24 * p24 + f25 * p25, p23 + f24 * p34 + f25 * p35
         fp24, fp25 = p24 + f24 * p44 + f25 * p45, p25 + f24 * p45 + f25 * p55
-        fp33, fp34, fp35 = a * p33, a * p34, a * p35
-        fp44, fp45 = a * p44 + f45 * p45, a * p45 + f45 * p55
+        fp33, fp34, fp35 = av * p33, av * p34, av * p35
+        fp44, fp45 = aw * p44 + f45 * p45, aw * p45 + f45 * p55
         fp55 = beta * p55
         one_a2 = 1.0 - a * a  # Ornstein-Uhlenbeck: stationary spread sv, sw around the command
         slip = cfg.robot_slip_q * dt
@@ -673,12 +692,12 @@ class RobotFilter(BodyFilter):
         self.P_upper = (
             fp00 + f02 * fp02 + f03 * fp03 + f04 * fp04 + f05 * fp05 + slip,
             fp01 + f12 * fp02 + f13 * fp03 + f14 * fp04 + f15 * fp05,
-            fp02 + f24 * fp04 + f25 * fp05, a * fp03, a * fp04 + f45 * fp05, beta * fp05,
+            fp02 + f24 * fp04 + f25 * fp05, av * fp03, aw * fp04 + f45 * fp05, beta * fp05,
             fp11 + f12 * fp12 + f13 * fp13 + f14 * fp14 + f15 * fp15 + slip,
-            fp12 + f24 * fp14 + f25 * fp15, a * fp13, a * fp14 + f45 * fp15, beta * fp15,
-            fp22 + f24 * fp24 + f25 * fp25 + cfg.robot_turn_slip_q * dt, a * fp23, a * fp24 + f45 * fp25, beta * fp25,
-            a * fp33 + sv * sv * one_a2, a * fp34 + f45 * fp35, beta * fp35,
-            a * fp44 + f45 * fp45 + sw * sw * one_a2, beta * fp45,
+            fp12 + f24 * fp14 + f25 * fp15, av * fp13, aw * fp14 + f45 * fp15, beta * fp15,
+            fp22 + f24 * fp24 + f25 * fp25 + cfg.robot_turn_slip_q * dt, av * fp23, aw * fp24 + f45 * fp25, beta * fp25,
+            av * fp33 + sv * sv * one_a2, aw * fp34 + f45 * fp35, beta * fp35,
+            aw * fp44 + f45 * fp45 + sw * sw * one_a2, beta * fp45,
             beta * fp55 + cfg.robot_bias_sigma_rad_s**2 * (1.0 - beta * beta),
         )
 

@@ -44,7 +44,7 @@ def test_no_room_for_random_starts_is_a_clear_error():
 
 
 def test_a_fetch_run_approaches_engages_pushes_and_backs_off():
-    result = run_experiment(load_scenario(FETCH).with_overrides(seed=3))  # the slowest of seeds 1-8
+    result = run_experiment(load_scenario(FETCH).with_overrides(seed=8))  # the slowest of seeds 1-8
     m, s = result.metrics, result.series
     assert m["completed"] and m["final_mode"] == "done" and "backed off 0.5 m" in m["final_reason"]
     assert m["pushing_from_s"] <= 30.0  # approach + engage, the target

@@ -189,6 +189,22 @@ def test_robot_heading_follows_a_commanded_turn():
     assert math.degrees(math.sqrt(8 * 0.15**2)) > 20.0  # σθ of atan2 over a 0.5 m baseline
 
 
+def test_a_reversed_turn_follows_the_firmware_s_ramp_not_the_lag_alone():
+    """Spinning in place at +1.2 rad/s, then commanded −1.2: the model's ω falls at the robot's
+    RotAccel (1.4 s to the new rate), and the heading it turns meanwhile is the ramp's."""
+    cfg = TrackerConfig()
+    bf = Tracker(BODIES, cfg).bodies["robot1"]
+    bf.seed(BODIES.body("robot1").tag_positions(0.0, 0.0, 0.0), 0.01, 0.0)
+    bf.predict_to(5.0, Command(0.0, 1.2, math.inf))
+    assert bf.x[4] == pytest.approx(1.2, abs=1e-3)
+    theta0, omega0, accel = bf.x[2], bf.x[4], cfg.robot_rot_accel_rad_s2
+    bf.predict_to(5.5, Command(0.0, -1.2, math.inf))
+    assert bf.x[4] == pytest.approx(omega0 - 0.5 * accel, abs=1e-12)  # on the ramp all the way
+    assert wrap_angle(bf.x[2] - theta0) == pytest.approx(omega0 * 0.5 - 0.5 * accel * 0.5**2, abs=1e-12)
+    bf.predict_to(8.0, Command(0.0, -1.2, math.inf))
+    assert bf.x[4] == pytest.approx(-1.2, abs=1e-3)
+
+
 def test_heading_from_motion_beats_the_tags_alone_without_commands_too():
     """No commands: the robot model expects a stop, loosely; moving tags still pull the pose
     along, and the estimate is told it is less sure."""
@@ -260,11 +276,15 @@ def test_a_command_runs_out_after_its_ttl():
     est = pairs[-1][0]
     t_last = 6.0
     # no more fixes and no more commands: the last command (ttl 0.5 s) runs out and the model
-    # expects the radio to stop the robot, so the coasting pose stops advancing
+    # expects the radio to stop the robot, so the coasting pose stops advancing: within the
+    # TTL's travel, the firmware's deceleration's and the lag's tail
+    cfg = tracker.cfg
     later = tracker.body_state("robot1", t_last + 3.0)
     travelled = math.hypot(later.x_m - est.x_m, later.y_m - est.y_m)
-    assert 0.1 < travelled < 0.3 * (0.5 + 0.5)
+    assert 0.1 < travelled < 0.3 * 0.5 + 0.3**2 / (2 * cfg.robot_accel_m_s2) + 0.3 * cfg.robot_tau_s
     assert later.stale
+    still = tracker.body_state("robot1", t_last + 4.0)
+    assert math.hypot(still.x_m - later.x_m, still.y_m - later.y_m) < 1e-3
 
 
 def test_bad_input_is_refused():
@@ -294,19 +314,24 @@ def _ref_robot_step(x, P, dt, command, cfg):
         v_c = w_c = k_b = 0.0
         sv, sw = cfg.robot_idle_v_sigma_m_s, cfg.robot_idle_omega_sigma_rad_s
     a, beta = math.exp(-dt / cfg.robot_tau_s), math.exp(-dt / cfg.robot_bias_tau_s)
-    b, g = 0.5 * (1.0 + a), 0.5 * (1.0 - a) * k_b
-    v1, w1 = a * v + (1.0 - a) * v_c, a * w + (1.0 - a) * w_c
+
+    def follow(rate, target, accel):  # the lag, at most the firmware's ramp: (new rate, ∂/∂rate)
+        move = (1.0 - a) * (target - rate)
+        return (rate + np.clip(move, -accel * dt, accel * dt), a if abs(move) <= accel * dt else 1.0)
+
+    (v1, av), (w1, aw) = follow(v, v_c, cfg.robot_accel_m_s2), follow(w, w_c, cfg.robot_rot_accel_rad_s2)
+    bv, bw, g = 0.5 * (1.0 + av), 0.5 * (1.0 + aw), 0.5 * (1.0 - aw) * k_b
     v_bar, w_bar = 0.5 * (v + v1), 0.5 * (w + w1)
     c, s = math.cos(th + 0.5 * w_bar * dt), math.sin(th + 0.5 * w_bar * dt)
     x = np.array([px + v_bar * c * dt, py + v_bar * s * dt, wrap_angle(th + w_bar * dt), v1, w1, beta * bias])
     F = np.eye(6)
     F[:2, 2] = -v_bar * s * dt, v_bar * c * dt
-    F[:2, 3] = b * c * dt, b * s * dt
-    F[:2, 4] = F[:2, 2] * 0.5 * b * dt
+    F[:2, 3] = bv * c * dt, bv * s * dt
+    F[:2, 4] = F[:2, 2] * 0.5 * bw * dt
     F[:2, 5] = F[:2, 2] * 0.5 * g * dt
-    F[2, 4], F[2, 5] = b * dt, g * dt
-    F[3, 3] = F[4, 4] = a
-    F[4, 5], F[5, 5] = (1.0 - a) * k_b, beta
+    F[2, 4], F[2, 5] = bw * dt, g * dt
+    F[3, 3], F[4, 4] = av, aw
+    F[4, 5], F[5, 5] = (1.0 - aw) * k_b, beta
     Q = np.diag([cfg.robot_slip_q * dt, cfg.robot_slip_q * dt, cfg.robot_turn_slip_q * dt, sv**2 * (1.0 - a * a),
                  sw**2 * (1.0 - a * a), cfg.robot_bias_sigma_rad_s**2 * (1.0 - beta * beta)])
     return x, F @ P @ F.T + Q
