@@ -127,12 +127,10 @@ class LiveWatch:
     """What the run looks like from the bus: the latest truth and controller status, sampled."""
 
     def __init__(self, path) -> None:
-        from services.controller.paths import PathTracker
-
+        self.path = path
         self.truth: dict[str, Pose2D] = {}
         self.status: ControlStatus | None = None
         self.lock = threading.Lock()
-        self.tracker = PathTracker(path)
         self.t: list[float] = []
         self.e_true: list[float] = []
         self.e_meas: list[float] = []
@@ -160,7 +158,9 @@ class LiveWatch:
         if not all(b in truth for b in ("box", "robot1", "robot2")):
             return None
         box = truth["box"]
-        e = self.tracker.update(box.x_m, box.y_m, 0.0).crosstrack_m
+        from services.controller.paths import distance_to_path
+
+        e = distance_to_path(self.path, box.x_m, box.y_m)
         self.t.append(t)
         self.e_true.append(e)
         self.e_meas.append(status.crosstrack_m if status is not None and status.crosstrack_m is not None else math.nan)

@@ -35,7 +35,7 @@ from analysis.metrics import SETTLE_BAND_M, run_metrics
 from ops import CommandError
 from schemas import codec, topic_for_key
 from schemas.messages import Path
-from services.controller.paths import PathError, PathTracker, path_from_message
+from services.controller.paths import PathError, distance_to_path, path_from_message
 from services.recorder.gaps import SequenceGaps
 from services.recordings import Recording, RecordingError, open_recording
 
@@ -144,18 +144,18 @@ def crosstrack(track: Track, paths: list[tuple[float, Path]]) -> tuple[np.ndarra
     """(t, e_CT) of a box track against the path in force at each instant (a path put later
     replaces the earlier one from then on). Samples before the first path are left out."""
     times, errors = [], []
-    k, tracker = -1, None
+    k, path = -1, None
     for t, x, y in zip(track.t, track.x, track.y):
         while k + 1 < len(paths) and paths[k + 1][0] <= t:
             k += 1
             try:
-                tracker = PathTracker(path_from_message(paths[k][1]))
+                path = path_from_message(paths[k][1])
             except PathError:
-                tracker = None
-        if tracker is None:
+                path = None
+        if path is None:
             continue
         times.append(t)
-        errors.append(tracker.update(x, y, 0.0).crosstrack_m)
+        errors.append(distance_to_path(path, x, y))
     return np.asarray(times), np.asarray(errors)
 
 

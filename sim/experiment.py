@@ -43,7 +43,7 @@ from analysis import figures
 from analysis.metrics import SETTLE_BAND_M, run_metrics
 from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput, position_cov
 from services.controller.params import ControllerParams
-from services.controller.paths import Circle, PathTracker, path_from_message
+from services.controller.paths import Circle, distance_to_path, path_from_message
 from services.controller.service import COMMAND_TTL_S
 from services.force.filter import FilterConfig
 from services.force.plates import Plates
@@ -103,10 +103,6 @@ class ExperimentResult:
 
     def summary(self) -> dict:
         return dict(self.metrics)
-
-
-def _true_crosstrack(tracker: PathTracker, x: float, y: float) -> float:
-    return tracker.update(x, y, 0.0).crosstrack_m
 
 
 class _TrackerErrors:
@@ -216,7 +212,6 @@ class _Run:
         self.sip_readers = {r: RobotOdometry() for r in ROBOTS} if aria else {}  # the radio service's
         self.path = path_from_message(scenario.path)
         self.controller = Controller(params)  # the path comes once the controller has every input
-        self.truth_path = PathTracker(self.path)
         self.parser = DartParser()
         self.frame = FrameTransform()
         self.tracker = Tracker(DEFAULT_BODY_MAP, TrackerConfig())
@@ -434,7 +429,7 @@ class _Run:
         last_out = self.last_out
         s = self.series
         s.t.append(now - self.t_path)
-        s.crosstrack_true_m.append(_true_crosstrack(self.truth_path, box.x_m, box.y_m))
+        s.crosstrack_true_m.append(distance_to_path(self.path, box.x_m, box.y_m))
         meas = last_out.crosstrack_m if last_out is not None and last_out.crosstrack_m is not None else math.nan
         s.crosstrack_measured_m.append(meas)
         s.box_xy.append((box.x_m, box.y_m))

@@ -27,7 +27,7 @@ from analysis.metrics import run_metrics
 from services.controller.controller import Controller, ControllerInputs, ControllerOutputs, ForceInput, PoseInput
 from services.controller.kinematics import ClusterVars, RobotPair, forward_jacobian, forward_position, inverse_velocity
 from services.controller.params import ControllerParams
-from services.controller.paths import Circle, PathTracker, Polyline, circle, polyline
+from services.controller.paths import Circle, Polyline, circle, distance_to_path, polyline
 from sim.physics import BodyPose, LabPhysics, PhysicsParams, formation_poses
 
 CONTROL_HZ = 12.0  # a box pose per UWB cycle
@@ -56,7 +56,6 @@ def closed_loop(
     robots = robots or formation_poses(box, 1.0, phys_params)
     phys = LabPhysics(phys_params, box, robots["robot1"], robots["robot2"])
     ctl = Controller((params or ControllerParams()).replace({"law": law}), path)
-    truth = PathTracker(path)
     substeps = round(1.0 / CONTROL_HZ / phys_params.dt_s)
     forces = [ForceInput(0.0, 0.0), ForceInput(0.0, 0.0)]
     acc, n, t_plate = [0.0, 0.0], 0, 0.0
@@ -80,7 +79,7 @@ def closed_loop(
                 acc, n = [0.0, 0.0], 0
         b = poses["box"]
         times.append(now)
-        crosstrack.append(truth.update(b.x_m, b.y_m, 1.0).crosstrack_m)
+        crosstrack.append(distance_to_path(path, b.x_m, b.y_m))
         outs.append(out)
         if out.mode == "done":
             break

@@ -157,6 +157,29 @@ def path_to_message(path: Polyline | Circle, t: float) -> Path:
     return Path(t=t, kind="circle", center=[path.cx, path.cy], radius_m=path.radius_m, clockwise=path.clockwise)
 
 
+def distance_to_path(path: Polyline | Circle, x: float, y: float) -> float:
+    """The signed distance from (x, y) to the nearest point of the path, + to the left of the
+    direction of travel: what a run's crosstrack against the truth is. A polyline's first and
+    last segments run on past its ends (off the start or past the end is off the line, not
+    away from an end point); at a corner, the nearer leg counts — unlike `PathTracker`'s
+    crosstrack, which is to the segment being steered along, so a box turning inside a corner
+    early is off the old leg's line but close to the new one."""
+    if isinstance(path, Circle):
+        return (-1.0 if path.clockwise else 1.0) * (path.radius_m - math.hypot(x - path.cx, y - path.cy))
+    best = math.inf
+    last = len(path.lengths) - 1
+    for i, ((ax, ay), (tx, ty), length) in enumerate(zip(path.points, path.tangents, path.lengths)):
+        along = (x - ax) * tx + (y - ay) * ty
+        if i > 0:
+            along = max(along, 0.0)
+        if i < last:
+            along = min(along, length)
+        distance = math.hypot(x - (ax + along * tx), y - (ay + along * ty))
+        if distance < abs(best):
+            best = math.copysign(distance, -(x - ax) * ty + (y - ay) * tx)
+    return best
+
+
 class PathTracker:
     """Follows one path: keeps the active segment of a polyline (advancing past segment ends,
     latching done at the end) and evaluates the path at the box centre."""

@@ -10,7 +10,15 @@ from dataclasses import replace
 import pytest
 
 from schemas.messages import Path
-from services.controller.paths import PathError, PathTracker, circle, path_from_message, path_to_message, polyline
+from services.controller.paths import (
+    PathError,
+    PathTracker,
+    circle,
+    distance_to_path,
+    path_from_message,
+    path_to_message,
+    polyline,
+)
 
 
 def test_experiment_1_line_box_right_of_the_path_has_negative_crosstrack():
@@ -122,6 +130,32 @@ def test_circle_crosstrack_equals_distance_from_circle_on_random_points():
         # the tangent is perpendicular to the radius
         along = math.cos(pt.bearing_rad) * (pt.closest_xy[0] - 1.0) + math.sin(pt.bearing_rad) * (pt.closest_xy[1] + 2.0)
         assert along == pytest.approx(0.0, abs=1e-9)
+
+
+def test_distance_to_a_dogleg_is_to_its_nearer_leg_and_its_ends_run_on():
+    """The dog-leg's corner: (-6, -6) → (1, -6) → (1, 5), a left turn."""
+    leg = polyline([[-6.0, -6.0], [1.0, -6.0], [1.0, 5.0]])
+    # inside the corner before the old leg's end: 0.48 m off its line, 0.08 m from the new leg
+    assert distance_to_path(leg, 0.92, -5.52) == pytest.approx(0.08)
+    assert PathTracker(leg).update(0.92, -5.52, 0.0).crosstrack_m == pytest.approx(0.48)  # the steering's
+    # swung wide past the new leg: to its right
+    assert distance_to_path(leg, 1.45, -4.42) == pytest.approx(-0.45)
+    # outside the corner the vertex is nearest: to the right of both legs
+    assert distance_to_path(leg, 2.0, -7.0) == pytest.approx(-math.sqrt(2.0))
+    # before the start and past the end the first and last legs run on
+    assert distance_to_path(leg, -9.0, -5.0) == pytest.approx(1.0)
+    assert distance_to_path(leg, 0.0, 9.0) == pytest.approx(1.0)
+    # one segment: the steering's own crosstrack, everywhere
+    line = polyline([[-5.0, -5.0], [5.0, -5.0]])
+    for x, y in ((-8.0, -7.5), (0.0, -4.0), (9.0, -5.5)):
+        assert distance_to_path(line, x, y) == pytest.approx(PathTracker(line).update(x, y, 0.0).crosstrack_m)
+
+
+@pytest.mark.parametrize("clockwise", [True, False])
+def test_distance_to_a_circle_is_the_steering_s_crosstrack(clockwise):
+    ring = circle([1.0, -2.0], 2.5, clockwise)
+    for x, y in ((1.0, 1.0), (4.0, -2.0), (-0.5, -2.5)):
+        assert distance_to_path(ring, x, y) == pytest.approx(PathTracker(ring).update(x, y, 0.5).crosstrack_m, abs=1e-12)
 
 
 @pytest.mark.parametrize("msg, reason", [
