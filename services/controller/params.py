@@ -97,8 +97,8 @@ class ControllerParams:
     # integrate only while |e_CT| is below this: the integral is for the steady offsets on the
     # line, and what it gathers on the approach overshoots the line and takes ~20 s to unwind
     i_band_m: float = 0.2
-    turn_in_radius_m: float = 1.4  # polylines: start each corner's turn R·sin(|Δφ|/2) before it, R the
-    # box's turning radius at the pushers' full turn rate (0: turn at the corner)
+    turn_in_radius_m: float = 2.2  # polylines: start each corner's turn R·sin(|Δφ|/2) before it, R about
+    # the box's turning radius at the pushers' full turn rate (0: turn at the corner; docs/control.md)
     k_omega: float = 60.0  # yaw-rate damping T += k_ω·(ω_ref − ω_O), N·m·s/rad
     k_yaw: float = 1.5  # box turn rate commanded per radian of heading error, 1/s, applied as the
     # robots' speed difference (the box follows its pushers' speeds, not their forces)
