@@ -36,6 +36,7 @@ from schemas.messages import ControlStatus, Force, Pose2D
 from schemas.messages import Path as PathMessage
 from services.bus import Node
 from services.bus.settings import env_path
+from services.controller.paths import distance_to_path
 
 DEVICES = ("uwb", "force", "radio")
 LIVE_ORDER = ("sim", *LAB_UP)  # the simulated devices first, then the lab as `lab up` starts it
@@ -158,8 +159,6 @@ class LiveWatch:
         if not all(b in truth for b in ("box", "robot1", "robot2")):
             return None
         box = truth["box"]
-        from services.controller.paths import distance_to_path
-
         e = distance_to_path(self.path, box.x_m, box.y_m)
         self.t.append(t)
         self.e_true.append(e)

@@ -12,9 +12,8 @@ Per body, an EKF whose measurements are the tag fixes themselves, h = p + R(θ)�
   (time constant `robot_tau_s`, no faster than the robot's firmware ramps them,
   `robot_accel_m_s2` / `robot_rot_accel_rad_s2`; spread `robot_v_sigma_m_s` /
   `robot_omega_sigma_rad_s`; wider when no command is in force, when the radio will have
-  stopped the robot). Two tags 0.5 m
-  apart at σ = 0.15 m give a heading of σ ≈ 24° per pair; the motion model is what makes the
-  heading usable.
+  stopped the robot). Two tags 0.5 m apart at σ = 0.15 m give a heading of σ ≈ 24° per pair;
+  the motion model is what makes the heading usable.
 - a rigid body (`RigidFilter`, the box): constant velocity on (x, y, θ, vx, vy, ω); its 4 m
   baseline alone gives the heading to about 3° per pair of fixes. While both plates push, the
   robots tie it (`contact.py`): each plate reading says where its plate is on the box's back
@@ -81,9 +80,8 @@ class TrackerConfig:
     tag_q: float = 0.05  # tag acceleration noise spectral density, m²/s³
     seed_speed_sigma_m_s: float = 0.5  # velocity uncertainty of a freshly seeded tag
     robot_tau_s: float = 0.3  # how fast a Pioneer's v, ω follow a new command
-    # ... but no faster than its firmware's ramps (ARIA's TransAccel and RotAccel, p3at.p): a
-    # reversal of ω from +1.2 to −1.2 rad/s takes the robot 1.4 s, which the lag alone would
-    # have it do in about 0.6 s, putting the heading up to 66° off after a spin in place
+    # ... but no faster than its firmware's ramps (ARIA's TransAccel and RotAccel, p3at.p): the
+    # lag alone reverses a spin in place twice as fast as the robot, and the heading runs ahead
     robot_accel_m_s2: float = 0.3
     robot_rot_accel_rad_s2: float = math.radians(100.0)
     robot_v_sigma_m_s: float = 0.05  # spread of actual v around the commanded v
