@@ -416,8 +416,7 @@ class Controller:
             desired = laws.formation_from_contacts(bx, by, bth, p.formation_r_m, *contacts)
             slots = inverse_position(desired)
         v_ref = max(0.0, 0.5 * (self._v_prev[0] + self._v_prev[1]))  # what the box is being pushed at
-        self._v_fwd = p.v_fwd_m_s if p.law == "thesis" else \
-            laws.capture_speed(point.crosstrack_m, p.v_fwd_m_s, p.v_capture_m_s, p.capture_band_m)
+        self._v_fwd = p.v_fwd_m_s if p.law == "thesis" else self._push_speed(point, bth, pushing)
         theta_d, psi, omega_cmd, torque = self._line_control(point, dt, pushing, bth, box_omega, v_ref, lever1, lever2,
                                                              aim_m)
         f_des = laws.allocate_forces(torque, p.force_nominal_n, lever1, lever2, p.force_min_n, p.force_max_n, p.lever_min_m)
@@ -506,6 +505,16 @@ class Controller:
             self._corner_sign = 0.0
         self._cornering = self._corner_sign != 0.0
         return self._corner_sign / p.turn_in_radius_m
+
+    def _push_speed(self, point: PathPoint, bth: float, pushing: bool) -> float:
+        """V_fwd of the best and hybrid laws: up to v_capture far from the path
+        (`laws.capture_speed`), and v_capture while pushing round a corner until the box heads
+        within CORNER_MIN_RAD of its new segment: the box turns by its inner robot slowing toward
+        push_v_min, so the faster the push, the faster it can turn."""
+        p = self._params
+        if pushing and self._cornering and abs(wrap_angle(point.bearing_rad - bth)) > CORNER_MIN_RAD:
+            return p.v_capture_m_s
+        return laws.capture_speed(point.crosstrack_m, p.v_fwd_m_s, p.v_capture_m_s, p.capture_band_m)
 
     def _preferred_contacts(self, band: tuple[tuple[float, float], tuple[float, float]],
                             curvature_1_m: float) -> tuple[float, float]:

@@ -97,8 +97,8 @@ class ControllerParams:
     # integrate only while |e_CT| is below this: the integral is for the steady offsets on the
     # line, and what it gathers on the approach overshoots the line and takes ~20 s to unwind
     i_band_m: float = 0.2
-    turn_in_radius_m: float = 2.2  # polylines: start each corner's turn R·sin(|Δφ|/2) before it, R about
-    # the box's turning radius at the pushers' full turn rate (0: turn at the corner; docs/control.md)
+    turn_in_radius_m: float = 1.9  # polylines: start each corner's turn R·sin(|Δφ|/2) before it, R about
+    # the box's turning radius pushed at v_capture round the corner (0: turn at the corner; docs/control.md)
     k_omega: float = 60.0  # yaw-rate damping T += k_ω·(ω_ref − ω_O), N·m·s/rad
     k_yaw: float = 1.5  # box turn rate commanded per radian of heading error, 1/s, applied as the
     # robots' speed difference (the box follows its pushers' speeds, not their forces)
@@ -120,7 +120,7 @@ class ControllerParams:
 
     # force loop: per-robot PI (F_des − F_meas) → forward velocity, added to V_fwd,cmd
     v_fwd_m_s: float = 0.2  # V_fwd,cmd: the pushing speed the force loop trims
-    v_capture_m_s: float = 0.3  # best and hybrid laws: the push speed far from the path, from
+    v_capture_m_s: float = 0.3  # best and hybrid laws: the push speed far from the path (and round a corner), from
     capture_band_m: float = 0.8  # twice this crosstrack down to v_fwd_m_s within this (laws.capture_speed)
     force_kp: float = 0.008  # (m/s)/N
     force_ki: float = 0.0008  # (m/s)/(N·s)

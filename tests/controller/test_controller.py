@@ -356,6 +356,24 @@ def test_the_box_turns_in_before_a_corner_with_every_law_but_the_thesiss(law):
         assert outs[-1].robot1.v_m_s > outs[-1].robot2.v_m_s
 
 
+def test_round_a_corner_the_box_is_pushed_at_the_capture_speed_until_it_heads_along():
+    """Past the turn-in of a 90° left corner at (4, 0), 0.1 m from the new leg (within the
+    capture band: `capture_speed` alone would push at v_fwd) but still heading along the old
+    one: v_capture, whose slack above push_v_min is what lets the inner robot turn the box."""
+    leg = polyline([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0]])
+    p = ControllerParams()
+
+    def mean_push_after_the_corner(box_after):
+        ctl = Controller(p, leg)
+        run(ctl, 0.0, 1.0, box=(1.5, 0.0, 0.0))  # the corner within corner_ahead_m: cornering
+        out = run(ctl, 1.0, 3.0, box=box_after)[-1]
+        assert out.segment == 1 and out.mode == "pushing"
+        return 0.5 * (out.robot1.v_m_s + out.robot2.v_m_s)
+
+    assert mean_push_after_the_corner((3.9, 0.0, 0.0)) == pytest.approx(p.v_capture_m_s, abs=0.02)
+    assert mean_push_after_the_corner((3.9, 0.5, 1.4)) == pytest.approx(p.v_fwd_m_s, abs=0.02)  # heading along
+
+
 def test_bad_path_and_bad_params_are_rejected_and_the_old_ones_kept():
     ctl = Controller(ControllerParams(), LINE)
     old_path = ctl.path
