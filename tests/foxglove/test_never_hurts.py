@@ -31,6 +31,7 @@ POSE_IN_FRAME_SCHEMA = Path(__file__).parents[1] / "data" / "foxglove" / "foxglo
 RCVBUF = 4096
 CROWD = 20
 CROWD_ATTEMPTS = 10  # 0.5 s apart: Foxglove itself reconnects until it gets through
+READER_ATTEMPTS = 60  # the reading client must get in: in CI it was refused ten times in a row once
 POSE_HZ = 12.0
 STALL_S = 10.0  # the stalled client reads nothing this long, then reads on while the run goes on
 
@@ -130,7 +131,7 @@ class Clients:
 
     def _read_on(self) -> None:
         """Reads the box's pose and the scene until the lab stops (and the bridge with it)."""
-        with self._crowd_connect() as ws:  # it connects beside the crowd: tried again as they are
+        with self._crowd_connect(READER_ATTEMPTS) as ws:  # it connects beside the crowd: tried again as they are
             client = FoxgloveClient(ws)
             client.read_until(lambda: {"lab/pose/box", "foxglove/scene", "foxglove/pose/box"} <= set(client.channels), 20)
             client.subscribe("lab/pose/box", "foxglove/scene", "foxglove/pose/box")
@@ -157,15 +158,15 @@ class Clients:
         except websockets.exceptions.ConnectionClosed:
             pass
 
-    def _crowd_connect(self):
+    def _crowd_connect(self, attempts: int = CROWD_ATTEMPTS):
         """Connects as Foxglove does: a connection the bridge refused or dropped is tried again
         (twenty at once on a 2-core machine lose one at times: the server closes before its HTTP
         reply; in CI one was refused, and once three times in a row)."""
-        for attempt in range(CROWD_ATTEMPTS):
+        for attempt in range(attempts):
             try:
                 return open_client(self.url, self.ca, open_timeout=30.0)
             except (websockets.exceptions.InvalidMessage, ConnectionRefusedError):
-                if attempt == CROWD_ATTEMPTS - 1:
+                if attempt == attempts - 1:
                     raise
                 self.crowd_retries += 1
                 time.sleep(0.5)
